@@ -1,0 +1,81 @@
+"""The estimator step: one pure function, called by the closed loop, by replay
+over a logged measurement stream, and by the per-rollout reference engine.
+
+    state, estimate = step(state, measurements, params)
+
+``measurements`` holds the latest sample of every sensor with a validity mask
+per sensor (sensors run at different rates; a mask is True on the IMU step at
+which a new, in-range sample arrived).  Nothing here knows about the simulator.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from estimators import altitude, attitude, frames, horizontal
+from estimators.struct import pytree, static
+
+VARIANTS = ("oracle",)
+
+
+@pytree
+class Measurements:
+    gyro_rps: jnp.ndarray        # (3,) body FLU
+    accel_mps2: jnp.ndarray      # (3,) specific force, body FLU
+    mag: jnp.ndarray             # (3,) body FLU, arbitrary unit
+    mag_valid: jnp.ndarray       # () bool
+    sonar_range_m: jnp.ndarray   # () as reported by the sensor (assumes 20 C)
+    sonar_valid: jnp.ndarray     # () bool: new sample, within the driver's range
+    vel_xy_mps: jnp.ndarray      # (2,) world ENU (oracle velocity sensor)
+    vel_valid: jnp.ndarray       # () bool
+
+
+@pytree
+class EstimatorParams:
+    attitude: attitude.AttitudeParams
+    altitude: altitude.AltitudeParams
+    dt_s: jnp.ndarray            # () IMU period
+    variant: str = static("oracle")
+
+
+@pytree
+class EstimatorState:
+    attitude: attitude.AttitudeState
+    altitude: altitude.AltitudeState
+    horizontal: horizontal.HorizontalState
+
+
+@pytree
+class Estimate:
+    quat_wxyz: jnp.ndarray   # (4,) body->world
+    rpy_rad: jnp.ndarray     # (3,) roll, pitch, yaw
+    rate_rps: jnp.ndarray    # (3,) body angular rate, bias removed
+    h_m: jnp.ndarray         # () height of the CG above ground
+    h_dot_mps: jnp.ndarray   # ()
+    vel_xy_mps: jnp.ndarray  # (2,) world ENU
+    pos_xy_m: jnp.ndarray    # (2,) world ENU, dead-reckoned
+
+
+def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorState:
+    """Initial state from the first IMU/mag sample, an initial height and position."""
+    return EstimatorState(
+        attitude=attitude.init(m0.accel_mps2, m0.mag, p.attitude),
+        altitude=altitude.init(jnp.asarray(h0_m, m0.accel_mps2.dtype), p.altitude),
+        horizontal=horizontal.init(pos_xy0_m),
+    )
+
+
+def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
+    """One IMU period. Returns (state, Estimate)."""
+    att, rate = attitude.step(s.attitude, m.gyro_rps, m.accel_mps2, m.mag, m.mag_valid, p.dt_s, p.attitude)
+    a_world = frames.rotate_body_to_world(att.quat_wxyz, m.accel_mps2)
+    alt = altitude.predict(s.altitude, a_world[2] - p.attitude.gravity_mps2, p.dt_s, p.altitude)
+    alt = altitude.update(alt, m.sonar_range_m, m.sonar_valid, p.altitude)
+    if p.variant == "oracle":
+        hor = horizontal.oracle_step(s.horizontal, m.vel_xy_mps, m.vel_valid, p.dt_s)
+    else:  # pragma: no cover - guarded by the scenario schema
+        raise ValueError(f"unknown estimator variant {p.variant!r}")
+    est = Estimate(
+        quat_wxyz=att.quat_wxyz, rpy_rad=frames.quat_wxyz_to_euler(att.quat_wxyz), rate_rps=rate,
+        h_m=alt.x[0], h_dot_mps=alt.x[1], vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
+    )
+    return EstimatorState(attitude=att, altitude=alt, horizontal=hor), est

@@ -1,0 +1,448 @@
+"""Scenario files: TOML, typed schema, includes, ``--set`` overrides, design.
+
+Every field carries its unit in its name (``_m``, ``_s``, ``_deg`` ...) and an
+allowed range.  Angles are degrees in files and radians everywhere inside.
+Bad input raises :class:`ScenarioError`, whose message is one line naming the
+file, the key path and what is allowed.
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import annotated_types as at
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+class ScenarioError(Exception):
+    """Bad scenario input; ``str(e)`` is a one-line message."""
+
+
+def F(default, lo=None, hi=None, *, gt=None, lt=None, unit="", doc=""):
+    """A float field with an allowed range, a unit and a one-line doc."""
+    kw = {}
+    if lo is not None:
+        kw["ge"] = lo
+    if hi is not None:
+        kw["le"] = hi
+    if gt is not None:
+        kw["gt"] = gt
+    if lt is not None:
+        kw["lt"] = lt
+    return Field(default, description=f"{doc} [{unit}]" if unit else doc, **kw)
+
+
+Vec3 = Annotated[list[float], at.Len(3, 3)]
+Vec2 = Annotated[list[float], at.Len(2, 2)]
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+
+class Sim(Section):
+    physics_hz: int = Field(500, ge=100, le=2000, description="physics (and IMU) rate [Hz]")
+    duration_s: float = F(30.0, gt=0, hi=600, unit="s", doc="flight length")
+
+
+class Flight(Section):
+    altitude_setpoint_m: float = F(1.0, gt=0, hi=10, unit="m", doc="hover height of the CG above ground")
+    takeoff_at_s: float = F(1.0, 0, 60, unit="s", doc="time on the ground (filters settle) before the climb")
+    climb_rate_mps: float = F(0.5, gt=0, hi=3, unit="m/s", doc="setpoint ramp rate of the climb")
+    hold_start_s: float = F(8.0, 0, 600, unit="s", doc="start of the hold phase (metrics window)")
+    initial_yaw_deg: float = F(0.0, -180, 180, unit="deg", doc="heading at rest, held in flight")
+
+
+class Vehicle(Section):
+    mass_kg: float = F(1.4, gt=0.2, hi=10, unit="kg", doc="airframe mass (Quan 2017 F450: 1.4)")
+    inertia_kgm2: Vec3 = Field([0.0211, 0.0219, 0.0366], description="principal inertia, body FLU [kg m^2]")
+    motor_tau_s: float = F(0.02, gt=0.001, hi=0.5, unit="s", doc="first-order thrust lag")
+    thrust_max_n: float = F(11.197, gt=0.5, hi=100, unit="N", doc="per-rotor thrust limit")
+    thrust_coeff: float = F(1.105e-5, gt=0, hi=1e-3, unit="N/(rad/s)^2", doc="c_T, thrust = c_T w^2")
+    body_drag_coeff: float = F(0.055, 0, 5, unit="N/(m/s)^2", doc="airframe drag, F = -C |v| v (air-relative)")
+    rotor_drag_coeff: float = F(8.06428e-5, 0, 1e-2, unit="N s/m per rad/s", doc="linear rotor drag per rotor, F = -k w v_perp")
+    ground_effect: bool = Field(True, description="Cheeseman-Bennett thrust gain near the ground")
+    rotor_radius_m: float = F(0.127, gt=0.01, hi=1.0, unit="m", doc="propeller radius (10 in prop)")
+
+    @model_validator(mode="after")
+    def _positive_inertia(self):
+        if any(not (0 < v <= 10) or not math.isfinite(v) for v in self.inertia_kgm2):
+            raise ValueError("inertia_kgm2: each value must be in (0, 10] kg m^2")
+        return self
+
+
+class Pulse(Section):
+    start_s: float = F(..., 0, 600, unit="s")
+    duration_s: float = F(..., gt=0, hi=600, unit="s")
+    force_n: Vec3 = Field([0.0, 0.0, 0.0], description="world ENU [N]")
+    torque_nm: Vec3 = Field([0.0, 0.0, 0.0], description="body FLU [N m]")
+
+
+class Wind(Section):
+    mean_speed_mps: float = F(0.0, 0, 30, unit="m/s", doc="mean wind speed")
+    direction_deg: float = F(0.0, -360, 360, unit="deg", doc="direction the air moves toward, CCW from +x (east)")
+    turbulence: Literal["dryden", "none"] = Field("dryden", description="MIL-F-8785C low-altitude Dryden turbulence")
+    w20_mps: float | None = F(None, 0, 30, unit="m/s", doc="wind at 20 ft setting the turbulence intensity (default: mean speed)")
+
+
+class Disturbance(Section):
+    pulses: list[Pulse] = Field(default_factory=list, description="external force/torque pulses")
+
+
+class Box(Section):
+    center_m: Vec2 = Field(..., description="world ENU x, y of the box centre [m]")
+    size_m: Vec2 = Field(..., description="full extent along x, y [m]")
+    height_m: float = F(..., gt=0, hi=5, unit="m", doc="height of the box top above the floor")
+    absorption: float = F(0.0, 0, 1, doc="fraction of echoes the top absorbs")
+
+
+class World(Section):
+    floor_absorption: float = F(0.0, 0, 1, doc="fraction of sonar echoes the floor absorbs (carpet, grass)")
+    boxes: list[Box] = Field(default_factory=list, description="raised steps on the floor")
+
+
+class Imu(Section):
+    # White noise: MPU-6000 datasheet (InvenSense PS-MPU-6000A-00 rev 3.4):
+    # gyro rate noise 0.005 deg/s/sqrt(Hz), accel 400 ug/sqrt(Hz).
+    gyro_noise_density: float = F(8.727e-5, 0, 1, unit="rad/s/sqrt(Hz)", doc="gyro white noise")
+    accel_noise_density: float = F(3.924e-3, 0, 10, unit="m/s^2/sqrt(Hz)", doc="accel white noise")
+    # Bias random walk and turn-on bias: the RotorS / PX4 SITL IMU defaults
+    # (Furrer et al., RotorS, 2016; from the ADIS16448 datasheet).
+    gyro_bias_rw: float = F(3.8785e-5, 0, 1, unit="rad/s^2/sqrt(Hz)", doc="gyro bias random walk")
+    accel_bias_rw: float = F(6.0e-3, 0, 10, unit="m/s^3/sqrt(Hz)", doc="accel bias random walk")
+    gyro_bias_sigma: float = F(8.7e-3, 0, 1, unit="rad/s", doc="turn-on gyro bias, 1 sigma per axis")
+    accel_bias_sigma: float = F(0.196, 0, 5, unit="m/s^2", doc="turn-on accel bias, 1 sigma per axis")
+    noise_scale: float = F(1.0, 0, 1000, doc="attitude-noise knob: multiplies all IMU white noise")
+    # Magnetometer: HMC5883L datasheet, 2 mGauss noise floor in ~0.5 Gauss.
+    mag_rate_hz: int = Field(100, ge=1, le=1000, description="magnetometer rate [Hz]")
+    mag_noise: float = F(4.0e-3, 0, 1, doc="mag white noise per axis, fraction of the field")
+    mag_inclination_deg: float = F(60.0, -90, 90, unit="deg", doc="field dip below the horizon")
+
+
+class Sonar(Section):
+    rate_hz: int = Field(50, ge=1, le=500, description="ranging rate [Hz]")
+    temperature_c: float = F(20.0, -40, 60, unit="degC", doc="true air temperature")
+    assumed_temperature_c: float = F(20.0, -40, 60, unit="degC", doc="temperature the sensor converts with")
+    beam_half_angle_deg: float = F(15.0, 1, 45, unit="deg", doc="half-angle of the beam cone")
+    # HC-SR04 (ElecFreaks datasheet): 2 cm to 4 m, 3 mm resolution.
+    min_range_m: float = F(0.02, 0, 5, unit="m")
+    max_range_m: float = F(4.0, gt=0.05, hi=20, unit="m")
+    time_resolution_s: float = F(1.75e-5, 0, 1e-3, unit="s", doc="echo-time quantum (3 mm at 20 C)")
+    timing_jitter_s: float = F(1.75e-5, 0, 1e-3, unit="s", doc="echo-time jitter, 1 sigma")
+    spike_prob: float = F(0.005, 0, 1, doc="probability per sample of an interference echo")
+    dropout_prob: float = F(0.01, 0, 1, doc="probability per sample of no echo")
+    mount_offset_m: float = F(0.04, 0, 0.5, unit="m", doc="sensor below the CG, along body -z")
+
+    @model_validator(mode="after")
+    def _range_order(self):
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError("min_range_m: must be below max_range_m")
+        return self
+
+
+class Oracle(Section):
+    rate_hz: int = Field(100, ge=1, le=1000, description="velocity sample rate [Hz]")
+    velocity_noise_mps: float = F(0.02, 0, 10, unit="m/s", doc="white noise on the true velocity, per axis")
+
+
+class Estimator(Section):
+    variant: Literal["oracle"] = Field("oracle", description="horizontal estimator in the loop")
+
+
+class Control(Section):
+    attitude_hz: int = Field(250, ge=10, le=2000, description="attitude loop rate [Hz]")
+    position_hz: int = Field(50, ge=1, le=1000, description="altitude and horizontal loop rate [Hz]")
+
+
+class AttitudeFilterGains(Section):
+    kp: float = F(1.0, 0, 100, unit="rad/s", doc="Mahony proportional gain")
+    ki: float = F(0.1, 0, 100, unit="1/s^2", doc="Mahony bias gain")
+    k_mag: float = F(1.0, 0, 100, doc="heading gain relative to kp")
+    accel_gate: float = F(0.15, 0, 10, doc="accel used where | |a|/g - 1 | below this")
+
+
+class AltitudeKfGains(Section):
+    accel_psd: float = F(0.5, gt=0, hi=1e4, unit="m^2/s^3", doc="process noise PSD")
+    r_sonar_m: float = F(0.01, gt=0, hi=10, unit="m", doc="measurement std")
+    gate_sigma: float = F(4.0, gt=0, hi=100, doc="innovation gate")
+    reset_count: int = Field(5, ge=1, le=1000, description="consistent rejections before re-initialising")
+    reset_tol_m: float = F(0.05, gt=0, hi=10, unit="m", doc="rejections this close are consistent")
+    accel_input: bool = Field(False, description="drive the prediction with the accelerometer")
+
+
+class RateLoopGains(Section):
+    kp: Vec3 = Field([20.0, 20.0, 8.0], description="[1/s] angular-accel per rate error")
+    ki: Vec3 = Field([10.0, 10.0, 2.0], description="[1/s^2]")
+    kd: Vec3 = Field([0.3, 0.3, 0.0], description="[-] on the measured rate")
+    i_limit: Vec3 = Field([5.0, 5.0, 2.0], description="integrator limit [rad/s^2]")
+
+
+class AttitudeLoopGains(Section):
+    kp: Vec3 = Field([6.0, 6.0, 3.0], description="[1/s] rate per attitude error")
+    rate_limit_dps: Vec3 = Field([220.0, 220.0, 120.0], description="[deg/s]")
+
+
+class AltitudeLoopGains(Section):
+    kp_pos: float = F(1.5, 0, 100, unit="1/s")
+    kp_vel: float = F(4.0, 0, 100, unit="1/s")
+    ki_vel: float = F(2.0, 0, 100, unit="1/s^2")
+    i_limit_mps2: float = F(3.0, 0, 20, unit="m/s^2")
+    vel_up_max_mps: float = F(1.0, gt=0, hi=10, unit="m/s")
+    vel_down_max_mps: float = F(0.7, gt=0, hi=10, unit="m/s")
+
+
+class HorizontalLoopGains(Section):
+    kp_pos: float = F(0.95, 0, 100, unit="1/s")
+    kp_vel: float = F(1.8, 0, 100, unit="1/s")
+    ki_vel: float = F(0.4, 0, 100, unit="1/s^2")
+    i_limit_mps2: float = F(2.0, 0, 20, unit="m/s^2")
+    vel_max_mps: float = F(1.0, gt=0, hi=20, unit="m/s")
+    tilt_max_deg: float = F(20.0, gt=0, hi=60, unit="deg")
+
+
+class Gains(Section):
+    attitude_filter: AttitudeFilterGains = AttitudeFilterGains()
+    altitude_kf: AltitudeKfGains = AltitudeKfGains()
+    rate_loop: RateLoopGains = RateLoopGains()
+    attitude_loop: AttitudeLoopGains = AttitudeLoopGains()
+    altitude_loop: AltitudeLoopGains = AltitudeLoopGains()
+    horizontal_loop: HorizontalLoopGains = HorizontalLoopGains()
+
+
+class Case(Section):
+    name: str = Field(..., min_length=1, max_length=80)
+    set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value")
+
+
+class Design(Section):
+    grid: dict[str, list[Any]] = Field(default_factory=dict, description="dotted key -> values (full factorial)")
+    cases: list[Case] = Field(default_factory=list, description="named conditions, crossed with the grid")
+
+
+class Output(Section):
+    trace_rollouts: list[Annotated[int, at.Ge(0)]] = Field(default_factory=list, description="rollout indices (per condition) whose time series are kept")
+    trace_hz: int = Field(50, ge=1, le=2000, description="time-series sample rate [Hz]")
+
+
+class Scenario(Section):
+    name: str = Field("scenario", min_length=1, max_length=80)
+    description: str = ""
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    rollouts: int = Field(16, ge=1, le=1_000_000, description="rollouts per condition")
+    sim: Sim = Sim()
+    flight: Flight = Flight()
+    vehicle: Vehicle = Vehicle()
+    wind: Wind = Wind()
+    disturbance: Disturbance = Disturbance()
+    world: World = World()
+    imu: Imu = Imu()
+    sonar: Sonar = Sonar()
+    oracle: Oracle = Oracle()
+    estimator: Estimator = Estimator()
+    control: Control = Control()
+    gains: Gains = Gains()
+    design: Design = Design()
+    output: Output = Output()
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        hz = self.sim.physics_hz
+        for key, rate in (("imu.mag_rate_hz", self.imu.mag_rate_hz), ("sonar.rate_hz", self.sonar.rate_hz),
+                          ("oracle.rate_hz", self.oracle.rate_hz), ("control.attitude_hz", self.control.attitude_hz),
+                          ("control.position_hz", self.control.position_hz), ("output.trace_hz", self.output.trace_hz)):
+            if rate > hz or hz % rate:
+                raise ValueError(f"{key}: must divide sim.physics_hz={hz} (got {rate})")
+        if self.flight.hold_start_s >= self.sim.duration_s:
+            raise ValueError(f"flight.hold_start_s: must be below sim.duration_s={self.sim.duration_s}")
+        bad = [i for i in self.output.trace_rollouts if i >= self.rollouts]
+        if bad:
+            raise ValueError(f"output.trace_rollouts: indices must be below rollouts={self.rollouts} (got {bad})")
+        return self
+
+
+# ---------------------------------------------------------------- loading
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    path = path.resolve()
+    if path in seen:
+        raise ScenarioError(f"{path}: include cycle through {' -> '.join(p.name for p in seen)}")
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    includes = raw.pop("include", [])
+    if isinstance(includes, str):
+        includes = [includes]
+    if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
+        raise ScenarioError(f"{path}: include: must be a file path or a list of paths")
+    merged: dict = {}
+    for inc in includes:
+        merged = _merge(merged, _read_toml(path.parent / inc, seen + (path,)))
+    return _merge(merged, raw)
+
+
+def parse_value(text: str) -> Any:
+    """A --set value in TOML syntax (``2``, ``true``, ``[1, 2]``); bare words are strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def set_dotted(tree: dict, key: str, value: Any, *, source: str) -> dict:
+    out = copy.deepcopy(tree)
+    node = out
+    parts = key.split(".")
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(f"{source}: {key}: '{part}' is a value, not a table")
+        node = nxt
+    node[parts[-1]] = value
+    return out
+
+
+def _field_info(loc: tuple) -> tuple[Any, str]:
+    """FieldInfo for a pydantic error location, and a text of its allowed range."""
+    model: Any = Scenario
+    info = None
+    for part in loc:
+        if isinstance(part, int) or model is None:
+            continue
+        fields = getattr(model, "model_fields", None)
+        if not fields or part not in fields:
+            return None, ""
+        info = fields[part]
+        ann = info.annotation
+        args = getattr(ann, "__args__", ()) or ()
+        model = next((a for a in (ann, *args) if isinstance(a, type) and issubclass(a, BaseModel)), None)
+    if info is None:
+        return None, ""
+    lo = hi = None
+    lo_s = hi_s = ""
+    for m in info.metadata:
+        if isinstance(m, at.Ge):
+            lo, lo_s = m.ge, "["
+        elif isinstance(m, at.Gt):
+            lo, lo_s = m.gt, "("
+        elif isinstance(m, at.Le):
+            hi, hi_s = m.le, "]"
+        elif isinstance(m, at.Lt):
+            hi, hi_s = m.lt, ")"
+    rng = ""
+    if lo is not None or hi is not None:
+        rng = f"{lo_s or '('}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{hi_s or ')'}"
+    return info, rng
+
+
+def _one_line(source: str, err: ValidationError) -> str:
+    e = err.errors()[0]
+    loc = tuple(e["loc"])
+    key = ".".join(str(p) for p in loc)
+    info, rng = _field_info(loc)
+    unit = ""
+    if info is not None and info.description and info.description.endswith("]") and "[" in info.description:
+        unit = " " + info.description[info.description.rindex("[") + 1:-1]
+    got = e.get("input")
+    got_s = repr(got) if not isinstance(got, (dict, list)) or len(repr(got)) < 60 else type(got).__name__
+    if e["type"] == "extra_forbidden":
+        parent = loc[:-1]
+        allowed = _allowed_keys(parent)
+        return f"{source}: {key}: unknown key (allowed here: {', '.join(allowed)})"
+    if e["type"] == "value_error":
+        msg = str(e.get("ctx", {}).get("error", e["msg"]))
+        # model-level checks name their own key
+        return f"{source}: {(key + '.') if key else ''}{msg}"
+    if rng:
+        return f"{source}: {key}: {e['msg'].lower()} (allowed {rng}{unit}; got {got_s})"
+    return f"{source}: {key}: {e['msg'].lower()} (got {got_s})"
+
+
+def _allowed_keys(loc: tuple) -> list[str]:
+    model: Any = Scenario
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        info = model.model_fields[part]
+        ann = info.annotation
+        args = getattr(ann, "__args__", ()) or ()
+        model = next((a for a in (ann, *args) if isinstance(a, type) and issubclass(a, BaseModel)), None)
+        if model is None:
+            return []
+    return sorted(model.model_fields)
+
+
+def validate(data: dict, source: str) -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(_one_line(source, err)) from None
+
+
+def load(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, dict]:
+    """Read, include, override and validate. Returns (scenario, merged raw dict)."""
+    p = Path(path)
+    if not p.exists() and (SCENARIO_DIR / p).exists():
+        p = SCENARIO_DIR / p
+    raw = _read_toml(p)
+    source = str(path)
+    for item in overrides:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item}: expected key.path=value")
+        k, v = item.split("=", 1)
+        raw = set_dotted(raw, k.strip(), parse_value(v.strip()), source=f"--set {k.strip()}")
+    try:
+        return Scenario.model_validate(raw), raw
+    except ValidationError as err:
+        src = source
+        loc = ".".join(str(x) for x in err.errors()[0]["loc"])
+        if any(o.split("=", 1)[0].strip() == loc for o in overrides):
+            src = f"--set {loc} (on {source})"
+        raise ScenarioError(_one_line(src, err)) from None
+
+
+# ---------------------------------------------------------------- design
+
+def conditions(sc: Scenario, raw: dict, source: str = "scenario") -> list[tuple[dict, Scenario]]:
+    """Expand the design into [(condition values, scenario)] (a single plain
+    condition when the design is empty).  Condition values are dotted keys."""
+    grid_keys = list(sc.design.grid)
+    grid_vals = [sc.design.grid[k] for k in grid_keys]
+    cases = sc.design.cases or [None]
+    base = {k: v for k, v in raw.items() if k != "design"}
+    out = []
+    for case in cases:
+        for combo in itertools.product(*grid_vals) if grid_keys else [()]:
+            values: dict[str, Any] = {}
+            tree = base
+            if case is not None:
+                values["case"] = case.name
+                for k, v in case.set.items():
+                    tree = set_dotted(tree, k, v, source=f"{source}: design.cases[{case.name}]")
+            for k, v in zip(grid_keys, combo):
+                values[k] = v
+                tree = set_dotted(tree, k, v, source=f"{source}: design.grid.{k}")
+            try:
+                out.append((values, Scenario.model_validate(tree)))
+            except ValidationError as err:
+                raise ScenarioError(_one_line(f"{source} (condition {values})", err)) from None
+    return out

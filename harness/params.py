@@ -1,0 +1,123 @@
+"""From a validated scenario to the engine's inputs: the static configuration
+(one compile each) and the per-rollout parameter pytree (numpy, batch axis
+first).  Degrees become radians here; nothing downstream sees degrees."""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from estimators import altitude, attitude
+from estimators import pipeline as est_pipeline
+from harness import control, sensors, sim, vehicle, wind
+from harness.config import Scenario
+
+GRAVITY = 9.81
+
+
+def static_of(sc: Scenario) -> sim.Static:
+    hz = sc.sim.physics_hz
+    return sim.Static(
+        physics_hz=hz, n_steps=int(round(sc.sim.duration_s * hz)),
+        every_mag=hz // sc.imu.mag_rate_hz, every_sonar=hz // sc.sonar.rate_hz,
+        every_oracle=hz // sc.oracle.rate_hz, every_att=hz // sc.control.attitude_hz,
+        every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz,
+        variant=sc.estimator.variant)
+
+
+def shape_key(sc: Scenario) -> tuple:
+    """Conditions with equal keys share a compiled batch."""
+    return (static_of(sc), len(sc.world.boxes), len(sc.disturbance.pulses))
+
+
+def _mag_ref(incl_deg: float) -> np.ndarray:
+    i = math.radians(incl_deg)
+    return np.array([0.0, math.cos(i), -math.sin(i)])  # north = +y in ENU, dipping down
+
+
+def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
+    """Numpy leaves of :class:`sim.Params` for one condition (no key, no batch axis)."""
+    st = static_of(sc)
+    dt = st.dt_s
+    v, g = sc.vehicle, sc.gains
+    f32 = lambda x: np.asarray(x, np.float32)
+    mix_inv = control.mixer_inverse(np.asarray(geo.rotor_pos_b), np.asarray(geo.rotor_spin),
+                                    float(geo.torque_per_thrust_m))
+    boxes = sc.world.boxes
+    mag_ref = _mag_ref(sc.imu.mag_inclination_deg)
+    w = wind.params(sc.wind.mean_speed_mps, math.radians(sc.wind.direction_deg), sc.wind.turbulence == "dryden",
+                    sc.wind.w20_mps if sc.wind.w20_mps is not None else sc.wind.mean_speed_mps,
+                    sc.flight.altitude_setpoint_m, dt)
+    tree = sim.Params(
+        key=None,
+        flight=sim.FlightParams(
+            h_set_m=f32(sc.flight.altitude_setpoint_m), takeoff_at_s=f32(sc.flight.takeoff_at_s),
+            climb_rate_mps=f32(sc.flight.climb_rate_mps), hold_start_s=f32(sc.flight.hold_start_s),
+            yaw0_rad=f32(math.radians(sc.flight.initial_yaw_deg)), pos_xy_sp_m=f32([0.0, 0.0])),
+        vehicle=vehicle.VehicleParams(
+            mass_kg=f32(v.mass_kg), inertia_kgm2=f32(v.inertia_kgm2), motor_tau_s=f32(v.motor_tau_s),
+            thrust_max_n=f32(v.thrust_max_n), thrust_coeff=f32(v.thrust_coeff),
+            body_drag_coeff=f32(v.body_drag_coeff), rotor_drag_coeff=f32(v.rotor_drag_coeff),
+            ground_effect=f32(1.0 if v.ground_effect else 0.0), rotor_radius_m=f32(v.rotor_radius_m)),
+        wind=wind.WindParams(**{k: f32(x) for k, x in w.items()}),
+        imu=sensors.ImuParams(
+            gyro_noise_density=f32(sc.imu.gyro_noise_density), accel_noise_density=f32(sc.imu.accel_noise_density),
+            gyro_bias_rw=f32(sc.imu.gyro_bias_rw), accel_bias_rw=f32(sc.imu.accel_bias_rw),
+            gyro_bias_sigma=f32(sc.imu.gyro_bias_sigma), accel_bias_sigma=f32(sc.imu.accel_bias_sigma),
+            noise_scale=f32(sc.imu.noise_scale), mag_noise=f32(sc.imu.mag_noise), mag_ref_world=f32(mag_ref)),
+        sonar=sensors.SonarParams(
+            temperature_c=f32(sc.sonar.temperature_c), assumed_temperature_c=f32(sc.sonar.assumed_temperature_c),
+            half_angle_rad=f32(math.radians(sc.sonar.beam_half_angle_deg)), min_range_m=f32(sc.sonar.min_range_m),
+            max_range_m=f32(sc.sonar.max_range_m), time_resolution_s=f32(sc.sonar.time_resolution_s),
+            timing_jitter_s=f32(sc.sonar.timing_jitter_s), spike_prob=f32(sc.sonar.spike_prob),
+            dropout_prob=f32(sc.sonar.dropout_prob), floor_absorption=f32(sc.world.floor_absorption)),
+        boxes=vehicle.Boxes(
+            center_xy_m=f32(np.reshape([b.center_m for b in boxes], (-1, 2))),
+            half_xy_m=f32(np.reshape([[s / 2 for s in b.size_m] for b in boxes], (-1, 2))),
+            top_z_m=f32([b.height_m for b in boxes]), absorption=f32([b.absorption for b in boxes])),
+        pulses=f32(np.reshape([[p.start_s, p.duration_s, *p.force_n, *p.torque_nm] for p in sc.disturbance.pulses], (-1, 8))),
+        oracle_noise_mps=f32(sc.oracle.velocity_noise_mps),
+        est=est_pipeline.EstimatorParams(
+            attitude=attitude.AttitudeParams(
+                kp=f32(g.attitude_filter.kp), ki=f32(g.attitude_filter.ki), k_mag=f32(g.attitude_filter.k_mag),
+                accel_gate=f32(g.attitude_filter.accel_gate), mag_ref_world=f32(mag_ref), gravity_mps2=f32(GRAVITY)),
+            altitude=altitude.AltitudeParams(
+                accel_psd=f32(g.altitude_kf.accel_psd), r_sonar_m=f32(g.altitude_kf.r_sonar_m),
+                gate_sigma=f32(g.altitude_kf.gate_sigma), reset_count=f32(g.altitude_kf.reset_count),
+                reset_tol_m=f32(g.altitude_kf.reset_tol_m), accel_input=f32(1.0 if g.altitude_kf.accel_input else 0.0),
+                sonar_offset_m=f32(sc.sonar.mount_offset_m)),
+            dt_s=f32(dt), variant=sc.estimator.variant),
+        ctrl=control.ControlParams(
+            rate_kp=f32(g.rate_loop.kp), rate_ki=f32(g.rate_loop.ki), rate_kd=f32(g.rate_loop.kd),
+            rate_ilim=f32(g.rate_loop.i_limit), att_kp=f32(g.attitude_loop.kp),
+            att_rate_lim=f32(np.deg2rad(g.attitude_loop.rate_limit_dps)),
+            alt_kp_pos=f32(g.altitude_loop.kp_pos), alt_kp_vel=f32(g.altitude_loop.kp_vel),
+            alt_ki_vel=f32(g.altitude_loop.ki_vel), alt_ilim=f32(g.altitude_loop.i_limit_mps2),
+            alt_vup=f32(g.altitude_loop.vel_up_max_mps), alt_vdown=f32(g.altitude_loop.vel_down_max_mps),
+            hor_kp_pos=f32(g.horizontal_loop.kp_pos), hor_kp_vel=f32(g.horizontal_loop.kp_vel),
+            hor_ki_vel=f32(g.horizontal_loop.ki_vel), hor_ilim=f32(g.horizontal_loop.i_limit_mps2),
+            hor_vmax=f32(g.horizontal_loop.vel_max_mps), tilt_max_rad=f32(math.radians(g.horizontal_loop.tilt_max_deg)),
+            # The controller's model of the airframe is the nominal MJCF one.
+            mass_kg=f32(1.4), inertia_kgm2=f32([0.0211, 0.0219, 0.0366]), mix_inv=f32(mix_inv),
+            thrust_max_n=f32(v.thrust_max_n), gravity_mps2=f32(GRAVITY), dt_s=f32(dt),
+            dt_pos_s=f32(1.0 / sc.control.position_hz)),
+    )
+    return tree
+
+
+def batch_params(conds: list[tuple[int, Scenario]], rollouts: int, seed: int, geo: vehicle.Geometry) -> sim.Params:
+    """Stack conditions x rollouts into one Params with a leading batch axis.
+
+    conds: [(condition index, scenario)]; rollout r of condition c gets the key
+    fold_in(fold_in(key(seed), c), r), independent of how rollouts are batched."""
+    trees, keys = [], []
+    root = jax.random.key(seed)
+    for ci, sc in conds:
+        t = condition_params(sc, geo)
+        trees.append(jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (rollouts,) + np.shape(x)), t))
+        kc = jax.random.fold_in(root, ci)
+        keys.append(jax.vmap(lambda r: jax.random.fold_in(kc, r))(jnp.arange(rollouts)))
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, 0)), *trees)
+    return stacked.replace(key=jnp.concatenate(keys, 0))

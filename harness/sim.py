@@ -1,0 +1,280 @@
+"""The closed loop: one rollout's step, composed once, batched by vmap, run by scan.
+
+    step(state, k, params) -> state          (one physics tick, one rollout)
+
+Per tick, in order: sensors (IMU every tick; mag, sonar and oracle velocity
+on their step counters), estimator step, control (rate loop every tick,
+attitude and position loops on counters), wind, external wrench, MJX step,
+failure check, metric accumulation.  Rates use ``lax.cond`` on the scalar
+step counter ``k``; ``k`` is not batched, so under ``vmap`` the conditionals
+stay real branches and the body is the same every tick.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from estimators import frames
+from estimators import pipeline as est_pipeline
+from estimators.struct import pytree, tree_where
+from harness import control, metrics, sensors, vehicle, wind
+
+
+@dataclasses.dataclass(frozen=True)
+class Static:
+    """Compile-time configuration (a change recompiles)."""
+    physics_hz: int
+    n_steps: int
+    every_mag: int
+    every_sonar: int
+    every_oracle: int
+    every_att: int
+    every_pos: int
+    every_trace: int
+    variant: str
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.physics_hz
+
+
+@pytree
+class FlightParams:
+    h_set_m: jnp.ndarray
+    takeoff_at_s: jnp.ndarray
+    climb_rate_mps: jnp.ndarray
+    hold_start_s: jnp.ndarray
+    yaw0_rad: jnp.ndarray
+    pos_xy_sp_m: jnp.ndarray  # (2,)
+
+
+@pytree
+class Params:
+    """Everything one rollout needs; leaves get a leading batch axis."""
+    key: jax.Array
+    flight: FlightParams
+    vehicle: vehicle.VehicleParams
+    wind: wind.WindParams
+    imu: sensors.ImuParams
+    sonar: sensors.SonarParams
+    boxes: vehicle.Boxes
+    pulses: jnp.ndarray          # (n_pulses, 8)
+    oracle_noise_mps: jnp.ndarray
+    est: est_pipeline.EstimatorParams
+    ctrl: control.ControlParams
+
+
+@pytree
+class Held:
+    """Latest sample of the slower sensors (what a driver would hold)."""
+    mag: jnp.ndarray           # (3,)
+    sonar_range_m: jnp.ndarray
+    vel_xy_mps: jnp.ndarray    # (2,)
+    accel_w: jnp.ndarray       # (3,) kinematic acceleration over the last tick
+
+
+@pytree
+class Status:
+    failed: jnp.ndarray   # () bool
+    cause: jnp.ndarray    # () int32
+    t_fail_s: jnp.ndarray
+    airborne: jnp.ndarray  # () bool, latched once the gear has cleared the ground
+
+
+@pytree
+class SimState:
+    data: mjx.Data
+    wind_x: jnp.ndarray
+    wind_w: jnp.ndarray      # (3,) air velocity, world
+    imu: sensors.ImuState
+    held: Held
+    est: est_pipeline.EstimatorState
+    estimate: est_pipeline.Estimate
+    ctrl: control.ControlState
+    sp: control.Setpoint
+    status: Status
+    metrics: metrics.Metrics
+    n_sonar_valid: jnp.ndarray  # () int32
+    n_sonar: jnp.ndarray        # () int32
+
+
+# Per-sensor streams: one key each, split from the rollout key at start.
+STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle")
+
+
+def _keys(key):
+    return dict(zip(STREAMS, jax.random.split(key, len(STREAMS))))
+
+
+class Engine:
+    """The MJX closed loop for one static configuration."""
+
+    def __init__(self, static: Static):
+        self.static = static
+        self.mj = vehicle.load_mjmodel(static.physics_hz)
+        self.geo = vehicle.geometry(self.mj)
+        self.mx = mjx.put_model(self.mj)
+        self.data0 = mjx.make_data(self.mx)
+
+    # ------------------------------------------------------------ one rollout
+    def init(self, p: Params) -> SimState:
+        st, geo = self.static, self.geo
+        ks = _keys(p.key)
+        q0 = frames.euler_to_quat_wxyz(jnp.stack([0.0, 0.0, p.flight.yaw0_rad]))
+        z_rest = -geo.gear_pos_b[0, 2] - p.vehicle.mass_kg * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
+        qpos = jnp.concatenate([jnp.stack([0.0, 0.0, z_rest]), q0])
+        data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
+        k_imu, k_mag, k_son, k_w, k_b = jax.random.split(ks["init"], 5)
+        imu = sensors.imu_init(k_b, p.imu)
+        imu, gyro, acc = sensors.imu_sample(imu, k_imu, jnp.zeros(3), jnp.zeros(3), q0, st.dt_s, p.imu)
+        mag = sensors.mag_sample(k_mag, q0, p.imu)
+        rng, valid, _ = sensors.sonar_sample(k_son, qpos, geo, p.boxes, p.sonar)
+        m0 = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=jnp.array(True),
+                                       sonar_range_m=rng, sonar_valid=valid,
+                                       vel_xy_mps=jnp.zeros(2), vel_valid=jnp.array(False))
+        h0 = jnp.where(valid, rng + p.est.altitude.sonar_offset_m, 0.0)
+        est = est_pipeline.init(m0, h0, p.flight.pos_xy_sp_m * 0.0, p.est)
+        _, estimate = est_pipeline.step(est, m0, p.est)
+        wx = wind.init_state(k_w, p.wind)
+        z = jnp.zeros((), jnp.float32)
+        return SimState(
+            data=data, wind_x=wx, wind_w=wind.velocity(wx, p.wind), imu=imu,
+            held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=jnp.zeros(2), accel_w=jnp.zeros(3)),
+            est=est, estimate=estimate, ctrl=control.init(p.ctrl),
+            sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad),
+            status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
+            metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
+        )
+
+    def step(self, s: SimState, k, p: Params) -> SimState:
+        """One physics tick of one rollout; k is the (unbatched) tick index."""
+        st, geo = self.static, self.geo
+        dt = st.dt_s
+        t = k.astype(jnp.float32) * dt
+        ks = {n: jax.random.fold_in(v, k) for n, v in _keys(p.key).items()}
+        d = s.data
+        qpos, qvel = d.qpos, d.qvel
+        quat = qpos[3:7]
+
+        # ---- sensors
+        imu, gyro, acc = sensors.imu_sample(s.imu, ks["imu"], qvel[3:6], s.held.accel_w, quat, dt, p.imu)
+        do_mag = k % st.every_mag == 0
+        mag = jnp.where(do_mag, sensors.mag_sample(ks["mag"], quat, p.imu), s.held.mag)
+        do_son = k % st.every_sonar == 0
+        rng, son_ok = jax.lax.cond(
+            do_son, lambda: sensors.sonar_sample(ks["sonar"], qpos, geo, p.boxes, p.sonar)[:2],
+            lambda: (s.held.sonar_range_m, jnp.array(False)))
+        do_vel = k % st.every_oracle == 0
+        vel_meas = jnp.where(do_vel, qvel[:2] + p.oracle_noise_mps * jax.random.normal(ks["oracle"], (2,)), s.held.vel_xy_mps)
+        meas = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=do_mag,
+                                         sonar_range_m=rng, sonar_valid=son_ok & do_son,
+                                         vel_xy_mps=vel_meas, vel_valid=do_vel)
+
+        # ---- estimation
+        est_state, e = est_pipeline.step(s.est, meas, p.est)
+
+        # ---- setpoint and control
+        f = p.flight
+        armed = t >= f.takeoff_at_s
+        ramp = f.climb_rate_mps * (t - f.takeoff_at_s)
+        climbing = armed & (ramp < f.h_set_m)
+        sp = s.sp.replace(h_m=jnp.where(armed, jnp.minimum(ramp, f.h_set_m), 0.0),
+                          vz_ff_mps=jnp.where(climbing, f.climb_rate_mps, 0.0))
+        integrate = armed & (e.h_m > 0.25)
+        c = s.ctrl
+        c = jax.lax.cond(k % st.every_pos == 0, lambda c: control.position_loop(c, e, sp, integrate, p.ctrl), lambda c: c, c)
+        c = jax.lax.cond(k % st.every_att == 0, lambda c: control.attitude_loop(c, e, sp, p.ctrl), lambda c: c, c)
+        c = control.rate_loop(c, e, integrate, armed, p.ctrl)
+
+        # ---- environment and physics
+        wind_x, wind_w = wind.step(s.wind_x, ks["wind"], p.wind)
+        force, torque, _ = vehicle.external_wrench(qpos, qvel, d.act, wind_w, t, p.vehicle, geo, p.boxes, p.pulses)
+        xfrc = jnp.zeros_like(d.xfrc_applied).at[geo.body_id].set(jnp.concatenate([force, torque]))
+        model = vehicle.model_with(self.mx, p.vehicle, geo.body_id)
+        d_new = mjx.step(model, d.replace(ctrl=c.motor_cmd_n, xfrc_applied=xfrc))
+        accel_w = (d_new.qvel[:3] - qvel[:3]) / dt
+
+        # ---- failure
+        q_new, v_new = d_new.qpos, d_new.qvel
+        finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(v_new))
+        p_gear, _, _ = vehicle.gear_points(q_new, v_new, geo)
+        clearance = jnp.min(p_gear[:, 2] - vehicle.ground_height(p.boxes, p_gear[:, :2]))
+        airborne = s.status.airborne | (clearance > 0.05)
+        hit = s.status.airborne & (clearance < 0.0)
+        tilt = s.status.airborne & (frames.tilt_cos(q_new[3:7]) < metrics.TILT_LIMIT_COS)
+        away = (jnp.linalg.norm(q_new[:2] - f.pos_xy_sp_m) > metrics.FLYAWAY_M) | (q_new[2] > 20.0)
+        cause = jnp.where(~finite, metrics.FAIL_NAN, jnp.where(hit, metrics.FAIL_HIT_FLOOR,
+                          jnp.where(tilt, metrics.FAIL_TILT, jnp.where(away, metrics.FAIL_FLYAWAY, 0))))
+        new_fail = (cause > 0) & ~s.status.failed
+        status = Status(failed=s.status.failed | (cause > 0),
+                        cause=jnp.where(new_fail, cause, s.status.cause).astype(jnp.int32),
+                        t_fail_s=jnp.where(new_fail, t + dt, s.status.t_fail_s), airborne=airborne)
+
+        # ---- metrics over the hold phase (true state after the step)
+        on = (t + dt >= f.hold_start_s) & ~status.failed
+        rpy = frames.quat_wxyz_to_euler(q_new[3:7])
+        h_true = q_new[2] - vehicle.ground_height(p.boxes, q_new[None, :2])[0]
+        dyaw = e.rpy_rad[2] - rpy[2]
+        yaw_err = jnp.arctan2(jnp.sin(dyaw), jnp.cos(dyaw))
+        mets = metrics.accumulate(
+            s.metrics, on,
+            pos_err=jnp.linalg.norm(q_new[:2] - f.pos_xy_sp_m), z=q_new[2], rp=rpy[:2],
+            vel_err=jnp.linalg.norm(e.vel_xy_mps - v_new[:2]),
+            pos_est_err=jnp.linalg.norm(e.pos_xy_m - q_new[:2]),
+            alt_est_err=e.h_m - h_true, att_err=jnp.sum((e.rpy_rad[:2] - rpy[:2]) ** 2), yaw_err=yaw_err)
+
+        new = SimState(
+            data=d_new, wind_x=wind_x, wind_w=wind_w, imu=imu,
+            held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=vel_meas, accel_w=accel_w),
+            est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
+            n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
+            n_sonar=s.n_sonar + do_son.astype(jnp.int32))
+        # A failed rollout is frozen where it failed (its metrics stop too).
+        frozen = tree_where(s.status.failed, s, new)
+        return frozen.replace(status=tree_where(s.status.failed, s.status, status))
+
+    # ------------------------------------------------------------ the batch
+    @functools.partial(jax.jit, static_argnums=(0, 2))
+    def run(self, params: Params, trace_idx: tuple[int, ...] = ()):
+        """Fly a batch. params leaves have a leading axis B.
+
+        Returns (final SimState (B, ...), traces): traces is a dict of
+        (T, len(trace_idx), ...) arrays sampled every ``every_trace`` ticks,
+        or None when no trace is asked for."""
+        st = self.static
+        state = jax.vmap(self.init)(params)
+        vstep = jax.vmap(self.step, in_axes=(0, None, 0))
+        idx = jnp.asarray(trace_idx, jnp.int32)
+
+        def inner(s, k):
+            return vstep(s, k, params), None
+
+        def outer(s, k0):
+            ks = k0 * st.every_trace + jnp.arange(st.every_trace)
+            s, _ = jax.lax.scan(inner, s, ks)
+            return s, (_trace(s, idx, (k0 + 1) * st.every_trace * st.dt_s) if trace_idx else None)
+
+        n_outer, rem = divmod(st.n_steps, st.every_trace)
+        state, traces = jax.lax.scan(outer, state, jnp.arange(n_outer))
+        if rem:
+            state, _ = jax.lax.scan(inner, state, n_outer * st.every_trace + jnp.arange(rem))
+        return state, traces
+
+
+def _trace(s: SimState, idx, t):
+    g = lambda x: x[idx]
+    q = g(s.data.qpos)
+    return {
+        "t_s": jnp.broadcast_to(t, idx.shape),
+        "pos_m": q[:, :3], "vel_mps": g(s.data.qvel)[:, :3],
+        "rpy_rad": frames.quat_wxyz_to_euler(q[:, 3:7]),
+        "est_rpy_rad": g(s.estimate.rpy_rad), "est_h_m": g(s.estimate.h_m),
+        "est_vel_xy_mps": g(s.estimate.vel_xy_mps), "est_pos_xy_m": g(s.estimate.pos_xy_m),
+        "h_sp_m": g(s.sp.h_m), "thrust_n": g(s.data.act), "sonar_range_m": g(s.held.sonar_range_m),
+        "wind_mps": g(s.wind_w), "failed": g(s.status.failed),
+    }
