@@ -160,59 +160,61 @@ class Control(Section):
     position_hz: int = Field(50, ge=1, le=1000, description="altitude and horizontal loop rate [Hz]")
 
 
+# Gains and filter noises have no defaults in code: they are data, read from
+# the gains file a scenario includes (scenarios/gains/default.toml).
 class AttitudeFilterGains(Section):
-    kp: float = F(1.0, 0, 100, unit="rad/s", doc="Mahony proportional gain")
-    ki: float = F(0.1, 0, 100, unit="1/s^2", doc="Mahony bias gain")
-    k_mag: float = F(1.0, 0, 100, doc="heading gain relative to kp")
-    accel_gate: float = F(0.15, 0, 10, doc="accel used where | |a|/g - 1 | below this")
+    kp: float = F(..., 0, 100, unit="rad/s", doc="Mahony proportional gain")
+    ki: float = F(..., 0, 100, unit="1/s^2", doc="Mahony bias gain")
+    k_mag: float = F(..., 0, 100, doc="heading gain relative to kp")
+    accel_gate: float = F(..., 0, 10, doc="accel used where | |a|/g - 1 | below this")
 
 
 class AltitudeKfGains(Section):
-    accel_psd: float = F(0.5, gt=0, hi=1e4, unit="m^2/s^3", doc="process noise PSD")
-    r_sonar_m: float = F(0.01, gt=0, hi=10, unit="m", doc="measurement std")
-    gate_sigma: float = F(4.0, gt=0, hi=100, doc="innovation gate")
-    reset_count: int = Field(5, ge=1, le=1000, description="consistent rejections before re-initialising")
-    reset_tol_m: float = F(0.05, gt=0, hi=10, unit="m", doc="rejections this close are consistent")
-    accel_input: bool = Field(False, description="drive the prediction with the accelerometer")
+    accel_psd: float = F(..., gt=0, hi=1e4, unit="m^2/s^3", doc="process noise PSD")
+    r_sonar_m: float = F(..., gt=0, hi=10, unit="m", doc="measurement std")
+    gate_sigma: float = F(..., gt=0, hi=100, doc="innovation gate")
+    reset_count: int = Field(..., ge=1, le=1000, description="consistent rejections before re-initialising")
+    reset_tol_m: float = F(..., gt=0, hi=10, unit="m", doc="rejections this close are consistent")
+    accel_input: bool = Field(..., description="drive the prediction with the accelerometer")
 
 
 class RateLoopGains(Section):
-    kp: Vec3 = Field([20.0, 20.0, 8.0], description="[1/s] angular-accel per rate error")
-    ki: Vec3 = Field([10.0, 10.0, 2.0], description="[1/s^2]")
-    kd: Vec3 = Field([0.3, 0.3, 0.0], description="[-] on the measured rate")
-    i_limit: Vec3 = Field([5.0, 5.0, 2.0], description="integrator limit [rad/s^2]")
+    kp: Vec3 = Field(..., description="angular accel per rate error [1/s]")
+    ki: Vec3 = Field(..., description="[1/s^2]")
+    kd: Vec3 = Field(..., description="on the measured rate [-]")
+    i_limit: Vec3 = Field(..., description="integrator limit [rad/s^2]")
 
 
 class AttitudeLoopGains(Section):
-    kp: Vec3 = Field([6.0, 6.0, 3.0], description="[1/s] rate per attitude error")
-    rate_limit_dps: Vec3 = Field([220.0, 220.0, 120.0], description="[deg/s]")
+    kp: Vec3 = Field(..., description="rate per attitude error [1/s]")
+    rate_limit_dps: Vec3 = Field(..., description="[deg/s]")
 
 
 class AltitudeLoopGains(Section):
-    kp_pos: float = F(1.5, 0, 100, unit="1/s")
-    kp_vel: float = F(4.0, 0, 100, unit="1/s")
-    ki_vel: float = F(2.0, 0, 100, unit="1/s^2")
-    i_limit_mps2: float = F(3.0, 0, 20, unit="m/s^2")
-    vel_up_max_mps: float = F(1.0, gt=0, hi=10, unit="m/s")
-    vel_down_max_mps: float = F(0.7, gt=0, hi=10, unit="m/s")
+    kp_pos: float = F(..., 0, 100, unit="1/s")
+    kp_vel: float = F(..., 0, 100, unit="1/s")
+    ki_vel: float = F(..., 0, 100, unit="1/s^2")
+    i_limit_mps2: float = F(..., 0, 20, unit="m/s^2")
+    vel_up_max_mps: float = F(..., gt=0, hi=10, unit="m/s")
+    vel_down_max_mps: float = F(..., gt=0, hi=10, unit="m/s")
 
 
 class HorizontalLoopGains(Section):
-    kp_pos: float = F(0.95, 0, 100, unit="1/s")
-    kp_vel: float = F(1.8, 0, 100, unit="1/s")
-    ki_vel: float = F(0.4, 0, 100, unit="1/s^2")
-    i_limit_mps2: float = F(2.0, 0, 20, unit="m/s^2")
-    vel_max_mps: float = F(1.0, gt=0, hi=20, unit="m/s")
-    tilt_max_deg: float = F(20.0, gt=0, hi=60, unit="deg")
+    kp_pos: float = F(..., 0, 100, unit="1/s")
+    kp_vel: float = F(..., 0, 100, unit="1/s")
+    ki_vel: float = F(..., 0, 100, unit="1/s^2")
+    i_limit_mps2: float = F(..., 0, 20, unit="m/s^2")
+    vel_max_mps: float = F(..., gt=0, hi=20, unit="m/s")
+    tilt_max_deg: float = F(..., gt=0, hi=60, unit="deg")
 
 
 class Gains(Section):
-    attitude_filter: AttitudeFilterGains = AttitudeFilterGains()
-    altitude_kf: AltitudeKfGains = AltitudeKfGains()
-    rate_loop: RateLoopGains = RateLoopGains()
-    attitude_loop: AttitudeLoopGains = AttitudeLoopGains()
-    altitude_loop: AltitudeLoopGains = AltitudeLoopGains()
-    horizontal_loop: HorizontalLoopGains = HorizontalLoopGains()
+    attitude_filter: AttitudeFilterGains
+    altitude_kf: AltitudeKfGains
+    rate_loop: RateLoopGains
+    attitude_loop: AttitudeLoopGains
+    altitude_loop: AltitudeLoopGains
+    horizontal_loop: HorizontalLoopGains
 
 
 class Case(Section):
@@ -246,7 +248,7 @@ class Scenario(Section):
     oracle: Oracle = Oracle()
     estimator: Estimator = Estimator()
     control: Control = Control()
-    gains: Gains = Gains()
+    gains: Gains = Field(..., description="loop gains and filter noises (include a gains file)")
     design: Design = Design()
     output: Output = Output()
 

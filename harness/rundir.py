@@ -1,0 +1,99 @@
+"""Run directories: rows as Parquet, the resolved scenario, provenance, summary,
+report, traces.  Every file is written to a temporary name and renamed."""
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import tomli_w
+
+from harness import config
+
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "scipy", "pydantic", "pyarrow")
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def write_text(path: Path, text: str) -> None:
+    _atomic(path, lambda p: p.write_text(text))
+
+
+def _drop_none(x):
+    if isinstance(x, dict):
+        return {k: _drop_none(v) for k, v in x.items() if v is not None}
+    if isinstance(x, list):
+        return [_drop_none(v) for v in x]
+    return x
+
+
+def resolved_toml(sc: config.Scenario) -> str:
+    return tomli_w.dumps(_drop_none(sc.model_dump(mode="json")))
+
+
+def git_commit() -> str:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance(sc: config.Scenario, started: dt.datetime, ended: dt.datetime, devices: list[str]) -> dict[str, Any]:
+    versions = {}
+    for p in PACKAGES:
+        try:
+            versions[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            versions[p] = None
+    return {
+        "git_commit": git_commit(), "packages": versions, "python": platform.python_version(),
+        "machine": platform.platform(), "devices": devices, "seed": sc.seed, "rollouts_per_condition": sc.rollouts,
+        "started": started.isoformat(timespec="seconds"), "ended": ended.isoformat(timespec="seconds"),
+    }
+
+
+def default_dir(sc: config.Scenario, base: Path = Path("runs")) -> Path:
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return base / f"{sc.name}-{stamp}"
+
+
+def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+    cols: dict[str, list] = {}
+    for r in rows:
+        for k in r:
+            cols.setdefault(k, [])
+    for r in rows:
+        for k in cols:
+            v = r.get(k)
+            cols[k].append(json.dumps(v) if isinstance(v, (list, dict)) else v)
+    table = pa.table(cols)
+    _atomic(path, lambda p: pq.write_table(table, p))
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    return pq.read_table(path).to_pylist()
+
+
+def write_traces(path: Path, traces: dict[tuple[int, int], dict[str, np.ndarray]]) -> None:
+    flat = {f"c{c}_r{r}/{k}": v for (c, r), tr in traces.items() for k, v in tr.items()}
+    _atomic(path, lambda p: np.savez_compressed(open(p, "wb"), **flat))
+
+
+def write_json(path: Path, obj: Any) -> None:
+    write_text(path, json.dumps(obj, indent=2, default=float) + "\n")

@@ -1,0 +1,61 @@
+"""Fly a scenario: expand its design, group conditions by compiled shape, run
+each group as one jitted batch, and return one row per rollout."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import numpy as np
+
+from harness import config, metrics, params, sim
+
+_ENGINES: dict[sim.Static, sim.Engine] = {}
+
+
+def engine(static: sim.Static) -> sim.Engine:
+    """One Engine (and so one compiled batch function) per static configuration."""
+    if static not in _ENGINES:
+        _ENGINES[static] = sim.Engine(static)
+    return _ENGINES[static]
+
+
+@dataclasses.dataclass
+class RunResult:
+    rows: list[dict[str, Any]]           # one per rollout
+    conditions: list[dict[str, Any]]     # condition values, by condition index
+    traces: dict[tuple[int, int], dict[str, np.ndarray]]  # (condition, rollout) -> time series
+
+
+def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
+    conds = config.conditions(sc, raw, source)
+    groups: dict[tuple, list[int]] = {}
+    for ci, (_, csc) in enumerate(conds):
+        groups.setdefault(params.shape_key(csc), []).append(ci)
+    n = sc.rollouts
+    rows: list[dict[str, Any]] = []
+    traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    for key, members in groups.items():
+        eng = engine(key[0])
+        p = params.batch_params([(ci, conds[ci][1]) for ci in members], n, sc.seed, eng.geo)
+        trace_local = [(j, r) for j in range(len(members)) for r in sc.output.trace_rollouts]
+        trace_idx = tuple(j * n + r for j, r in trace_local)
+        state, tr = eng.run(p, trace_idx)
+        state = jax.device_get(state)
+        cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
+        cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
+        cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
+        cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)
+        for j, ci in enumerate(members):
+            for r in range(n):
+                b = j * n + r
+                row = {"condition": ci, "rollout": r, "seed": sc.seed, "estimator": conds[ci][1].estimator.variant}
+                row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
+                row.update({k: (v[b].item() if hasattr(v[b], "item") else v[b]) for k, v in cols.items()})
+                rows.append(row)
+        if tr is not None:
+            tr = jax.device_get(tr)
+            for i, (j, r) in enumerate(trace_local):
+                traces[(members[j], r)] = {k: np.asarray(v)[:, i] for k, v in tr.items()}
+    rows.sort(key=lambda r: (r["condition"], r["rollout"]))
+    return RunResult(rows=rows, conditions=[c[0] for c in conds], traces=traces)
