@@ -66,7 +66,7 @@ def update(s: AltitudeState, range_m, valid, p: AltitudeParams) -> AltitudeState
     P_upd = s.P - jnp.outer(K, s.P[0, :])
     consistent = jnp.abs(z - s.last_reject_m) < p.reset_tol_m
     n_rej = jnp.where(consistent, s.n_reject + 1, 1)
-    reset = n_rej >= p.reset_count
+    reset = n_rej.astype(p.reset_count.dtype) >= p.reset_count
     x_reset = jnp.stack([z, s.x[1]])
     P_reset = jnp.diag(jnp.stack([R, s.P[1, 1]]))
     x_rej = jnp.where(reset, x_reset, s.x)

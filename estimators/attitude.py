@@ -75,7 +75,7 @@ def step(s: AttitudeState, gyro_rps, accel_mps2, mag, mag_valid, dt_s, p: Attitu
     up_b = R[2, :]  # world +z in body
     a_norm = jnp.linalg.norm(accel_mps2)
     use_acc = jnp.abs(a_norm / p.gravity_mps2 - 1.0) < p.accel_gate
-    e_acc = jnp.cross(accel_mps2 / jnp.maximum(a_norm, 1e-6), up_b) * use_acc
+    e_acc = jnp.where(use_acc, jnp.cross(accel_mps2 / jnp.maximum(a_norm, 1e-6), up_b), 0.0)
     # Heading error: measured vs reference field, both projected on the
     # horizontal plane of the estimated attitude (so the gain does not depend
     # on the field's inclination), applied about the world vertical.
@@ -83,7 +83,7 @@ def step(s: AttitudeState, gyro_rps, accel_mps2, mag, mag_valid, dt_s, p: Attitu
     m_h = m_w[:2] / jnp.maximum(jnp.linalg.norm(m_w[:2]), 1e-9)
     r_h = p.mag_ref_world[:2] / jnp.maximum(jnp.linalg.norm(p.mag_ref_world[:2]), 1e-9)
     sin_err = m_h[0] * r_h[1] - m_h[1] * r_h[0]
-    e_mag = sin_err * up_b * p.k_mag * mag_valid
+    e_mag = jnp.where(mag_valid, sin_err * p.k_mag, 0.0) * up_b
     e = e_acc + e_mag
     bias = s.gyro_bias_rps - p.ki * e * dt_s
     rate = gyro_rps - bias

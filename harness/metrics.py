@@ -31,7 +31,7 @@ def welford0(shape=()):
 
 
 def welford_add(w: Welford, x, on) -> Welford:
-    n = w.n + on
+    n = w.n + on.astype(w.n.dtype)
     d = x - w.mean
     mean = w.mean + jnp.where(on, d / jnp.maximum(n, 1.0), 0.0)
     m2 = w.m2 + jnp.where(on, d * (x - mean), 0.0)
@@ -94,6 +94,8 @@ def finalize(m, failed, cause) -> dict[str, np.ndarray]:
         "roll_std_deg": rp_std[..., 0],
         "pitch_std_deg": rp_std[..., 1],
         "rollpitch_std_deg": rp_std.max(-1),
+        "roll_mean_deg": np.rad2deg(np.asarray(m.rp.mean))[..., 0],
+        "pitch_mean_deg": np.rad2deg(np.asarray(m.rp.mean))[..., 1],
         "vel_est_rmse_mps": np.sqrt(np.asarray(m.vel_err_sq) / n),
         "pos_est_rmse_m": np.sqrt(np.asarray(m.pos_est_err_sq) / n),
         "pos_est_max_m": np.asarray(m.pos_est_err_max),

@@ -16,13 +16,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
-from mujoco import mjx
 
 from estimators import frames
 from estimators import pipeline as est_pipeline
 from estimators.struct import pytree, tree_where
 from harness import control, metrics, sensors, vehicle, wind
+from harness.vehicle import mjx
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,7 +195,8 @@ class Engine:
         force, torque, _ = vehicle.external_wrench(qpos, qvel, d.act, wind_w, t, p.vehicle, geo, p.boxes, p.pulses)
         xfrc = jnp.zeros_like(d.xfrc_applied).at[geo.body_id].set(jnp.concatenate([force, torque]))
         model = vehicle.model_with(self.mx, p.vehicle, geo.body_id)
-        d_new = mjx.step(model, d.replace(ctrl=c.motor_cmd_n, xfrc_applied=xfrc))
+        with jax.numpy_dtype_promotion("standard"):  # MJX itself is not strict-promotion clean
+            d_new = mjx.step(model, d.replace(ctrl=c.motor_cmd_n, xfrc_applied=xfrc))
         accel_w = (d_new.qvel[:3] - qvel[:3]) / dt
 
         # ---- failure

@@ -14,13 +14,18 @@ MuJoCo integrates the rigid body and the rotor lag (actuators with
 """
 from __future__ import annotations
 
+import contextlib
+import io
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+with contextlib.redirect_stdout(io.StringIO()):
+    # MJX's optional Warp backend prints to stdout when Warp is absent, which
+    # would corrupt `harness run --json`.
+    from mujoco import mjx
 
 from estimators import frames
 from estimators.struct import pytree
@@ -159,13 +164,13 @@ def external_wrench(qpos, qvel, thrust_n, wind_w, t_s, vp: VehicleParams, geo: G
     ft = -GEAR_CT_NS_PER_M * v_g[:, :2]
     ft_norm = jnp.linalg.norm(ft, axis=-1, keepdims=True)
     cap = GEAR_MU * fn[:, None]
-    ft = jnp.where(ft_norm > cap, ft * cap / jnp.maximum(ft_norm, 1e-9), ft) * touching[:, None]
+    ft = jnp.where(touching[:, None], jnp.where(ft_norm > cap, ft * cap / jnp.maximum(ft_norm, 1e-9), ft), 0.0)
     f_gear = jnp.concatenate([ft, fn[:, None]], axis=-1)
     f = f + f_gear.sum(0)
     tau = tau + jnp.cross(rg_w, f_gear).sum(0)
     # Pulses.
     if pulses.shape[0]:
         on = (t_s >= pulses[:, 0]) & (t_s < pulses[:, 0] + pulses[:, 1])
-        f = f + (on[:, None] * pulses[:, 2:5]).sum(0)
-        tau = tau + R @ (on[:, None] * pulses[:, 5:8]).sum(0)
+        f = f + jnp.where(on[:, None], pulses[:, 2:5], 0.0).sum(0)
+        tau = tau + R @ jnp.where(on[:, None], pulses[:, 5:8], 0.0).sum(0)
     return f, tau, fn.sum()

@@ -1,0 +1,104 @@
+"""Scenario loading: includes, overrides, design expansion, and bad input that
+ends in one clear line and exit code 2 (never a traceback)."""
+import subprocess
+import sys
+
+import pytest
+
+from harness import config
+
+
+def harness(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "harness", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+def write(tmp_path, text, name="s.toml"):
+    (tmp_path / "gains").mkdir(exist_ok=True)
+    (tmp_path / "gains" / "default.toml").write_text((config.SCENARIO_DIR / "gains" / "default.toml").read_text())
+    p = tmp_path / name
+    p.write_text('include = ["gains/default.toml"]\n' + text)
+    return p
+
+
+@pytest.mark.parametrize("body,key,allowed", [
+    ("[vehicle]\nmass_kg = -1.0\n", "vehicle.mass_kg", "(0.2, 10] kg"),
+    ("[flight]\naltitude_setpoint_m = -0.5\n", "flight.altitude_setpoint_m", "(0, 10] m"),
+    ("[sonar]\ntemperature_c = nan\n", "sonar.temperature_c", "[-40, 60] degC"),
+    ('[wind]\nmean_speed_mps = "fast"\n', "wind.mean_speed_mps", "[0, 30] m/s"),
+    ("[sonar]\nbeam_angle = 3.0\n", "sonar.beam_angle", "allowed here: assumed_temperature_c"),
+    ("rollouts = 0\n", "rollouts", "[1, 1000000]"),
+    ("[sonar]\nrate_hz = 60\n", "sonar.rate_hz", "must divide sim.physics_hz=500"),
+])
+def test_bad_scenario_is_one_line_and_exit_2(tmp_path, root, body, key, allowed):
+    p = write(tmp_path, body)
+    r = harness("validate", str(p), cwd=root)
+    assert r.returncode == 2
+    err = r.stderr.strip()
+    assert "\n" not in err and "Traceback" not in err
+    assert str(p) in err and key in err and allowed in err, err
+
+
+def test_bad_override_names_the_override(tmp_path, root):
+    p = write(tmp_path, "")
+    r = harness("run", str(p), "--set", "imu.noise_scale=-3", cwd=root)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("harness: error: --set imu.noise_scale")
+    assert "[0, 1000]" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_missing_gains_file_is_an_error(tmp_path, root):
+    p = tmp_path / "s.toml"
+    p.write_text('name = "no_gains"\n')
+    r = harness("validate", str(p), cwd=root)
+    assert r.returncode == 2 and "gains" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_missing_include_and_bad_toml(tmp_path, root):
+    p = tmp_path / "a.toml"
+    p.write_text('include = ["nope.toml"]\n')
+    r = harness("validate", str(p), cwd=root)
+    assert r.returncode == 2 and "nope.toml: file not found" in r.stderr
+    p.write_text("this is = = not toml\n")
+    r = harness("validate", str(p), cwd=root)
+    assert r.returncode == 2 and "not valid TOML" in r.stderr
+
+
+def test_include_override_and_set(tmp_path):
+    p = write(tmp_path, "[gains.rate_loop]\nkp = [1.0, 2.0, 3.0]\n")
+    sc, _ = config.load(p, ["gains.altitude_kf.gate_sigma=7", "wind.mean_speed_mps=2"])
+    assert sc.gains.rate_loop.kp == [1.0, 2.0, 3.0]            # file over its include
+    assert sc.gains.altitude_kf.gate_sigma == 7.0               # --set over both
+    assert sc.gains.attitude_filter.kp == 1.0                   # untouched include value
+    assert sc.wind.mean_speed_mps == 2.0
+
+
+def test_design_grid_and_cases(tmp_path):
+    p = write(tmp_path, """
+[design]
+grid = { "wind.mean_speed_mps" = [0.0, 2.0, 4.0] }
+[[design.cases]]
+name = "warm"
+set = { "sonar.temperature_c" = 30.0 }
+[[design.cases]]
+name = "cold"
+set = { "sonar.temperature_c" = -10.0 }
+""")
+    sc, raw = config.load(p)
+    conds = config.conditions(sc, raw, str(p))
+    assert len(conds) == 6
+    vals = [(c["case"], c["wind.mean_speed_mps"]) for c, _ in conds]
+    assert vals[0] == ("warm", 0.0) and vals[-1] == ("cold", 4.0)
+    assert conds[-1][1].sonar.temperature_c == -10.0 and conds[-1][1].wind.mean_speed_mps == 4.0
+
+
+def test_design_value_out_of_range_is_reported(tmp_path):
+    p = write(tmp_path, '[design]\ngrid = { "wind.mean_speed_mps" = [1.0, -2.0] }\n')
+    sc, raw = config.load(p)
+    with pytest.raises(config.ScenarioError, match=r"wind.mean_speed_mps.*allowed \[0, 30\]"):
+        config.conditions(sc, raw, str(p))
+
+
+def test_shipped_scenarios_validate(root):
+    r = harness("list", cwd=root)
+    assert r.returncode == 0 and "invalid" not in r.stdout
+    assert "hover" in r.stdout and "smoke" in r.stdout

@@ -1,0 +1,143 @@
+"""Estimators alone, open loop, against exact answers."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimators import altitude, attitude, frames
+
+R_SONAR = 0.01
+DT = 0.002
+
+
+def alt_params(**kw):
+    base = dict(accel_psd=0.5, r_sonar_m=R_SONAR, gate_sigma=4.0, reset_count=5.0, reset_tol_m=0.05,
+                accel_input=0.0, sonar_offset_m=0.0)
+    base.update(kw)
+    return altitude.AltitudeParams(**{k: jnp.float32(v) for k, v in base.items()})
+
+
+def run_alt(z_meas, valid, p, h0=1.0, every=10):
+    """Predict every 2 ms, update every `every` ticks with z_meas[i]."""
+    s = altitude.init(jnp.float32(h0), p)
+
+    def body(s, zv):
+        z, v = zv
+        s = altitude.predict(s, jnp.float32(0.0), jnp.float32(DT * every), p)
+        s = altitude.update(s, z, v, p)
+        return s, (s.x[0], s.P[0, 0])
+
+    return jax.lax.scan(body, s, (jnp.asarray(z_meas, jnp.float32), jnp.asarray(valid)))
+
+
+def test_altitude_kf_is_consistent_with_its_covariance():
+    # Truth drawn from the filter's own model (white acceleration, PSD q;
+    # noise exactly R): the normalised estimation error squared of [h, h_dot]
+    # averages to its dimension, 2 (NEES): the covariance is honest.
+    q, T, n_runs, n = 0.5, DT * 10, 300, 300
+    rng = np.random.default_rng(0)
+    F = np.array([[1.0, T], [0.0, 1.0]])
+    L = np.linalg.cholesky(q * np.array([[T ** 3 / 3, T ** 2 / 2], [T ** 2 / 2, T]]))
+    x = np.zeros((n_runs, 2)); x[:, 0] = 1.0
+    truth = []
+    for _ in range(n):
+        x = x @ F.T + rng.normal(size=(n_runs, 2)) @ L.T
+        truth.append(x.copy())
+    truth = np.stack(truth, 1)                                  # (runs, n, 2)
+    z = truth[..., 0] + R_SONAR * rng.normal(size=(n_runs, n))
+    p = alt_params(accel_psd=q)
+
+    def one(z):
+        s = altitude.init(jnp.float32(1.0), p)
+        s = s.replace(P=jnp.diag(jnp.asarray([1e-4, 1e-6], jnp.float32)))
+
+        def body(s, z):
+            s = altitude.predict(s, jnp.float32(0.0), jnp.float32(T), p)
+            s = altitude.update(s, z, jnp.array(True), p)
+            return s, (s.x, s.P)
+        return jax.lax.scan(body, s, z)[1]
+
+    xs, Ps = jax.jit(jax.vmap(one))(jnp.asarray(z, jnp.float32))
+    e = np.asarray(xs, np.float64)[:, 100:] - truth[:, 100:]
+    Pinv = np.linalg.inv(np.asarray(Ps, np.float64)[:, 100:])
+    nees = np.einsum("rti,rtij,rtj->", e, Pinv, e) / e[..., 0].size
+    assert 1.85 < nees < 2.15, nees
+    # and it smooths: the height error is well below the raw sonar noise.
+    assert np.std(e[..., 0]) < 0.8 * R_SONAR
+
+
+def test_isolated_spikes_are_rejected():
+    n = 200
+    z = np.full(n, 1.0)
+    spikes = np.arange(20, n, 17)
+    z[spikes] = 2.5                      # wild, isolated readings
+    s, (h, _) = run_alt(z, np.ones(n, bool), alt_params())
+    assert np.abs(np.asarray(h) - 1.0).max() < 1e-3
+    assert int(s.n_rejected_total) == len(spikes)
+
+
+def test_spikes_without_a_gate_corrupt_the_estimate():
+    n = 200
+    z = np.full(n, 1.0)
+    z[np.arange(20, n, 17)] = 2.5
+    _, (h, _) = run_alt(z, np.ones(n, bool), alt_params(gate_sigma=1e3))
+    assert np.abs(np.asarray(h) - 1.0).max() > 0.2
+
+
+def test_a_real_step_in_the_ground_is_followed_after_reset_count_samples():
+    n = 100
+    z = np.where(np.arange(n) < 50, 1.0, 0.8)   # flew onto a 0.2 m box
+    _, (h, _) = run_alt(z, np.ones(n, bool), alt_params())
+    h = np.asarray(h)
+    assert np.abs(h[50:54] - 1.0).max() < 1e-3   # four samples rejected
+    assert h[54] == pytest.approx(0.8, abs=1e-4)  # the fifth re-initialises
+    assert np.abs(h[60:] - 0.8).max() < 1e-3
+
+
+def test_dropouts_only_widen_the_covariance():
+    n = 100
+    valid = np.ones(n, bool)
+    valid[30:70] = False                  # 0.8 s without an echo
+    _, (h, P) = run_alt(np.full(n, 1.0), valid, alt_params())
+    P = np.asarray(P)
+    assert P[69] > 10 * P[29]
+    assert np.abs(np.asarray(h) - 1.0).max() < 1e-4
+
+
+def att_params(kp=1.0, ki=0.1, k_mag=1.0):
+    incl = math.radians(60.0)
+    return attitude.AttitudeParams(kp=jnp.float32(kp), ki=jnp.float32(ki), k_mag=jnp.float32(k_mag),
+                                   accel_gate=jnp.float32(0.15),
+                                   mag_ref_world=jnp.asarray([0.0, math.cos(incl), -math.sin(incl)], jnp.float32),
+                                   gravity_mps2=jnp.float32(9.81))
+
+
+@pytest.mark.parametrize("rpy_deg", [(3.0, -2.0, 10.0), (-10.0, 5.0, -60.0)])
+def test_mahony_converges_and_estimates_gyro_bias(rpy_deg):
+    p = att_params()
+    q_true = frames.euler_to_quat_wxyz(jnp.asarray(np.deg2rad(rpy_deg), jnp.float32))
+    acc = frames.rotate_world_to_body(q_true, jnp.asarray([0.0, 0.0, 9.81], jnp.float32))
+    mag = frames.rotate_world_to_body(q_true, p.mag_ref_world)
+    bias = jnp.asarray([0.004, -0.006, 0.0087], jnp.float32)
+    s = attitude.AttitudeState(quat_wxyz=jnp.asarray([1.0, 0, 0, 0], jnp.float32), gyro_bias_rps=jnp.zeros(3, jnp.float32))
+
+    def body(s, _):
+        s, _ = attitude.step(s, bias, acc, mag, jnp.array(True), jnp.float32(DT), p)
+        return s, None
+
+    s, _ = jax.jit(lambda s: jax.lax.scan(body, s, None, length=60000))(s)  # 120 s still
+    err = np.rad2deg(np.asarray(frames.quat_wxyz_to_euler(s.quat_wxyz))) - np.asarray(rpy_deg)
+    assert np.abs(err).max() < 0.05, err
+    np.testing.assert_allclose(np.asarray(s.gyro_bias_rps), np.asarray(bias), atol=3e-4)
+
+
+def test_triad_initialisation_is_exact_without_noise():
+    p = att_params()
+    for rpy in ([0.1, -0.2, 2.0], [-0.3, 0.05, -1.0]):
+        q_true = frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32))
+        acc = frames.rotate_world_to_body(q_true, jnp.asarray([0.0, 0.0, 9.81], jnp.float32))
+        mag = frames.rotate_world_to_body(q_true, p.mag_ref_world)
+        q = attitude.triad_quat_wxyz(acc, mag, p.mag_ref_world)
+        np.testing.assert_allclose(np.asarray(frames.quat_wxyz_to_euler(q)), rpy, atol=1e-5)
