@@ -257,7 +257,7 @@ class Engine:
         def outer(s, k0):
             ks = k0 * st.every_trace + jnp.arange(st.every_trace)
             s, _ = jax.lax.scan(inner, s, ks)
-            return s, (_trace(s, idx, (k0 + 1) * st.every_trace * st.dt_s) if trace_idx else None)
+            return s, (_trace(s, idx, (k0 + 1).astype(jnp.float32) * (st.every_trace * st.dt_s)) if trace_idx else None)
 
         n_outer, rem = divmod(st.n_steps, st.every_trace)
         state, traces = jax.lax.scan(outer, state, jnp.arange(n_outer))

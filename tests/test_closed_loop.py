@@ -1,0 +1,256 @@
+"""Closed-loop flights: the foundation's done-when, sonar faults ridden out or
+rejected in the loop, drag against a force balance, failures flagged."""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from harness import config, runner, sensors
+from reports import summary
+
+GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+
+
+def scenario(tmp_path, body, name="t.toml"):
+    p = tmp_path / name
+    p.write_text(f'include = ["{GAINS}"]\n' + body)
+    return p
+
+
+BASE = """
+name = "closed_loop_test"
+seed = 3
+rollouts = 8
+[sim]
+duration_s = 16.0
+[flight]
+takeoff_at_s = 0.5
+climb_rate_mps = 0.8
+hold_start_s = 8.0
+[sonar]
+spike_prob = 0.0
+dropout_prob = 0.0
+"""
+
+CASES = """
+[[design.cases]]
+name = "baseline"
+[[design.cases]]
+name = "spikes"
+set = { "sonar.spike_prob" = 0.1 }
+[[design.cases]]
+name = "spikes_no_gate"
+set = { "sonar.spike_prob" = 0.1, "gains.altitude_kf.gate_sigma" = 1000.0 }
+[[design.cases]]
+name = "dropouts"
+set = { "sonar.dropout_prob" = 0.5 }
+[[design.cases]]
+name = "cold"
+set = { "sonar.temperature_c" = 0.0 }
+[[design.cases]]
+name = "absorbent"
+set = { "world.floor_absorption" = 0.6 }
+[[design.cases]]
+name = "wind3"
+set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none" }
+[[design.cases]]
+name = "wind3_body_drag_only"
+set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "vehicle.rotor_drag_coeff" = 0.0 }
+"""
+
+
+@pytest.fixture(scope="module")
+def cases(tmp_path_factory):
+    p = scenario(tmp_path_factory.mktemp("cl"), BASE + CASES)
+    sc, raw = config.load(p)
+    res = runner.run(sc, raw, str(p))
+    by_name = {}
+    for ci, values in enumerate(res.conditions):
+        rows = [r for r in res.rows if r["condition"] == ci]
+        by_name[values["case"]] = (rows, summary.summarize(rows))
+    return sc, raw, p, res, by_name
+
+
+def test_hover_scenario_meets_done_when(root):
+    """`harness run scenarios/hover.toml`: 64 rollouts x 30 s, oracle horizontal
+    velocity, sonar altitude hold, still air, flat floor."""
+    r = subprocess.run([sys.executable, "-m", "harness", "run", "scenarios/hover.toml", "--json"],
+                       capture_output=True, text=True, cwd=root, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["n_rollouts"] == 64 and out["n_failed"] == 0
+    for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg"):
+        assert math.isfinite(out[k])
+    assert out["alt_std_m"] < 0.03
+    assert out["rollpitch_std_deg"] < 1.0
+    assert abs(out["alt_mean_m"] - 1.0) < 0.01
+
+
+def test_no_failures_and_baseline_holds(cases):
+    *_, by = cases
+    for name, (rows, s) in by.items():
+        assert s["n_failed"] == 0, (name, s["failure_causes"])
+    s = by["baseline"][1]
+    assert s["alt_std_m"] < 0.03 and s["rollpitch_std_deg"] < 1.0
+
+
+def test_same_seed_same_numbers(cases):
+    sc, raw, p, res, _ = cases
+    again = runner.run(sc, raw, str(p))
+    for a, b in zip(res.rows, again.rows):
+        assert a == b or all((a[k] == b[k]) or (a[k] != a[k] and b[k] != b[k]) for k in a)
+
+
+def test_a_rollout_does_not_depend_on_its_batch(cases, tmp_path):
+    _, _, _, res, by = cases
+    p = scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 3") + '[[design.cases]]\nname = "baseline"\n')
+    sc, raw = config.load(p)
+    small = runner.run(sc, raw, str(p))
+    # Keys are per rollout, so the flight is the same; XLA vectorises a batch
+    # of 3 differently from one of 64, so float32 round-off differs (measured
+    # ~1e-4 relative on the hold metrics).  A batch-dependent key would change
+    # these by tens of percent.
+    for a, b in zip(small.rows, by["baseline"][0][:3]):
+        for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "alt_est_rmse_m"):
+            assert a[k] == pytest.approx(b[k], rel=2e-3), k
+
+
+def test_spikes_are_rejected_by_the_gate(cases):
+    *_, by = cases
+    base, spk, nog = by["baseline"][1], by["spikes"][1], by["spikes_no_gate"][1]
+    spk_rows = by["spikes"][0]
+    # The gate rejects the spikes (hundreds per flight) and the loop does not notice.
+    assert min(r["alt_kf_rejected"] for r in spk_rows) > 40
+    assert spk["alt_est_rmse_m"] < 1.5 * base["alt_est_rmse_m"] + 0.002
+    assert spk["alt_std_m"] < 0.03
+    # Without the gate the same spikes reach the estimate and the vehicle.
+    assert nog["alt_est_rmse_m"] > 4 * spk["alt_est_rmse_m"]
+    assert nog["alt_std_m"] > 3 * spk["alt_std_m"]
+
+
+def test_dropouts_and_absorbent_ground_are_ridden_out(cases):
+    *_, by = cases
+    drop_rows, drop = by["dropouts"]
+    abs_rows, ab = by["absorbent"]
+    assert np.mean([r["sonar_valid_frac"] for r in drop_rows]) == pytest.approx(0.5, abs=0.03)
+    assert np.mean([r["sonar_valid_frac"] for r in abs_rows]) == pytest.approx(0.4, abs=0.03)
+    for s in (drop, ab):
+        assert s["alt_std_m"] < 0.03
+        assert abs(s["alt_mean_m"] - by["baseline"][1]["alt_mean_m"]) < 0.005
+
+
+def test_cold_air_biases_the_hold_height_by_the_speed_of_sound(cases):
+    """At 0 C the sensor (assuming 20 C) reads long by c(20)/c(0); the filter
+    cannot see a scale error, so the vehicle holds low by exactly that ratio."""
+    sc, *_ , by = cases
+    off = sc.sonar.mount_offset_m
+    base, cold = by["baseline"][1]["alt_mean_m"], by["cold"][1]["alt_mean_m"]
+    ratio = float(sensors.speed_of_sound(0.0) / sensors.speed_of_sound(20.0))
+    assert (cold - off) / (base - off) == pytest.approx(ratio, abs=0.002)
+    assert base - cold > 0.03  # a 3.4 cm effect, not noise
+    assert by["cold"][1]["alt_std_m"] < 0.03
+
+
+def _drag_tilt_deg(cd, k_rd, v=3.0, m=1.4, g=9.81, ct=1.105e-5):
+    th = 0.0
+    for _ in range(50):  # force balance at constant tilt, rotor drag on the rotor-plane velocity
+        T = m * g / math.cos(th)
+        omega = math.sqrt(T / 4 / ct)
+        f = cd * v * v + 4 * k_rd * omega * v * math.cos(th) ** 2
+        th = math.atan(f / (m * g))
+    return math.degrees(th)
+
+
+@pytest.mark.parametrize("case,k_rd", [("wind3", 8.06428e-5), ("wind3_body_drag_only", 0.0)])
+def test_steady_wind_tilt_balances_the_drag_model(cases, case, k_rd):
+    """Wind toward +x at 3 m/s: holding position, the vehicle pitches nose-up
+    (negative pitch) by the angle at which thrust balances body + rotor drag."""
+    *_, by = cases
+    rows, s = by[case]
+    # Per rollout the true heading differs from 0 by the heading-estimate
+    # error (~1 deg), which turns part of the tilt into roll: compare the tilt
+    # magnitude, and its direction (into the wind) within a few degrees.
+    pitch = np.array([r["pitch_mean_deg"] for r in rows])
+    roll = np.array([r["roll_mean_deg"] for r in rows])
+    tilt = np.hypot(pitch, roll)
+    assert tilt.mean() == pytest.approx(_drag_tilt_deg(0.055, k_rd), abs=0.1)
+    assert np.all(pitch < 0) and np.all(np.abs(roll) < np.sin(np.deg2rad(10.0)) * tilt)
+
+
+def test_box_step_makes_the_range_jump_and_the_filter_follows(tmp_path):
+    """A 0.2 m box whose near edge is 0.2 m from the hover point.  Climbing
+    past ~0.95 m sensor height, the cone's edge finds the box edge nearer than
+    the floor: the range jumps, the filter rejects the first samples, then
+    re-initialises on the new level, and the height hold then keeps the slant
+    range to the box edge (not the height above the floor) at the setpoint."""
+    p = scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 4") + """
+[[world.boxes]]
+center_m = [1.2, 0.0]
+size_m = [2.0, 2.0]
+height_m = 0.2
+""" + '[output]\ntrace_rollouts = [0, 1, 2, 3]\n')
+    sc, raw = config.load(p)
+    res = runner.run(sc, raw, str(p))
+    assert summary.summarize(res.rows)["n_failed"] == 0
+    off, h_set, reset = sc.sonar.mount_offset_m, sc.flight.altitude_setpoint_m, sc.gains.altitude_kf.reset_count
+    saw_box = 0
+    for r in range(4):
+        tr = res.traces[(0, r)]
+        rng = tr["sonar_range_m"]
+        hold = tr["t_s"] >= sc.flight.hold_start_s
+        x, z = tr["pos_m"][hold, 0], tr["pos_m"][hold, 2]
+        dx, dz = 0.2 - x, (z - off) - 0.2
+        edge_in_cone = np.degrees(np.arctan2(dx, dz)) < 15.0
+        if edge_in_cone.all():
+            saw_box += 1
+            jump = int(np.argmin(np.diff(rng))) + 1
+            assert rng[jump] - rng[jump - 1] < -0.15       # the range jumps by about the box height
+            # traces are at the sonar rate: the estimate follows within reset_count samples
+            assert abs(tr["est_h_m"][jump + reset] - (rng[jump + reset] + off)) < 0.03
+            assert np.mean(np.hypot(dx, dz)) == pytest.approx(h_set - off, abs=0.01)
+            assert np.mean(z) > h_set + 0.1                # higher above the floor than commanded
+            assert res.rows[r]["alt_kf_rejected"] >= reset - 1  # the jump's first samples were rejected
+        else:
+            # A rollout that drifted away from the box while climbing never had
+            # the edge in its cone: it holds height above the floor.
+            assert not edge_in_cone.any()
+            assert np.mean(z) == pytest.approx(h_set, abs=0.01)
+    assert saw_box >= 2
+
+
+def test_failures_are_flagged_and_not_averaged(tmp_path):
+    body = BASE.replace("duration_s = 16.0", "duration_s = 10.0") + """
+[[disturbance.pulses]]
+start_s = 9.0
+duration_s = 0.002
+force_n = [0.0, 0.0, 0.0]
+[[design.cases]]
+name = "none"
+[[design.cases]]
+name = "flip"
+set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.4, torque_nm = [3.0, 0.0, 0.0] }] }
+[[design.cases]]
+name = "slam"
+set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 1.0, force_n = [0.0, 0.0, -60.0] }] }
+[[design.cases]]
+name = "blowup"
+set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.01, force_n = [3e38, 0.0, 0.0] }] }
+"""
+    p = scenario(tmp_path, body)
+    sc, raw = config.load(p)
+    res = runner.run(sc, raw, str(p))
+    per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
+    assert per["none"]["n_failed"] == 0
+    assert per["flip"]["failure_causes"] == {"tilt_over_60deg": 8}
+    assert per["slam"]["failure_causes"] == {"hit_floor": 8}
+    assert set(per["blowup"]["failure_causes"]) <= {"nan", "flyaway"} and per["blowup"]["n_failed"] == 8
+    overall = summary.summarize(res.rows)
+    assert overall["n_failed"] == 24
+    # the failed rollouts are excluded: the overall average is the healthy one's
+    assert overall["avg_pos_err_m"] == pytest.approx(per["none"]["avg_pos_err_m"])
+    for r in res.rows:
+        if r["failed"]:
+            assert math.isnan(r["avg_pos_err_m"]) and 9.0 <= r["t_fail_s"] <= 10.0
