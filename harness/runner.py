@@ -3,6 +3,7 @@ each group as one jitted batch, and return one row per rollout."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -11,10 +12,19 @@ import numpy as np
 from harness import config, metrics, params, sim
 
 _ENGINES: dict[sim.Static, sim.Engine] = {}
+CACHE_DIR = Path(__file__).resolve().parent.parent / ".cache" / "jax"
+
+
+def _enable_compile_cache() -> None:
+    """Persistent XLA compilation cache (JAX_COMPILATION_CACHE_DIR wins)."""
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(CACHE_DIR))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def engine(static: sim.Static) -> sim.Engine:
     """One Engine (and so one compiled batch function) per static configuration."""
+    _enable_compile_cache()
     if static not in _ENGINES:
         _ENGINES[static] = sim.Engine(static)
     return _ENGINES[static]
