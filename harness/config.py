@@ -60,10 +60,12 @@ class Flight(Section):
 
 
 class Vehicle(Section):
-    mass_kg: float = F(1.4, gt=0.2, hi=10, unit="kg", doc="airframe mass (Quan 2017 F450: 1.4)")
-    inertia_kgm2: Vec3 = Field([0.0211, 0.0219, 0.0366], description="principal inertia, body FLU [kg m^2]")
-    motor_tau_s: float = F(0.02, gt=0.001, hi=0.5, unit="s", doc="first-order thrust lag")
-    thrust_max_n: float = F(11.197, gt=0.5, hi=100, unit="N", doc="per-rotor thrust limit")
+    # None: the MJCF's value (harness/assets/quadrotor.xml, with its sources).
+    # The controller always assumes the MJCF airframe.
+    mass_kg: float | None = F(None, gt=0.2, hi=10, unit="kg", doc="airframe mass (MJCF: 1.4)")
+    inertia_kgm2: Vec3 | None = Field(None, description="principal inertia, body FLU (MJCF: 0.0211, 0.0219, 0.0366) [kg m^2]")
+    motor_tau_s: float | None = F(None, gt=0.001, hi=0.5, unit="s", doc="first-order thrust lag (MJCF: 0.02)")
+    thrust_max_n: float | None = F(None, gt=0.5, hi=100, unit="N", doc="per-rotor thrust limit (MJCF: 11.2)")
     thrust_coeff: float = F(1.105e-5, gt=0, hi=1e-3, unit="N/(rad/s)^2", doc="c_T, thrust = c_T w^2")
     body_drag_coeff: float = F(0.055, 0, 5, unit="N/(m/s)^2", doc="airframe drag, F = -C |v| v (air-relative)")
     rotor_drag_coeff: float = F(8.06428e-5, 0, 1e-2, unit="N s/m per rad/s", doc="linear rotor drag per rotor, F = -k w v_perp")
@@ -72,7 +74,7 @@ class Vehicle(Section):
 
     @model_validator(mode="after")
     def _positive_inertia(self):
-        if any(not (0 < v <= 10) or not math.isfinite(v) for v in self.inertia_kgm2):
+        if self.inertia_kgm2 is not None and any(not (0 < v <= 10) or not math.isfinite(v) for v in self.inertia_kgm2):
             raise ValueError("inertia_kgm2: each value must be in (0, 10] kg m^2")
         return self
 

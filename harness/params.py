@@ -23,13 +23,12 @@ def static_of(sc: Scenario) -> sim.Static:
         physics_hz=hz, n_steps=int(round(sc.sim.duration_s * hz)),
         every_mag=hz // sc.imu.mag_rate_hz, every_sonar=hz // sc.sonar.rate_hz,
         every_oracle=hz // sc.oracle.rate_hz, every_att=hz // sc.control.attitude_hz,
-        every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz,
-        variant=sc.estimator.variant)
+        every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz)
 
 
 def shape_key(sc: Scenario) -> tuple:
-    """Conditions with equal keys share a compiled batch."""
-    return (static_of(sc), len(sc.world.boxes), len(sc.disturbance.pulses))
+    """Conditions with equal keys share a compiled batch (and one Params treedef)."""
+    return (static_of(sc), sc.estimator.variant, len(sc.world.boxes), len(sc.disturbance.pulses))
 
 
 def _mag_ref(incl_deg: float) -> np.ndarray:
@@ -42,6 +41,10 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
     st = static_of(sc)
     dt = st.dt_s
     v, g = sc.vehicle, sc.gains
+    mass = v.mass_kg if v.mass_kg is not None else float(geo.nominal_mass_kg)
+    inertia = v.inertia_kgm2 if v.inertia_kgm2 is not None else np.asarray(geo.nominal_inertia_kgm2).tolist()
+    tau = v.motor_tau_s if v.motor_tau_s is not None else float(geo.nominal_motor_tau_s)
+    t_max = v.thrust_max_n if v.thrust_max_n is not None else float(geo.nominal_thrust_max_n)
     f32 = lambda x: np.asarray(x, np.float32)
     mix_inv = control.mixer_inverse(np.asarray(geo.rotor_pos_b), np.asarray(geo.rotor_spin),
                                     float(geo.torque_per_thrust_m))
@@ -57,8 +60,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
             climb_rate_mps=f32(sc.flight.climb_rate_mps), hold_start_s=f32(sc.flight.hold_start_s),
             yaw0_rad=f32(math.radians(sc.flight.initial_yaw_deg)), pos_xy_sp_m=f32([0.0, 0.0])),
         vehicle=vehicle.VehicleParams(
-            mass_kg=f32(v.mass_kg), inertia_kgm2=f32(v.inertia_kgm2), motor_tau_s=f32(v.motor_tau_s),
-            thrust_max_n=f32(v.thrust_max_n), thrust_coeff=f32(v.thrust_coeff),
+            mass_kg=f32(mass), inertia_kgm2=f32(inertia), motor_tau_s=f32(tau),
+            thrust_max_n=f32(t_max), thrust_coeff=f32(v.thrust_coeff),
             body_drag_coeff=f32(v.body_drag_coeff), rotor_drag_coeff=f32(v.rotor_drag_coeff),
             ground_effect=f32(1.0 if v.ground_effect else 0.0), rotor_radius_m=f32(v.rotor_radius_m)),
         wind=wind.WindParams(**{k: f32(x) for k, x in w.items()}),
@@ -99,9 +102,9 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
             hor_kp_pos=f32(g.horizontal_loop.kp_pos), hor_kp_vel=f32(g.horizontal_loop.kp_vel),
             hor_ki_vel=f32(g.horizontal_loop.ki_vel), hor_ilim=f32(g.horizontal_loop.i_limit_mps2),
             hor_vmax=f32(g.horizontal_loop.vel_max_mps), tilt_max_rad=f32(math.radians(g.horizontal_loop.tilt_max_deg)),
-            # The controller's model of the airframe is the nominal MJCF one.
-            mass_kg=f32(1.4), inertia_kgm2=f32([0.0211, 0.0219, 0.0366]), mix_inv=f32(mix_inv),
-            thrust_max_n=f32(v.thrust_max_n), gravity_mps2=f32(GRAVITY), dt_s=f32(dt),
+            # The controller's model of the airframe is the nominal (MJCF) one.
+            mass_kg=f32(geo.nominal_mass_kg), inertia_kgm2=f32(geo.nominal_inertia_kgm2), mix_inv=f32(mix_inv),
+            thrust_max_n=f32(geo.nominal_thrust_max_n), gravity_mps2=f32(GRAVITY), dt_s=f32(dt),
             dt_pos_s=f32(1.0 / sc.control.position_hz)),
     )
     return tree

@@ -35,7 +35,6 @@ class Static:
     every_att: int
     every_pos: int
     every_trace: int
-    variant: str
 
     @property
     def dt_s(self) -> float:

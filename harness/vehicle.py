@@ -40,7 +40,6 @@ GEAR_K_N_PER_M = 3000.0
 GEAR_C_NS_PER_M = 65.0
 GEAR_CT_NS_PER_M = 40.0
 GEAR_MU = 0.8
-AIR_DENSITY = 1.225  # kg/m^3, ISA sea level (reference only; drag uses C)
 
 
 def load_mjmodel(physics_hz: int) -> mujoco.MjModel:
@@ -58,11 +57,16 @@ class Geometry:
     gear_pos_b: jnp.ndarray       # (4, 3)
     sonar_pos_b: jnp.ndarray      # (3,)
     camera_pos_b: jnp.ndarray     # (3,)
+    nominal_mass_kg: jnp.ndarray  # () the MJCF's airframe, as the controller believes it
+    nominal_inertia_kgm2: jnp.ndarray  # (3,)
+    nominal_motor_tau_s: jnp.ndarray   # ()
+    nominal_thrust_max_n: jnp.ndarray  # ()
     body_id: int = 1
 
 
 def geometry(m: mujoco.MjModel) -> Geometry:
     sid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "quad")
     gear6 = m.actuator_gear[:, 5].copy()
     return Geometry(
         rotor_pos_b=jnp.asarray(np.stack([m.site_pos[sid(n)] for n in ROTOR_SITES]), jnp.float32),
@@ -71,7 +75,11 @@ def geometry(m: mujoco.MjModel) -> Geometry:
         gear_pos_b=jnp.asarray(np.stack([m.site_pos[sid(n)] for n in GEAR_SITES]), jnp.float32),
         sonar_pos_b=jnp.asarray(m.site_pos[sid("sonar")], jnp.float32),
         camera_pos_b=jnp.asarray(m.site_pos[sid("camera")], jnp.float32),
-        body_id=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "quad"),
+        nominal_mass_kg=jnp.asarray(m.body_mass[bid], jnp.float32),
+        nominal_inertia_kgm2=jnp.asarray(m.body_inertia[bid], jnp.float32),
+        nominal_motor_tau_s=jnp.asarray(m.actuator_dynprm[0, 0], jnp.float32),
+        nominal_thrust_max_n=jnp.asarray(m.actuator_ctrlrange[0, 1], jnp.float32),
+        body_id=bid,
     )
 
 

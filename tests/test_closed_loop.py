@@ -57,6 +57,12 @@ set = { "world.floor_absorption" = 0.6 }
 name = "wind3"
 set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none" }
 [[design.cases]]
+name = "accel_input"
+set = { "gains.altitude_kf.accel_input" = true }
+[[design.cases]]
+name = "imu_noise_x10"
+set = { "imu.noise_scale" = 10.0 }
+[[design.cases]]
 name = "wind3_body_drag_only"
 set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "vehicle.rotor_drag_coeff" = 0.0 }
 """
@@ -140,6 +146,22 @@ def test_dropouts_and_absorbent_ground_are_ridden_out(cases):
     for s in (drop, ab):
         assert s["alt_std_m"] < 0.03
         assert abs(s["alt_mean_m"] - by["baseline"][1]["alt_mean_m"]) < 0.005
+
+
+def test_accelerometer_driven_altitude_filter_flies(cases):
+    *_, by = cases
+    s, base = by["accel_input"][1], by["baseline"][1]
+    assert s["alt_std_m"] < 0.03 and abs(s["alt_mean_m"] - base["alt_mean_m"]) < 0.01
+
+
+def test_attitude_noise_knob_raises_attitude_error(cases):
+    """imu.noise_scale multiplies the IMU white noise: the flight's roll/pitch
+    jitter grows with it.  (The attitude-estimate RMSE is dominated by the
+    accelerometer's turn-on bias, ~1 deg per 0.2 m/s^2, which the knob leaves
+    alone, so it is not the quantity to compare.)"""
+    *_, by = cases
+    lo, hi = by["baseline"][1], by["imu_noise_x10"][1]
+    assert hi["rollpitch_std_deg"] > 2 * lo["rollpitch_std_deg"]
 
 
 def test_cold_air_biases_the_hold_height_by_the_speed_of_sound(cases):

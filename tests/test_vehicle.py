@@ -1,0 +1,93 @@
+"""The forces harness/vehicle.py adds to MuJoCo, against closed forms."""
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimators import frames
+from harness import vehicle
+
+GEO = vehicle.geometry(vehicle.load_mjmodel(500))
+NO_BOXES = vehicle.Boxes(center_xy_m=jnp.zeros((0, 2)), half_xy_m=jnp.zeros((0, 2)),
+                         top_z_m=jnp.zeros((0,)), absorption=jnp.zeros((0,)))
+NO_PULSES = jnp.zeros((0, 8))
+
+
+def vp(**kw):
+    base = dict(mass_kg=1.4, inertia_kgm2=[0.0211, 0.0219, 0.0366], motor_tau_s=0.02, thrust_max_n=11.2,
+                thrust_coeff=1.105e-5, body_drag_coeff=0.055, rotor_drag_coeff=8.06428e-5, ground_effect=1.0,
+                rotor_radius_m=0.127)
+    base.update(kw)
+    return vehicle.VehicleParams(**{k: jnp.asarray(v, jnp.float32) for k, v in base.items()})
+
+
+def wrench(z=2.0, vel=(0, 0, 0), wind=(0, 0, 0), thrust=3.4, rpy=(0, 0, 0), t=0.0, pulses=NO_PULSES, **kw):
+    q = frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32))
+    qpos = jnp.concatenate([jnp.asarray([0.0, 0.0, z], jnp.float32), q])
+    qvel = jnp.asarray([*vel, 0.0, 0.0, 0.0], jnp.float32)
+    f, tau, fn = vehicle.external_wrench(qpos, qvel, jnp.full(4, thrust, jnp.float32), jnp.asarray(wind, jnp.float32),
+                                         jnp.float32(t), vp(**kw), GEO, NO_BOXES, pulses)
+    return np.asarray(f), np.asarray(tau), float(fn)
+
+
+def test_no_force_in_still_air_far_from_the_ground():
+    f, tau, fn = wrench(z=5.0, ground_effect=0.0)
+    assert np.abs(f).max() < 1e-5 and np.abs(tau).max() < 1e-6 and fn == 0.0
+
+
+def test_drag_on_the_air_relative_velocity():
+    # Still vehicle in a 3 m/s wind toward +x == vehicle at -3 m/s in still air.
+    fa, _, _ = wrench(z=5.0, wind=(3.0, 0, 0), ground_effect=0.0)
+    fb, _, _ = wrench(z=5.0, vel=(-3.0, 0, 0), ground_effect=0.0)
+    np.testing.assert_allclose(fa, fb, atol=1e-6)
+    omega = math.sqrt(3.4 / 1.105e-5)
+    expect = 0.055 * 9.0 + 4 * 8.06428e-5 * omega * 3.0
+    assert fa[0] == pytest.approx(expect, rel=1e-5)
+    assert abs(fa[1]) < 1e-6 and abs(fa[2]) < 1e-6
+    # rotor drag acts in the rotor plane only: a vertical air flow sees body drag alone
+    fz, _, _ = wrench(z=5.0, vel=(0, 0, 2.0), ground_effect=0.0)
+    assert fz[2] == pytest.approx(-0.055 * 4.0, rel=1e-5)
+
+
+@pytest.mark.parametrize("h_over_r", [1.5, 2.0, 4.0])  # gear clear of the floor
+def test_ground_effect_is_cheeseman_bennett(h_over_r):
+    R = 0.127
+    z_rotor_offset = float(GEO.rotor_pos_b[0, 2])
+    z = h_over_r * R - z_rotor_offset
+    f, _, _ = wrench(z=z, thrust=3.0)
+    gain = 1.0 / (1.0 - (R / (4 * h_over_r * R)) ** 2)
+    assert f[2] == pytest.approx(4 * 3.0 * (gain - 1.0), rel=1e-4)
+    off, _, _ = wrench(z=z, thrust=3.0, ground_effect=0.0)
+    assert abs(off[2]) < 1e-6
+
+
+def test_landing_gear_holds_the_vehicle_at_rest():
+    z_rest = -float(GEO.gear_pos_b[0, 2]) - 1.4 * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
+    f, tau, fn = wrench(z=z_rest, thrust=0.0, ground_effect=0.0)
+    assert fn == pytest.approx(1.4 * 9.81, rel=1e-4)
+    assert np.abs(tau).max() < 1e-4
+
+
+def test_pulse_is_on_only_in_its_window():
+    pulses = jnp.asarray([[1.0, 0.5, 1.0, 2.0, 3.0, 0.1, 0.0, 0.0]], jnp.float32)
+    for t, on in ((0.99, False), (1.0, True), (1.49, True), (1.5, False)):
+        f, tau, _ = wrench(z=5.0, thrust=0.0, t=t, pulses=pulses)
+        np.testing.assert_allclose(f, [1.0, 2.0, 3.0] if on else [0, 0, 0], atol=1e-6)
+        np.testing.assert_allclose(tau, [0.1, 0, 0] if on else [0, 0, 0], atol=1e-6)
+    # pulse torque is in the body frame
+    f, tau, _ = wrench(z=5.0, thrust=0.0, t=1.2, pulses=pulses, rpy=(0, 0, math.pi / 2))
+    np.testing.assert_allclose(tau, [0.0, 0.1, 0.0], atol=1e-6)
+
+
+def test_mixer_inverts_the_allocation():
+    from harness import control
+    M = control.mixer_inverse(np.asarray(GEO.rotor_pos_b), np.asarray(GEO.rotor_spin), float(GEO.torque_per_thrust_m))
+    u = np.array([14.0, 0.1, -0.2, 0.03])
+    f = M @ u
+    r = np.asarray(GEO.rotor_pos_b)
+    assert f.sum() == pytest.approx(14.0)
+    assert (r[:, 1] * f).sum() == pytest.approx(0.1)            # roll torque = sum y_i f_i
+    assert (-r[:, 0] * f).sum() == pytest.approx(-0.2)          # pitch torque = -sum x_i f_i
+    # yaw: each rotor's reaction torque, from the MJCF gear
+    assert (-np.asarray(GEO.rotor_spin) * float(GEO.torque_per_thrust_m) * f).sum() == pytest.approx(0.03)
