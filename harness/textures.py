@@ -1,0 +1,108 @@
+"""Floor textures and their mip pyramids.
+
+Every texture is one square tile of ``TILE_PX`` texels, grey level in [0, 1],
+repeated over the floor plane; ``tile_m`` sets its physical size.  Kinds:
+
+* ``checker``: black/white squares of ``checker_m``;
+* ``noise``: tileable fBm of Perlin gradient noise, base wavelength
+  ``feature_m``, 5 octaves, persistence 0.5;
+* ``white``: a uniform 0.8 grey (only the camera's noise is left to track);
+* ``grass``, ``gravel``, ``brick``: the photographs scikit-image ships;
+* any other string: an image file, read with OpenCV (grey), resized to the tile.
+
+``contrast`` scales the grey levels about their mean.  The mip pyramid is
+built with ``cv2.pyrDown`` on the wrapped tile (so level edges tile too) and
+packed, level after level, into one flat atlas per texture (``atlas_layout``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+TILE_PX = 512
+N_LEVELS = 10  # 512 .. 1 texel
+KINDS = ("checker", "noise", "white", "grass", "gravel", "brick")
+
+
+class TextureError(Exception):
+    """A texture that cannot be made (unreadable file); str(e) is one line."""
+
+
+def _perlin_tileable(n: int, period: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, n) Perlin gradient noise with `period` lattice cells per tile, in ~[-1, 1]."""
+    ang = rng.uniform(0, 2 * np.pi, (period, period))
+    g = np.stack([np.cos(ang), np.sin(ang)], -1)
+    x = np.arange(n) * period / n
+    xi = np.floor(x).astype(int)
+    xf = x - xi
+    X0, Y0 = np.meshgrid(xi, xi, indexing="xy")
+    FX, FY = np.meshgrid(xf, xf, indexing="xy")
+    fade = lambda t: t * t * t * (t * (t * 6 - 15) + 10)
+
+    def dot(ix, iy, dx, dy):
+        gg = g[iy % period, ix % period]
+        return gg[..., 0] * dx + gg[..., 1] * dy
+
+    n00 = dot(X0, Y0, FX, FY)
+    n10 = dot(X0 + 1, Y0, FX - 1, FY)
+    n01 = dot(X0, Y0 + 1, FX, FY - 1)
+    n11 = dot(X0 + 1, Y0 + 1, FX - 1, FY - 1)
+    u, v = fade(FX), fade(FY)
+    return (n00 * (1 - u) + n10 * u) * (1 - v) + (n01 * (1 - u) + n11 * u) * v
+
+
+def make(kind: str, tile_m: float, contrast: float = 1.0, checker_m: float = 0.125,
+         feature_m: float = 0.1, seed: int = 0, base_dir: Path | None = None) -> np.ndarray:
+    """One tile, float32 (TILE_PX, TILE_PX) in [0, 1]."""
+    n = TILE_PX
+    if kind == "checker":
+        sq = max(1, int(round(n * checker_m / tile_m)))
+        i = np.arange(n) // sq
+        tex = ((i[:, None] + i[None, :]) % 2).astype(np.float64)
+    elif kind == "noise":
+        rng = np.random.default_rng(seed)
+        period = max(1, int(round(tile_m / feature_m)))
+        tex = sum(0.5 ** o * _perlin_tileable(n, period * 2 ** o, rng) for o in range(5) if period * 2 ** o <= n)
+        tex = 0.5 + 0.5 * tex / max(np.abs(tex).max(), 1e-9)
+    elif kind == "white":
+        tex = np.full((n, n), 0.8)
+    elif kind in ("grass", "gravel", "brick"):
+        import skimage.data
+        tex = cv2.resize(getattr(skimage.data, kind)(), (n, n), interpolation=cv2.INTER_AREA) / 255.0
+    else:
+        path = Path(kind)
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
+        if img is None:
+            raise TextureError(f"{path}: texture image missing or unreadable")
+        tex = cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA) / 255.0
+    mean = tex.mean()
+    return np.clip(mean + contrast * (tex - mean), 0.0, 1.0).astype(np.float32)
+
+
+def pyramid(tile: np.ndarray) -> list[np.ndarray]:
+    """Mip levels of a tile: level l has TILE_PX / 2**l texels a side."""
+    levels = [tile.astype(np.float32)]
+    while levels[-1].shape[0] > 1:
+        t = levels[-1]
+        pad = 4 if t.shape[0] >= 8 else t.shape[0]
+        big = np.pad(t, pad, mode="wrap")
+        down = cv2.pyrDown(big)
+        p2 = pad // 2
+        levels.append(down[p2:p2 + t.shape[0] // 2, p2:p2 + t.shape[0] // 2])
+    return levels
+
+
+def atlas_layout(n: int = TILE_PX) -> tuple[np.ndarray, np.ndarray]:
+    """(offset, size) per level of the flat atlas; int32 (N_LEVELS,)."""
+    sizes = np.array([n >> l for l in range(N_LEVELS)], np.int32)
+    offsets = np.concatenate([[0], np.cumsum(sizes.astype(np.int64) ** 2)[:-1]]).astype(np.int32)
+    return offsets, sizes
+
+
+def atlas(tile: np.ndarray) -> np.ndarray:
+    """Flat float32 atlas of all mip levels of one tile."""
+    return np.concatenate([lvl.reshape(-1) for lvl in pyramid(tile)]).astype(np.float32)

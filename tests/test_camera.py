@@ -1,0 +1,127 @@
+"""The JAX floor renderer against OpenCV's warpPerspective, the frame
+conventions, mip filtering, boxes and the sensor noise model."""
+import math
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimators import frames
+from harness import camera, textures, vehicle
+
+W, H, F = 188, 120, 666.7
+CAM_B = np.array([0.0, 0.0, -0.04], np.float32)
+NO_BOXES = vehicle.Boxes(center_xy_m=jnp.zeros((0, 2)), half_xy_m=jnp.zeros((0, 2)),
+                         top_z_m=jnp.zeros((0,)), absorption=jnp.zeros((0,)))
+
+
+def cam(**kw):
+    base = dict(f_px=F, texel_m=1 / 512, tex_id=0, exposure=1.0, full_well_e=1e30, read_noise_e=0.0, adc_levels=0.0,
+                flicker_amp=0.0, flicker_hz=0.0, blackout=0.0)
+    base.update(kw)
+    vals = {k: (jnp.int32(v) if k == "tex_id" else jnp.float32(v)) for k, v in base.items()}
+    return camera.CameraParams(blobs=jnp.asarray(kw.get("blobs", np.zeros((0, 6))), jnp.float32), **{k: v for k, v in vals.items() if k != "blobs"})
+
+
+def qpos(x, y, z, rpy=(0.0, 0.0, 0.0)):
+    q = np.asarray(frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32)))
+    return np.concatenate([[x, y, z], q]).astype(np.float32)
+
+
+_render = jax.jit(camera.render, static_argnums=(7,))
+
+
+def render(tile, qp, cp=None, boxes=NO_BOXES, t=0.0, key=0):
+    bank = jnp.asarray(textures.atlas(tile))
+    return np.asarray(_render(jnp.asarray(qp), jnp.float32(t), jax.random.key(key), cp or cam(), bank, boxes,
+                              jnp.asarray(CAM_B), (H, W)))
+
+
+def opencv_render(tile, qp, plane_z=0.0):
+    """Reference: the tiled texture warped by the floor-to-image homography."""
+    q = qp.copy()
+    q[2] -= plane_z
+    Hm = camera.homography_floor_to_image(q, CAM_B, F, W, H)
+    texel = 1 / 512
+    S = np.array([[texel, 0, 0.5 * texel - 1.0], [0, texel, 0.5 * texel - 1.0], [0, 0, 1]])  # 3x3 tiles from -1 m
+    return cv2.warpPerspective(np.tile(tile, (3, 3)).astype(np.float32), Hm @ S, (W, H), flags=cv2.INTER_LINEAR) * 255
+
+
+@pytest.mark.parametrize("pose", [(0.3, 0.2, 0.3, (0, 0, 0)), (0.3, 0.2, 0.3, (0.1, -0.05, 0.4)),
+                                  (-0.2, 0.4, 1.0, (0.0, 0.0, 0.0)), (0.1, 0.1, 0.9, (-0.08, 0.06, -2.0))])
+def test_render_matches_opencv_warp_where_no_mip_is_needed(pose):
+    # Below ~1.3 m the pixel footprint (h/f) is under one texel: level 0, bilinear.
+    tile = textures.make("gravel", 1.0)
+    x, y, z, rpy = pose
+    a = render(tile, qpos(x, y, z, rpy))
+    b = opencv_render(tile, qpos(x, y, z, rpy))
+    assert np.abs(a - b)[2:-2, 2:-2].max() < 0.05  # DN of 255
+
+
+def test_forward_motion_shifts_the_image_by_minus_f_v_dt_over_h():
+    tile = textures.make("noise", 1.0, feature_m=0.05)
+    h, dx = 0.96, 0.004  # camera height (CG at 1.0 m), 4 mm of forward motion
+    a = render(tile, qpos(0.0, 0.0, h + 0.04))
+    b = render(tile, qpos(dx, 0.0, h + 0.04))
+    win = cv2.createHanningWindow((W, H), cv2.CV_64F)
+    (su, sv), _ = cv2.phaseCorrelate(a.astype(np.float64), b.astype(np.float64), win)
+    assert su == pytest.approx(-F * dx / h, abs=0.05) and abs(sv) < 0.05
+    # moving left (+y body) shifts the content along +v (image v is body -y)
+    c = render(tile, qpos(0.0, dx, h + 0.04))
+    (su, sv), _ = cv2.phaseCorrelate(a.astype(np.float64), c.astype(np.float64), win)
+    assert sv == pytest.approx(F * dx / h, abs=0.05) and abs(su) < 0.05
+
+
+def test_mip_filtering_removes_aliasing_at_height():
+    # 4 mm checker squares seen from 6 m (9 mm per pixel): over two squares
+    # per pixel.  Point sampling aliases into high-contrast moire; the
+    # mip-mapped render is the mean grey.
+    tile = textures.make("checker", 1.0, checker_m=1 / 256)
+    ours = render(tile, qpos(0.013, 0.007, 6.0))
+    aliased = opencv_render(tile, qpos(0.013, 0.007, 6.0))
+    assert ours.mean() == pytest.approx(127.5, abs=2.0)
+    assert ours.std() < 3.0
+    assert aliased.std() > 10 * ours.std()
+
+
+def test_box_top_is_drawn_at_its_height():
+    tile = textures.make("gravel", 1.0)
+    box = vehicle.Boxes(center_xy_m=jnp.asarray([[0.0, 0.0]]), half_xy_m=jnp.asarray([[2.0, 2.0]]),
+                        top_z_m=jnp.asarray([0.3]), absorption=jnp.asarray([0.0]))
+    qp = qpos(0.2, -0.1, 0.9, (0.05, 0.02, 0.3))
+    a = render(tile, qp, boxes=box)
+    b = opencv_render(tile, qp, plane_z=0.3)
+    assert np.abs(a - b)[2:-2, 2:-2].max() < 0.05
+
+
+def test_shot_and_read_noise_and_adc():
+    tile = textures.make("white", 1.0)   # uniform 0.8 grey
+    fw, rd, ex = 15850.0, 28.0, 0.5
+    imgs = np.stack([render(tile, qpos(0, 0, 1.0), cam(exposure=ex, full_well_e=fw, read_noise_e=rd), key=k) for k in range(4)])
+    e = 0.8 * ex * fw
+    assert imgs.mean() == pytest.approx(e / fw * 255, abs=0.1)
+    assert imgs.std() == pytest.approx(math.sqrt(e + rd * rd) / fw * 255, rel=0.03)
+    q = render(tile, qpos(0, 0, 1.0), cam(exposure=ex, full_well_e=fw, read_noise_e=rd, adc_levels=255.0))
+    np.testing.assert_array_equal(q, np.round(q))
+
+
+def test_blackout_and_blobs():
+    tile = textures.make("white", 1.0)
+    assert render(tile, qpos(0, 0, 1.0), cam(blackout=1.0)).max() == 0.0
+    blob = np.array([[0.0, 0.0, 0.0, 0.0, 0.05, 0.9]])   # a dark spot under the camera
+    img = render(tile, qpos(0, 0, 1.0), cam(blobs=blob))
+    assert img[H // 2, W // 2] == pytest.approx(0.8 * 0.1 * 255, rel=0.01)
+    assert img[0, 0] == pytest.approx(0.8 * 255, rel=0.01)
+    moved = render(tile, qpos(0, 0, 1.0), cam(blobs=np.array([[0.0, 0.0, 1.0, 0.0, 0.05, 0.9]])), t=0.05)
+    col = int(np.argmin(moved[H // 2]))  # blob centre moved 5 cm to +x: +f * 0.05 / 0.96 px along u
+    assert col - (W - 1) / 2 == pytest.approx(F * 0.05 / 0.96, abs=1.0)
+
+
+def test_unreadable_texture_file_is_a_clear_error(tmp_path):
+    with pytest.raises(textures.TextureError, match="missing or unreadable"):
+        textures.make(str(tmp_path / "nope.png"), 1.0)
+    (tmp_path / "bad.png").write_text("not an image")
+    with pytest.raises(textures.TextureError, match="bad.png"):
+        textures.make(str(tmp_path / "bad.png"), 1.0)
