@@ -1,0 +1,223 @@
+"""Optical flow as the seed computes it: region flow, Liang-Barsky filter,
+average, quality.  Pure JAX on two grey frames (H, W) in DN.
+
+Region flow: the image is cut into a grid of square regions (default 30 px);
+each gets one flow vector d (px per frame, image axes: +u right along columns,
++v down along rows) such that cur(x + d) ~ prev(x) over the region:
+
+* ``lk``: iterative Lucas-Kanade (Bouguet's formulation, as in
+  cv2.calcOpticalFlowPyrLK): gradients of the previous frame, bilinear
+  warping of the current one, ``iters`` Gauss-Newton steps, optionally
+  coarse-to-fine over ``levels`` pyramid levels (2x2 box averaging);
+* ``sad``: a PX4Flow-style block matcher: sum of absolute differences over
+  the region's centre block at integer shifts within +-``search`` px, then a
+  parabolic sub-pixel refinement on each axis.
+
+A region is valid when its gradient structure tensor's smaller eigenvalue per
+pixel exceeds ``min_eig`` (DN^2/px^2) and its flow stays within ``max_flow``.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from estimators.struct import pytree, static
+
+
+@pytree
+class FlowParams:
+    min_eig: jnp.ndarray       # () DN^2/px^2, texture threshold per region
+    max_flow_px: jnp.ndarray   # () larger flows are invalid
+    lb_k: jnp.ndarray          # () Liang-Barsky bounds: median +- k * 1.4826 * MAD
+    lb_min_halfwidth_px: jnp.ndarray  # () bounds never narrower than this
+    lb_fixed: jnp.ndarray      # (4,) u_min, u_max, v_min, v_max for fixed bounds
+    region_px: int = static(30)
+    method: str = static("lk")        # "lk" or "sad"
+    iters: int = static(8)
+    levels: int = static(1)
+    search_px: int = static(4)
+    lb_mode: str = static("reject")   # "reject", "clip" or "off"
+    lb_bounds: str = static("robust")  # "robust" or "fixed"
+
+
+def region_centres(height: int, width: int, region: int) -> np.ndarray:
+    """(n, 2) region centres (col, row), a grid of region x region squares
+    centred in the image, one pixel of margin kept for gradients."""
+    nx, ny = (width - 2) // region, (height - 2) // region
+    x0 = (width - nx * region) / 2.0 + region / 2.0 - 0.5
+    y0 = (height - ny * region) / 2.0 + region / 2.0 - 0.5
+    cx, cy = np.meshgrid(x0 + region * np.arange(nx), y0 + region * np.arange(ny), indexing="xy")
+    return np.stack([cx.ravel(), cy.ravel()], -1).astype(np.float32)
+
+
+def _bilinear(img, x, y):
+    """Sample img (H, W) at float coords (col x, row y), clamped at the border."""
+    H, W = img.shape
+    x = jnp.clip(x, 0.0, W - 1.0)
+    y = jnp.clip(y, 0.0, H - 1.0)
+    x0 = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, W - 2)
+    y0 = jnp.clip(jnp.floor(y).astype(jnp.int32), 0, H - 2)
+    fx, fy = x - x0.astype(x.dtype), y - y0.astype(y.dtype)
+    a, b = img[y0, x0], img[y0, x0 + 1]
+    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
+    return (1 - fx) * (1 - fy) * a + fx * (1 - fy) * b + (1 - fx) * fy * c + fx * fy * d
+
+
+def _patch_offsets(region: int):
+    o = jnp.arange(region, dtype=jnp.float32) - (region - 1) / 2.0
+    ox, oy = jnp.meshgrid(o, o, indexing="xy")
+    return ox.ravel(), oy.ravel()
+
+
+def _lk_level(prev, cur, centres, d0, region, iters):
+    """One pyramid level of iterative LK. centres (n, 2), d0 (n, 2) initial flow."""
+    ox, oy = _patch_offsets(region)
+    X = centres[:, 0:1] + ox[None]      # (n, m)
+    Y = centres[:, 1:2] + oy[None]
+    T = _bilinear(prev, X, Y)
+    Ix = 0.5 * (_bilinear(prev, X + 1, Y) - _bilinear(prev, X - 1, Y))
+    Iy = 0.5 * (_bilinear(prev, X, Y + 1) - _bilinear(prev, X, Y - 1))
+    gxx, gxy, gyy = (Ix * Ix).sum(1), (Ix * Iy).sum(1), (Iy * Iy).sum(1)
+    det = gxx * gyy - gxy * gxy
+    safe = jnp.where(jnp.abs(det) > 1e-9, det, 1.0)
+
+    def body(d, _):
+        J = _bilinear(cur, X + d[:, 0:1], Y + d[:, 1:2])
+        It = J - T
+        bx, by = -(Ix * It).sum(1), -(Iy * It).sum(1)
+        step = jnp.stack([(gyy * bx - gxy * by) / safe, (gxx * by - gxy * bx) / safe], -1)
+        return d + jnp.where((jnp.abs(det) > 1e-9)[:, None], step, 0.0), None
+
+    d, _ = jax.lax.scan(body, d0, None, length=iters)
+    tr = gxx + gyy
+    min_eig = 0.5 * (tr - jnp.sqrt(jnp.maximum((gxx - gyy) ** 2 + 4 * gxy * gxy, 0.0))) / ox.shape[0]
+    return d, min_eig
+
+
+def _down2(img):
+    H, W = img.shape
+    img = img[: H // 2 * 2, : W // 2 * 2]
+    return 0.25 * (img[0::2, 0::2] + img[1::2, 0::2] + img[0::2, 1::2] + img[1::2, 1::2])
+
+
+def lucas_kanade(prev, cur, centres, region: int, iters: int, levels: int):
+    """Region flow (n, 2) px/frame and the finest level's min eigenvalue per px (n,)."""
+    pyr = [(prev, cur)]
+    for _ in range(levels - 1):
+        pyr.append((_down2(pyr[-1][0]), _down2(pyr[-1][1])))
+    d = jnp.zeros_like(centres)
+    min_eig = None
+    for lvl in range(levels - 1, -1, -1):
+        s = 2.0 ** lvl
+        p, c = pyr[lvl]
+        cen = (centres + 0.5) / s - 0.5
+        d, min_eig = _lk_level(p, c, cen, d, max(4, region // int(s)), iters)
+        if lvl:
+            d = d * 2.0
+    return d, min_eig
+
+
+def sad_match(prev, cur, centres, region: int, search: int):
+    """PX4Flow-style block matching: (n, 2) flow and the min eigenvalue (n,)."""
+    block = max(4, region - 2 * search)
+    ox, oy = _patch_offsets(block)
+    X = centres[:, 0:1] + ox[None]
+    Y = centres[:, 1:2] + oy[None]
+    T = _bilinear(prev, X, Y)
+    s = jnp.arange(-search, search + 1, dtype=jnp.float32)
+    SX, SY = jnp.meshgrid(s, s, indexing="xy")
+    SX, SY = SX.ravel(), SY.ravel()
+    J = _bilinear(cur, X[:, None, :] + SX[None, :, None], Y[:, None, :] + SY[None, :, None])  # (n, k, m)
+    cost = jnp.abs(J - T[:, None, :]).sum(-1)           # (n, k)
+    k = jnp.argmin(cost, axis=1)
+    side = 2 * search + 1
+    iy, ix = k // side, k % side
+    C = cost.reshape(-1, side, side)
+    n = jnp.arange(C.shape[0])
+
+    def parabola(cm, c0, cp):
+        den = cm - 2 * c0 + cp
+        return jnp.where(den > 1e-6, 0.5 * (cm - cp) / jnp.where(den > 1e-6, den, 1.0), 0.0)
+
+    cx0 = C[n, iy, ix]
+    sub_x = jnp.where((ix > 0) & (ix < side - 1), parabola(C[n, iy, jnp.maximum(ix - 1, 0)], cx0, C[n, iy, jnp.minimum(ix + 1, side - 1)]), 0.0)
+    sub_y = jnp.where((iy > 0) & (iy < side - 1), parabola(C[n, jnp.maximum(iy - 1, 0), ix], cx0, C[n, jnp.minimum(iy + 1, side - 1), ix]), 0.0)
+    d = jnp.stack([SX[k] + sub_x, SY[k] + sub_y], -1)
+    Ix = 0.5 * (_bilinear(prev, X + 1, Y) - _bilinear(prev, X - 1, Y))
+    Iy = 0.5 * (_bilinear(prev, X, Y + 1) - _bilinear(prev, X, Y - 1))
+    gxx, gxy, gyy = (Ix * Ix).sum(1), (Ix * Iy).sum(1), (Iy * Iy).sum(1)
+    tr = gxx + gyy
+    min_eig = 0.5 * (tr - jnp.sqrt(jnp.maximum((gxx - gyy) ** 2 + 4 * gxy * gxy, 0.0))) / ox.shape[0]
+    return d, min_eig
+
+
+def liang_barsky(p0, p1, box):
+    """Liang-Barsky clipping of segments p0 -> p1 (n, 2) against box
+    (u_min, u_max, v_min, v_max).  Returns (t0, t1, visible): the part
+    p0 + t (p1 - p0), t in [t0, t1], lies in the box."""
+    d = p1 - p0
+    p = jnp.stack([-d[:, 0], d[:, 0], -d[:, 1], d[:, 1]], -1)                       # (n, 4)
+    q = jnp.stack([p0[:, 0] - box[0], box[1] - p0[:, 0], p0[:, 1] - box[2], box[3] - p0[:, 1]], -1)
+    par = jnp.abs(p) < 1e-12
+    r = q / jnp.where(par, 1.0, p)
+    outside_parallel = jnp.any(par & (q < 0), -1)
+    t0 = jnp.max(jnp.where(~par & (p < 0), r, 0.0), -1)
+    t1 = jnp.min(jnp.where(~par & (p > 0), r, 1.0), -1)
+    visible = (t0 <= t1) & ~outside_parallel
+    return t0, t1, visible
+
+
+def _weighted_median(x, w):
+    """Median of x (n,) over the entries with w > 0 (NaN-free; 0 if none)."""
+    big = jnp.where(w > 0, x, jnp.inf)
+    xs = jnp.sort(big)
+    cnt = jnp.sum(w > 0)
+    lo = xs[jnp.maximum((cnt - 1) // 2, 0)]
+    hi = xs[jnp.maximum(cnt // 2, 0)]
+    return jnp.where(cnt > 0, 0.5 * (lo + hi), 0.0)
+
+
+def lb_filter(d, valid, p: FlowParams):
+    """The seed's spatial filter.  Bounds: median +- k * 1.4826 * MAD of the
+    valid vectors per axis (``robust``) or fixed.  Each vector is treated as
+    the segment from the bounds' centre to its tip and clipped with
+    Liang-Barsky: ``clip`` keeps the clipped tip, ``reject`` drops vectors
+    that leave the box, ``off`` keeps all.  Returns (vectors (n, 2), kept (n,))."""
+    if p.lb_mode == "off":
+        return d, valid
+    if p.lb_bounds == "robust":
+        w = valid.astype(d.dtype)
+        med = jnp.stack([_weighted_median(d[:, 0], w), _weighted_median(d[:, 1], w)])
+        mad = jnp.stack([_weighted_median(jnp.abs(d[:, 0] - med[0]), w), _weighted_median(jnp.abs(d[:, 1] - med[1]), w)])
+        half = jnp.maximum(p.lb_k * 1.4826 * mad, p.lb_min_halfwidth_px)
+        box = jnp.stack([med[0] - half[0], med[0] + half[0], med[1] - half[1], med[1] + half[1]])
+    else:
+        box = p.lb_fixed
+    centre = jnp.stack([0.5 * (box[0] + box[1]), 0.5 * (box[2] + box[3])])
+    p0 = jnp.broadcast_to(centre, d.shape)
+    _, t1, vis = liang_barsky(p0, d, box)
+    inside = vis & (t1 >= 1.0 - 1e-6)
+    if p.lb_mode == "clip":
+        return p0 + jnp.clip(t1, 0.0, 1.0)[:, None] * (d - p0), valid
+    return d, valid & inside
+
+
+def frame_flow(prev, cur, p: FlowParams):
+    """The flow sensor's output for one frame pair: (flow_px (2,), quality (),
+    n_valid (), region vectors (n, 2), kept mask (n,)).  Quality in [0, 1] is
+    the fraction of regions that are textured, in range and kept."""
+    H, W = prev.shape
+    centres = jnp.asarray(region_centres(H, W, p.region_px))
+    if p.method == "lk":
+        d, min_eig = lucas_kanade(prev, cur, centres, p.region_px, p.iters, p.levels)
+    else:
+        d, min_eig = sad_match(prev, cur, centres, p.region_px, p.search_px)
+    finite = jnp.all(jnp.isfinite(d), -1)
+    d = jnp.where(finite[:, None], d, 0.0)
+    valid = finite & (min_eig > p.min_eig) & (jnp.linalg.norm(d, axis=-1) <= p.max_flow_px)
+    vec, kept = lb_filter(d, valid, p)
+    n_kept = kept.sum().astype(d.dtype)
+    mean = jnp.where(kept[:, None], vec, 0.0).sum(0) / jnp.maximum(n_kept, 1.0)
+    quality = n_kept / d.shape[0]
+    return mean, quality, n_kept, vec, kept

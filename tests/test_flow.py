@@ -1,0 +1,99 @@
+"""Region flow against OpenCV's pyramidal LK and against the exact image
+motion; the Liang-Barsky filter against hand-worked segments."""
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from estimators import flow
+from harness import textures
+from test_camera import F, H, W, qpos, render
+
+FP = flow.FlowParams(min_eig=jnp.float32(1.0), max_flow_px=jnp.float32(10.0), lb_k=jnp.float32(3.0),
+                     lb_min_halfwidth_px=jnp.float32(0.3), lb_fixed=jnp.asarray([-5.0, 5.0, -5.0, 5.0], jnp.float32))
+CENTRES = flow.region_centres(H, W, 30)
+_frame_flow = jax.jit(flow.frame_flow)
+
+
+def pair(kind, d=(0.003, -0.002), z=1.0, rpy=(0.02, -0.01, 0.3)):
+    tile = textures.make(kind, 1.0)
+    a = render(tile, qpos(0.1, 0.2, z, rpy))
+    b = render(tile, qpos(0.1 + d[0], 0.2 + d[1], z, rpy))
+    return a, b
+
+
+@pytest.mark.parametrize("kind", ["grass", "gravel", "brick"])
+def test_jax_lk_agrees_with_opencv_on_photographs(kind):
+    """Same frames (8-bit), same region centres, same 30x30 window, one level.
+    Stated tolerance: 0.02 px per region whose structure tensor is well
+    conditioned (smaller eigenvalue above 10 DN^2/px^2).  Below that the
+    aperture problem lets the two gradient operators (central differences
+    here, Scharr in OpenCV) pick different solutions along the weak axis
+    (measured up to 0.09 px on brick)."""
+    a, b = pair(kind)
+    a8, b8 = np.round(a).astype(np.uint8), np.round(b).astype(np.uint8)
+    vec, min_eig = jax.jit(flow.lucas_kanade, static_argnums=(3, 4, 5))(
+        jnp.asarray(a8, jnp.float32), jnp.asarray(b8, jnp.float32), jnp.asarray(CENTRES), 30, 8, 1)
+    nxt, st, err = cv2.calcOpticalFlowPyrLK(a8, b8, CENTRES.reshape(-1, 1, 2), None, winSize=(30, 30), maxLevel=0,
+                                            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
+    both = (np.asarray(min_eig) > 10.0) & (st.ravel() == 1)
+    assert both.sum() >= 5  # brick at 1 m is mostly smooth bricks: 5 of 18 regions
+    diff = np.abs(np.asarray(vec) - (nxt.reshape(-1, 2) - CENTRES))[both]
+    print(f"{kind}: {both.sum()} regions, max |JAX - OpenCV| = {diff.max():.4f} px")
+    assert diff.max() < 0.02
+
+
+@pytest.mark.parametrize("method,tol", [("lk", 0.02), ("sad", 0.06)])
+@pytest.mark.parametrize("kind", ["gravel", "noise"])
+def test_frame_flow_is_the_exact_image_motion(kind, method, tol):
+    # Level flight, camera 0.96 m up, yaw 0: 3 mm forward and 2 mm left give
+    # u = -f dx / h and v = +f dy / h (image v is body -y).
+    h = 0.96
+    a, b = pair(kind, d=(0.003, 0.002), z=h + 0.04, rpy=(0.0, 0.0, 0.0))
+    mean, q, n, _, _ = _frame_flow(jnp.asarray(a), jnp.asarray(b), FP.replace(method=method))
+    expect = np.array([-F * 0.003 / h, F * 0.002 / h])
+    np.testing.assert_allclose(np.asarray(mean), expect, rtol=tol)
+    assert float(q) > 0.9
+
+
+def test_blank_floor_has_zero_quality_and_no_nan():
+    a, b = pair("white")
+    for method in ("lk", "sad"):
+        mean, q, n, vec, _ = _frame_flow(jnp.asarray(a), jnp.asarray(b), FP.replace(method=method))
+        assert float(q) == 0.0 and np.all(np.isfinite(np.asarray(vec))) and np.all(np.asarray(mean) == 0.0)
+
+
+def test_liang_barsky_by_hand():
+    box = jnp.asarray([-1.0, 1.0, -1.0, 1.0])
+    p0 = jnp.zeros((4, 2))
+    p1 = jnp.asarray([[0.5, 0.5], [2.0, 0.0], [2.0, 4.0], [0.0, -3.0]])
+    t0, t1, vis = flow.liang_barsky(p0, p1, box)
+    np.testing.assert_allclose(np.asarray(t1), [1.0, 0.5, 0.25, 1 / 3], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(t0), 0.0)
+    assert np.all(np.asarray(vis))
+    # a segment that misses the box entirely
+    t0, t1, vis = flow.liang_barsky(jnp.asarray([[2.0, 2.0]]), jnp.asarray([[3.0, 2.5]]), box)
+    assert not bool(vis[0])
+
+
+def test_lb_filter_rejects_or_clips_outliers():
+    rng = np.random.default_rng(0)
+    d = np.tile([[-1.5, 0.8]], (18, 1)) + 0.05 * rng.normal(size=(18, 2))
+    d[3] = [6.0, -4.0]        # a person walking through one region
+    d[11] = [-1.5, 5.0]
+    d = jnp.asarray(d, jnp.float32)
+    valid = jnp.ones(18, bool)
+    vec, kept = flow.lb_filter(d, valid, FP.replace(lb_mode="reject"))
+    kept = np.asarray(kept)
+    assert not kept[3] and not kept[11] and kept.sum() >= 15
+    vec_c, kept_c = flow.lb_filter(d, valid, FP.replace(lb_mode="clip"))
+    assert np.asarray(kept_c).all()
+    clipped = np.asarray(vec_c)
+    assert np.abs(clipped[3] - [-1.5, 0.8]).max() < 0.5   # pulled back to the box edge
+    vec_o, kept_o = flow.lb_filter(d, valid, FP.replace(lb_mode="off"))
+    np.testing.assert_array_equal(np.asarray(vec_o), np.asarray(d))
+    # the averaged flow: outliers move the unfiltered mean, not the filtered one
+    mean = lambda v, k: (np.asarray(v) * np.asarray(k)[:, None]).sum(0) / np.asarray(k).sum()
+    assert np.abs(mean(vec, kept) - [-1.5, 0.8]).max() < 0.05
+    assert np.abs(mean(vec_o, kept_o) - [-1.5, 0.8]).max() > 0.2
