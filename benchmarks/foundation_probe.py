@@ -6,6 +6,7 @@ no camera yet): hover scenario, 30 s flights, batch sizes from argv.
 Not a test; the full benchmark (make bench) is a later issue."""
 import time, sys, json
 import jax
+import jax.numpy as jnp
 print("devices", jax.devices(), "jax", jax.__version__, flush=True)
 from harness import config, params, runner
 from reports import summary
@@ -13,8 +14,8 @@ for n in [int(x) for x in sys.argv[1:]]:
     sc, raw = config.load("scenarios/hover.toml", [f"rollouts={n}", "output.trace_rollouts=[]"])
     eng = runner.engine(params.static_of(sc))
     p = params.batch_params([(0, sc)], n, sc.seed, eng.geo)
-    t0 = time.time(); s, _ = eng.run(p, ()); jax.block_until_ready(s); t1 = time.time()
-    s, _ = eng.run(p, ()); jax.block_until_ready(s); t2 = time.time()
+    t0 = time.time(); s, _ = eng.run(p, jnp.zeros(1, jnp.float32), ()); jax.block_until_ready(s); t1 = time.time()
+    s, _ = eng.run(p, jnp.zeros(1, jnp.float32), ()); jax.block_until_ready(s); t2 = time.time()
     sm = summary.summarize(runner.run(sc, raw).rows) if n <= 1024 else {k: None for k in ('n_failed','avg_pos_err_m','alt_std_m','rollpitch_std_deg')}
     print(json.dumps({"n": n, "first_s": round(t1 - t0, 2), "run_s": round(t2 - t1, 3),
                       "flight_s_per_s": round(n * sc.sim.duration_s / (t2 - t1), 1),

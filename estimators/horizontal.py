@@ -4,14 +4,16 @@ Every horizontal estimator fills the same slot: a horizontal velocity in the
 world frame (ENU) and a position obtained by integrating it (dead reckoning,
 as in the seed: "these velocities are integrated ... to estimate horizontal
 position").  ``oracle`` takes a velocity measurement that already is the true
-velocity plus noise (harness/sensors.py makes it); the optical-flow variants
-come with the flow pipeline.
+velocity plus noise (harness/sensors.py makes it).  ``paper`` is the seed's
+pipeline on the flight controller: a Kalman filter on the raw flow (A = I,
+H = I), rotation compensation, scaling to metric velocity with the sonar
+height, the altitude gate, then dead reckoning.
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-from estimators.struct import pytree
+from estimators.struct import pytree, static, tree_where
 
 
 @pytree
@@ -31,3 +33,94 @@ def oracle_step(s: HorizontalState, vel_xy_meas, valid, dt_s) -> HorizontalState
     vel = jnp.where(valid, vel_xy_meas, s.vel_xy_mps)
     age = jnp.where(valid, 0.0, s.age_s + dt_s)
     return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s, age_s=age)
+
+
+@pytree
+class FlowNavParams:
+    """The seed's flight-controller side of the flow pipeline."""
+    q_px: jnp.ndarray          # () flow KF process noise std per frame
+    r_px: jnp.ndarray          # () flow KF measurement noise std
+    quality_min: jnp.ndarray   # ()
+    gate_h_min_m: jnp.ndarray  # ()
+    gate_h_max_m: jnp.ndarray  # ()
+    f_px: jnp.ndarray          # () focal length, px
+    ppr_seed: jnp.ndarray      # (2,) the paper's (R_y / F_alpha, R_x / F_beta), px/rad
+    ppr_axis: jnp.ndarray      # (2,) per image axis (R_x / F_alpha, R_y / F_beta), px/rad
+    cam_pos_b: jnp.ndarray     # (3,) camera position from the CG, body FLU, m
+    frame_dt_s: jnp.ndarray    # () camera frame period
+    compensation: str = static("seed")
+
+
+@pytree
+class FlowNavState:
+    flow_x: jnp.ndarray     # (2,) filtered flow, px/frame (u, v)
+    flow_P: jnp.ndarray     # (2, 2)
+    rpy_prev: jnp.ndarray   # (3,) attitude estimate at the last frame
+    gyro_int: jnp.ndarray   # (3,) body rate integrated since the last frame, rad
+    n_frames: jnp.ndarray   # () frames seen
+    n_on: jnp.ndarray       # () frames inside the altitude gate (camera on)
+    comp_px: jnp.ndarray    # (2,) last rotation compensation, px/frame (diagnostics)
+
+
+def flow_nav_init(rpy0, p: FlowNavParams) -> FlowNavState:
+    z2 = jnp.zeros(2, rpy0.dtype)
+    z = jnp.zeros((), rpy0.dtype)
+    return FlowNavState(flow_x=z2, flow_P=jnp.eye(2, dtype=rpy0.dtype) * p.r_px ** 2, rpy_prev=rpy0,
+                        gyro_int=jnp.zeros(3, rpy0.dtype), n_frames=z, n_on=z, comp_px=z2)
+
+
+def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams):
+    """Image flow (u, v) px that an attitude change alone produces.
+
+    Pitching nose-down by d_theta moves the floor under the camera toward
+    +u (the nose); rolling right-side-down by d_phi moves it toward +v.
+    ``seed``: the paper's u_e = d_theta R_y / F_alpha, v_e = d_phi R_x / F_beta
+    (note its axes are crossed); ``corrected``: each axis's own pixels per
+    radian; ``gyro``: the integrated body rates times the focal length (PX4)."""
+    if p.compensation == "seed":
+        return jnp.stack([d_rpy[1] * p.ppr_seed[0], d_rpy[0] * p.ppr_seed[1]])
+    if p.compensation == "corrected":
+        return jnp.stack([d_rpy[1] * p.ppr_axis[0], d_rpy[0] * p.ppr_axis[1]])
+    return p.f_px * jnp.stack([gyro_int[1], gyro_int[0]])
+
+
+def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
+    """Compensated flow (u, v) px/frame -> CG velocity (x, y) body m/s.
+
+    v = flow * h / (f dt) (the seed leaves this step out); u runs along body
+    +x with the floor moving opposite to the vehicle, v along body -y; then
+    the lever arm omega x r of a camera off the CG is removed."""
+    scale = h_cam_m / (p.f_px * p.frame_dt_s)
+    v_cam = jnp.stack([-flow_c[0] * scale, flow_c[1] * scale])
+    return v_cam - jnp.cross(rate_rps, p.cam_pos_b)[:2]
+
+
+def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
+               p: FlowNavParams):
+    """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
+    Outside the altitude gate, or on a poor frame, the velocity is taken as
+    zero (the seed's camera is off there) and the position is held."""
+    gyro_int = fs.gyro_int + rate_rps * dt_s
+    use = quality >= p.quality_min
+    P_pred = fs.flow_P + jnp.eye(2, dtype=fs.flow_P.dtype) * p.q_px ** 2
+    K = P_pred @ jnp.linalg.inv(P_pred + jnp.eye(2, dtype=P_pred.dtype) * p.r_px ** 2)
+    x_upd = fs.flow_x + K @ (flow_px - fs.flow_x)
+    P_upd = (jnp.eye(2, dtype=K.dtype) - K) @ P_pred
+    x = jnp.where(use, x_upd, fs.flow_x)
+    P = jnp.where(use, P_upd, P_pred)
+    d = rpy - fs.rpy_prev
+    d_rpy = jnp.arctan2(jnp.sin(d), jnp.cos(d))
+    comp = rotation_flow_px(d_rpy, gyro_int, p)
+    h_cam = h_m + p.cam_pos_b[2]
+    v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
+    on = (h_m >= p.gate_h_min_m) & (h_m <= p.gate_h_max_m)
+    good = on & use
+    c, sn = jnp.cos(rpy[2]), jnp.sin(rpy[2])
+    v_w = jnp.stack([c * v_b[0] - sn * v_b[1], sn * v_b[0] + c * v_b[1]])
+    vel_frame = jnp.where(good, v_w, 0.0)
+    fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int),
+                          n_frames=fs.n_frames + 1.0, n_on=fs.n_on + on.astype(fs.n_on.dtype), comp_px=comp)
+    fs = tree_where(frame, fs_new, fs.replace(gyro_int=gyro_int))
+    vel = jnp.where(frame, vel_frame, s.vel_xy_mps)
+    age = jnp.where(frame & good, 0.0, s.age_s + dt_s)
+    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s, age_s=age), fs

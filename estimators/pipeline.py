@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from estimators import altitude, attitude, frames, horizontal
 from estimators.struct import pytree, static
 
-VARIANTS = ("oracle",)
+VARIANTS = ("oracle", "paper")
 
 
 @pytree
@@ -27,12 +27,16 @@ class Measurements:
     sonar_valid: jnp.ndarray     # () bool: new sample, within the driver's range
     vel_xy_mps: jnp.ndarray      # (2,) world ENU (oracle velocity sensor)
     vel_valid: jnp.ndarray       # () bool
+    flow_px: jnp.ndarray         # (2,) flow sensor output, px/frame (u, v), averaged regions
+    flow_quality: jnp.ndarray    # () fraction of regions kept, 0..1
+    flow_valid: jnp.ndarray      # () bool: a new frame's flow arrived
 
 
 @pytree
 class EstimatorParams:
     attitude: attitude.AttitudeParams
     altitude: altitude.AltitudeParams
+    flow: horizontal.FlowNavParams
     dt_s: jnp.ndarray            # () IMU period
     variant: str = static("oracle")
 
@@ -42,6 +46,7 @@ class EstimatorState:
     attitude: attitude.AttitudeState
     altitude: altitude.AltitudeState
     horizontal: horizontal.HorizontalState
+    flow: horizontal.FlowNavState
 
 
 @pytree
@@ -57,10 +62,12 @@ class Estimate:
 
 def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorState:
     """Initial state from the first IMU/mag sample, an initial height and position."""
+    att = attitude.init(m0.accel_mps2, m0.mag, p.attitude)
     return EstimatorState(
-        attitude=attitude.init(m0.accel_mps2, m0.mag, p.attitude),
+        attitude=att,
         altitude=altitude.init(jnp.asarray(h0_m, m0.accel_mps2.dtype), p.altitude),
         horizontal=horizontal.init(pos_xy0_m),
+        flow=horizontal.flow_nav_init(frames.quat_wxyz_to_euler(att.quat_wxyz), p.flow),
     )
 
 
@@ -70,12 +77,17 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     a_world = frames.rotate_body_to_world(att.quat_wxyz, m.accel_mps2)
     alt = altitude.predict(s.altitude, a_world[2] - p.attitude.gravity_mps2, p.dt_s, p.altitude)
     alt = altitude.update(alt, m.sonar_range_m, m.sonar_valid, p.altitude)
+    rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
+    fs = s.flow
     if p.variant == "oracle":
         hor = horizontal.oracle_step(s.horizontal, m.vel_xy_mps, m.vel_valid, p.dt_s)
+    elif p.variant == "paper":
+        hor, fs = horizontal.paper_step(s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate,
+                                        alt.x[0], p.dt_s, p.flow)
     else:  # pragma: no cover - guarded by the scenario schema
         raise ValueError(f"unknown estimator variant {p.variant!r}")
     est = Estimate(
-        quat_wxyz=att.quat_wxyz, rpy_rad=frames.quat_wxyz_to_euler(att.quat_wxyz), rate_rps=rate,
+        quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
         h_m=alt.x[0], h_dot_mps=alt.x[1], vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
     )
-    return EstimatorState(attitude=att, altitude=alt, horizontal=hor), est
+    return EstimatorState(attitude=att, altitude=alt, horizontal=hor, flow=fs), est

@@ -154,7 +154,64 @@ class Oracle(Section):
 
 
 class Estimator(Section):
-    variant: Literal["oracle"] = Field("oracle", description="horizontal estimator in the loop")
+    variant: Literal["oracle", "paper"] = Field("oracle", description="horizontal estimator in the loop")
+    compensation: Literal["seed", "corrected", "gyro"] = Field(
+        "seed", description="rotation compensation of the flow: the paper's formula, per-axis px/rad, or integrated gyro")
+
+
+class Floor(Section):
+    texture: str = Field("gravel", min_length=1, description="checker, noise, white, grass, gravel, brick, or an image path")
+    tile_m: float = F(1.0, gt=0.01, hi=100, unit="m", doc="size of one texture tile on the floor")
+    contrast: float = F(1.0, 0, 10, doc="grey-level contrast about the mean")
+    checker_m: float = F(0.125, gt=0.001, hi=10, unit="m", doc="checker square size")
+    feature_m: float = F(0.1, gt=0.001, hi=10, unit="m", doc="noise base wavelength")
+    texture_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the procedural noise texture")
+
+
+class Blob(Section):
+    start_m: Vec2 = Field(..., description="position at t = 0, world ENU [m]")
+    velocity_mps: Vec2 = Field([0.0, 0.0], description="[m/s]")
+    radius_m: float = F(0.25, gt=0.01, hi=5, unit="m")
+    darkness: float = F(0.7, 0, 1, doc="fraction of light taken at the centre")
+
+
+class Camera(Section):
+    # PX4Flow-class module: MT9V034 global shutter, 752x480, 6 um pixels, 16 mm lens.
+    rate_hz: int = Field(100, ge=1, le=1000, description="frame rate [Hz]")
+    sensor_width_px: int = Field(752, ge=16, le=4096)
+    sensor_height_px: int = Field(480, ge=16, le=4096)
+    binning: int = Field(4, ge=1, le=16, description="pixels binned per axis")
+    pixel_um: float = F(6.0, gt=0.5, hi=50, unit="um", doc="unbinned pixel pitch")
+    focal_mm: float = F(16.0, gt=0.5, hi=100, unit="mm")
+    exposure: float = F(0.5, gt=0, hi=1, doc="fraction of full well at grey level 1")
+    full_well_e: float = F(15850.0, gt=10, hi=1e7, unit="e-", doc="MT9V034: 42 dB peak SNR")
+    read_noise_e: float = F(28.0, 0, 1e4, unit="e-", doc="MT9V034: 55 dB dynamic range")
+    adc_bits: int = Field(8, ge=0, le=16, description="0: no quantisation")
+    flicker_amp: float = F(0.0, 0, 1, doc="relative illumination flicker amplitude")
+    flicker_hz: float = F(100.0, 0, 1000, unit="Hz")
+    blackout: bool = Field(False, description="lens covered (a degradation test)")
+    people: list[Blob] = Field(default_factory=list, description="moving dark blobs on the floor")
+
+    @model_validator(mode="after")
+    def _binning_divides(self):
+        if self.sensor_width_px % self.binning or self.sensor_height_px % self.binning:
+            raise ValueError("binning: must divide sensor_width_px and sensor_height_px")
+        return self
+
+
+class Flow(Section):
+    method: Literal["lk", "sad"] = Field("lk", description="region flow: iterative Lucas-Kanade or SAD block matching")
+    region_px: int = Field(30, ge=8, le=200, description="region size [px]")
+    iters: int = Field(8, ge=1, le=50, description="LK iterations")
+    levels: int = Field(1, ge=1, le=4, description="LK pyramid levels")
+    search_px: int = Field(4, ge=1, le=16, description="SAD search radius [px]")
+    min_eig: float = F(5.0, 0, 1e6, unit="DN^2/px^2", doc="texture threshold per region")
+    max_flow_px: float = F(8.0, gt=0, hi=100, unit="px/frame")
+    lb_mode: Literal["reject", "clip", "off"] = Field("reject", description="Liang-Barsky filter")
+    lb_bounds: Literal["robust", "fixed"] = Field("robust")
+    lb_k: float = F(3.0, gt=0, hi=100, doc="robust bounds: median +- k * 1.4826 * MAD")
+    lb_min_halfwidth_px: float = F(0.3, 0, 100, unit="px")
+    lb_fixed_px: Annotated[list[float], at.Len(4, 4)] = Field([-6.0, 6.0, -6.0, 6.0], description="u_min, u_max, v_min, v_max [px]")
 
 
 class Control(Section):
@@ -210,7 +267,16 @@ class HorizontalLoopGains(Section):
     tilt_max_deg: float = F(..., gt=0, hi=60, unit="deg")
 
 
+class FlowEstimatorGains(Section):
+    q_px: float = F(..., gt=0, hi=100, unit="px/frame", doc="flow KF process noise std per frame")
+    r_px: float = F(..., gt=0, hi=100, unit="px/frame", doc="flow KF measurement noise std")
+    quality_min: float = F(..., 0, 1, doc="flow below this quality is ignored")
+    gate_h_min_m: float = F(..., 0, 20, unit="m", doc="flow used only above this height")
+    gate_h_max_m: float = F(..., 0, 20, unit="m", doc="and below this height")
+
+
 class Gains(Section):
+    flow: FlowEstimatorGains
     attitude_filter: AttitudeFilterGains
     altitude_kf: AltitudeKfGains
     rate_loop: RateLoopGains
@@ -249,6 +315,9 @@ class Scenario(Section):
     sonar: Sonar = Sonar()
     oracle: Oracle = Oracle()
     estimator: Estimator = Estimator()
+    floor: Floor = Floor()
+    camera: Camera = Camera()
+    flow: Flow = Flow()
     control: Control = Control()
     gains: Gains = Field(..., description="loop gains and filter noises (include a gains file)")
     design: Design = Design()
@@ -258,10 +327,15 @@ class Scenario(Section):
     def _consistent(self):
         hz = self.sim.physics_hz
         for key, rate in (("imu.mag_rate_hz", self.imu.mag_rate_hz), ("sonar.rate_hz", self.sonar.rate_hz),
+                          ("camera.rate_hz", self.camera.rate_hz),
                           ("oracle.rate_hz", self.oracle.rate_hz), ("control.attitude_hz", self.control.attitude_hz),
                           ("control.position_hz", self.control.position_hz), ("output.trace_hz", self.output.trace_hz)):
             if rate > hz or hz % rate:
                 raise ValueError(f"{key}: must divide sim.physics_hz={hz} (got {rate})")
+        if self.camera.rate_hz % self.output.trace_hz:
+            raise ValueError(f"output.trace_hz: must divide camera.rate_hz={self.camera.rate_hz} (got {self.output.trace_hz})")
+        if self.gains.flow.gate_h_min_m >= self.gains.flow.gate_h_max_m:
+            raise ValueError("gains.flow.gate_h_min_m: must be below gate_h_max_m")
         if self.flight.hold_start_s >= self.sim.duration_s:
             raise ValueError(f"flight.hold_start_s: must be below sim.duration_s={self.sim.duration_s}")
         bad = [i for i in self.output.trace_rollouts if i >= self.rollouts]

@@ -9,9 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from estimators import altitude, attitude
+from estimators import altitude, attitude, horizontal
+from estimators import flow as est_flow
 from estimators import pipeline as est_pipeline
-from harness import control, sensors, sim, vehicle, wind
+from harness import camera, control, sensors, sim, textures, vehicle, wind
 from harness.config import Scenario
 
 GRAVITY = 9.81
@@ -23,12 +24,43 @@ def static_of(sc: Scenario) -> sim.Static:
         physics_hz=hz, n_steps=int(round(sc.sim.duration_s * hz)),
         every_mag=hz // sc.imu.mag_rate_hz, every_sonar=hz // sc.sonar.rate_hz,
         every_oracle=hz // sc.oracle.rate_hz, every_att=hz // sc.control.attitude_hz,
-        every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz)
+        every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz,
+        every_cam=hz // sc.camera.rate_hz, cam_shape=image_shape(sc), camera=sc.estimator.variant != "oracle")
+
+
+def image_shape(sc: Scenario) -> tuple[int, int]:
+    """(H, W) of the binned image."""
+    c = sc.camera
+    return c.sensor_height_px // c.binning, c.sensor_width_px // c.binning
+
+
+def focal_px(sc: Scenario) -> float:
+    c = sc.camera
+    return c.focal_mm / (c.pixel_um * 1e-3 * c.binning)
 
 
 def shape_key(sc: Scenario) -> tuple:
     """Conditions with equal keys share a compiled batch (and one Params treedef)."""
-    return (static_of(sc), sc.estimator.variant, len(sc.world.boxes), len(sc.disturbance.pulses))
+    f = sc.flow
+    return (static_of(sc), sc.estimator.variant, sc.estimator.compensation, len(sc.world.boxes),
+            len(sc.disturbance.pulses), len(sc.camera.people),
+            (f.method, f.region_px, f.iters, f.levels, f.search_px, f.lb_mode, f.lb_bounds))
+
+
+def texture_key(sc: Scenario) -> tuple:
+    fl = sc.floor
+    return (fl.texture, fl.tile_m, fl.contrast, fl.checker_m, fl.feature_m, fl.texture_seed)
+
+
+def texture_bank(scs: list[Scenario]) -> tuple[jnp.ndarray, list[int]]:
+    """The flat atlas bank of the distinct floor textures, and each scenario's index."""
+    keys: dict[tuple, int] = {}
+    ids = []
+    for sc in scs:
+        ids.append(keys.setdefault(texture_key(sc), len(keys)))
+    atlases = [textures.atlas(textures.make(k[0], k[1], contrast=k[2], checker_m=k[3], feature_m=k[4], seed=k[5]))
+               for k in keys]
+    return jnp.asarray(np.concatenate(atlases)), ids
 
 
 def _mag_ref(incl_deg: float) -> np.ndarray:
@@ -36,7 +68,7 @@ def _mag_ref(incl_deg: float) -> np.ndarray:
     return np.array([0.0, math.cos(i), -math.sin(i)])  # north = +y in ENU, dipping down
 
 
-def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
+def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Params:
     """Numpy leaves of :class:`sim.Params` for one condition (no key, no batch axis)."""
     st = static_of(sc)
     dt = st.dt_s
@@ -50,6 +82,11 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
                                     float(geo.torque_per_thrust_m))
     boxes = sc.world.boxes
     mag_ref = _mag_ref(sc.imu.mag_inclination_deg)
+    cam, fl = sc.camera, sc.flow
+    f_px = focal_px(sc)
+    H_img, W_img = image_shape(sc)
+    fov_a = 2 * math.atan(W_img / 2 / f_px)   # horizontal (along u) field of view, rad
+    fov_b = 2 * math.atan(H_img / 2 / f_px)   # vertical (along v)
     w = wind.params(sc.wind.mean_speed_mps, math.radians(sc.wind.direction_deg), sc.wind.turbulence == "dryden",
                     sc.wind.w20_mps if sc.wind.w20_mps is not None else sc.wind.mean_speed_mps,
                     sc.flight.altitude_setpoint_m, dt)
@@ -82,6 +119,17 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
             top_z_m=f32([b.height_m for b in boxes]), absorption=f32([b.absorption for b in boxes])),
         pulses=f32(np.reshape([[p.start_s, p.duration_s, *p.force_n, *p.torque_nm] for p in sc.disturbance.pulses], (-1, 8))),
         oracle_noise_mps=f32(sc.oracle.velocity_noise_mps),
+        camera=camera.CameraParams(
+            f_px=f32(f_px), texel_m=f32(sc.floor.tile_m / textures.TILE_PX), tex_id=np.asarray(tex_id, np.int32),
+            exposure=f32(cam.exposure), full_well_e=f32(cam.full_well_e), read_noise_e=f32(cam.read_noise_e),
+            adc_levels=f32(2 ** cam.adc_bits - 1 if cam.adc_bits else 0), flicker_amp=f32(cam.flicker_amp),
+            flicker_hz=f32(cam.flicker_hz), blackout=f32(1.0 if cam.blackout else 0.0),
+            blobs=f32(np.reshape([[*b.start_m, *b.velocity_mps, b.radius_m, b.darkness] for b in cam.people], (-1, 6)))),
+        flow=est_flow.FlowParams(
+            min_eig=f32(fl.min_eig), max_flow_px=f32(fl.max_flow_px), lb_k=f32(fl.lb_k),
+            lb_min_halfwidth_px=f32(fl.lb_min_halfwidth_px), lb_fixed=f32(fl.lb_fixed_px), region_px=fl.region_px,
+            method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px, lb_mode=fl.lb_mode,
+            lb_bounds=fl.lb_bounds),
         est=est_pipeline.EstimatorParams(
             attitude=attitude.AttitudeParams(
                 kp=f32(g.attitude_filter.kp), ki=f32(g.attitude_filter.ki), k_mag=f32(g.attitude_filter.k_mag),
@@ -91,6 +139,12 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
                 gate_sigma=f32(g.altitude_kf.gate_sigma), reset_count=f32(g.altitude_kf.reset_count),
                 reset_tol_m=f32(g.altitude_kf.reset_tol_m), accel_input=f32(1.0 if g.altitude_kf.accel_input else 0.0),
                 sonar_offset_m=f32(sc.sonar.mount_offset_m)),
+            flow=horizontal.FlowNavParams(
+                q_px=f32(g.flow.q_px), r_px=f32(g.flow.r_px), quality_min=f32(g.flow.quality_min),
+                gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m), f_px=f32(f_px),
+                ppr_seed=f32([H_img / fov_a, W_img / fov_b]), ppr_axis=f32([W_img / fov_a, H_img / fov_b]),
+                cam_pos_b=f32(geo.camera_pos_b), frame_dt_s=f32(1.0 / cam.rate_hz),
+                compensation=sc.estimator.compensation),
             dt_s=f32(dt), variant=sc.estimator.variant),
         ctrl=control.ControlParams(
             rate_kp=f32(g.rate_loop.kp), rate_ki=f32(g.rate_loop.ki), rate_kd=f32(g.rate_loop.kd),
@@ -110,15 +164,16 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry) -> dict:
     return tree
 
 
-def batch_params(conds: list[tuple[int, Scenario]], rollouts: int, seed: int, geo: vehicle.Geometry) -> sim.Params:
+def batch_params(conds: list[tuple[int, Scenario]], rollouts: int, seed: int, geo: vehicle.Geometry,
+                 tex_ids: list[int] | None = None) -> sim.Params:
     """Stack conditions x rollouts into one Params with a leading batch axis.
 
     conds: [(condition index, scenario)]; rollout r of condition c gets the key
     fold_in(fold_in(key(seed), c), r), independent of how rollouts are batched."""
     trees, keys = [], []
     root = jax.random.key(seed)
-    for ci, sc in conds:
-        t = condition_params(sc, geo)
+    for j, (ci, sc) in enumerate(conds):
+        t = condition_params(sc, geo, tex_ids[j] if tex_ids else 0)
         trees.append(jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (rollouts,) + np.shape(x)), t))
         kc = jax.random.fold_in(root, ci)
         keys.append(jax.vmap(lambda r: jax.random.fold_in(kc, r))(jnp.arange(rollouts)))

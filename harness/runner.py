@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from harness import config, metrics, params, sim
@@ -47,15 +48,23 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
     traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
     for key, members in groups.items():
         eng = engine(key[0])
-        p = params.batch_params([(ci, conds[ci][1]) for ci in members], n, sc.seed, eng.geo)
+        scs = [conds[ci][1] for ci in members]
+        if key[0].camera:
+            bank, tex_ids = params.texture_bank(scs)
+        else:
+            bank, tex_ids = jnp.zeros(1, jnp.float32), [0] * len(scs)
+        p = params.batch_params([(ci, conds[ci][1]) for ci in members], n, sc.seed, eng.geo, tex_ids)
         trace_local = [(j, r) for j in range(len(members)) for r in sc.output.trace_rollouts]
         trace_idx = tuple(j * n + r for j, r in trace_local)
-        state, tr = eng.run(p, trace_idx)
+        state, tr = eng.run(p, bank, trace_idx)
         state = jax.device_get(state)
         cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
         cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
         cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
         cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)
+        n_frames = np.maximum(np.asarray(state.est.flow.n_frames), 1.0)
+        cols["camera_on_frac"] = np.asarray(state.est.flow.n_on) / n_frames if key[0].camera else np.full(len(scs) * n, np.nan)
+        cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if key[0].camera else np.full(len(scs) * n, np.nan)
         for j, ci in enumerate(members):
             for r in range(n):
                 b = j * n + r

@@ -17,10 +17,11 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from estimators import flow as est_flow
 from estimators import frames
 from estimators import pipeline as est_pipeline
 from estimators.struct import pytree, tree_where
-from harness import control, metrics, sensors, vehicle, wind
+from harness import camera, control, metrics, sensors, vehicle, wind
 from harness.vehicle import mjx
 
 
@@ -35,6 +36,9 @@ class Static:
     every_att: int
     every_pos: int
     every_trace: int
+    every_cam: int
+    cam_shape: tuple[int, int]   # (H, W) binned image
+    camera: bool                 # render and compute flow (the flow variants)
 
     @property
     def dt_s(self) -> float:
@@ -63,6 +67,8 @@ class Params:
     boxes: vehicle.Boxes
     pulses: jnp.ndarray          # (n_pulses, 8)
     oracle_noise_mps: jnp.ndarray
+    camera: camera.CameraParams
+    flow: est_flow.FlowParams
     est: est_pipeline.EstimatorParams
     ctrl: control.ControlParams
 
@@ -74,6 +80,9 @@ class Held:
     sonar_range_m: jnp.ndarray
     vel_xy_mps: jnp.ndarray    # (2,)
     accel_w: jnp.ndarray       # (3,) kinematic acceleration over the last tick
+    flow_px: jnp.ndarray       # (2,) the flow sensor's last output, px/frame
+    flow_quality: jnp.ndarray  # ()
+    flow_new: jnp.ndarray      # () bool, until the estimator has taken it
 
 
 @pytree
@@ -99,10 +108,11 @@ class SimState:
     metrics: metrics.Metrics
     n_sonar_valid: jnp.ndarray  # () int32
     n_sonar: jnp.ndarray        # () int32
+    flow_quality_sum: jnp.ndarray  # () over frames
 
 
 # Per-sensor streams: one key each, split from the rollout key at start.
-STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle")
+STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle", "camera")
 
 
 def _keys(key):
@@ -134,7 +144,8 @@ class Engine:
         rng, valid, _ = sensors.sonar_sample(k_son, qpos, geo, p.boxes, p.sonar)
         m0 = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=jnp.array(True),
                                        sonar_range_m=rng, sonar_valid=valid,
-                                       vel_xy_mps=jnp.zeros(2), vel_valid=jnp.array(False))
+                                       vel_xy_mps=jnp.zeros(2), vel_valid=jnp.array(False),
+                                       flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_valid=jnp.array(False))
         h0 = jnp.where(valid, rng + p.est.altitude.sonar_offset_m, 0.0)
         est = est_pipeline.init(m0, h0, p.flight.pos_xy_sp_m * 0.0, p.est)
         _, estimate = est_pipeline.step(est, m0, p.est)
@@ -142,12 +153,29 @@ class Engine:
         z = jnp.zeros((), jnp.float32)
         return SimState(
             data=data, wind_x=wx, wind_w=wind.velocity(wx, p.wind), imu=imu,
-            held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=jnp.zeros(2), accel_w=jnp.zeros(3)),
+            held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=jnp.zeros(2), accel_w=jnp.zeros(3),
+                      flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_new=jnp.array(False)),
             est=est, estimate=estimate, ctrl=control.init(p.ctrl),
             sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad),
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
+            flow_quality_sum=z,
         )
+
+    def frame(self, s: SimState, kf, p: Params, bank):
+        """The camera's frame kf (rendered at the end of its period), (H, W) DN."""
+        st = self.static
+        t = (kf + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
+        key = jax.random.fold_in(_keys(p.key)["camera"], kf)
+        return camera.render(s.data.qpos, t, key, p.camera, bank, p.boxes, self.geo.camera_pos_b, st.cam_shape)
+
+    def camera_update(self, s: SimState, prev, kf, p: Params, bank):
+        """Render frame kf, run the flow sensor against the previous frame and
+        hand its output to the estimator.  Returns (state, frame)."""
+        cur = self.frame(s, kf, p, bank)
+        flow_px, quality, _, _, _ = est_flow.frame_flow(prev, cur, p.flow)
+        held = s.held.replace(flow_px=flow_px, flow_quality=quality, flow_new=jnp.array(True))
+        return s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality), cur
 
     def step(self, s: SimState, k, p: Params) -> SimState:
         """One physics tick of one rollout; k is the (unbatched) tick index."""
@@ -171,7 +199,9 @@ class Engine:
         vel_meas = jnp.where(do_vel, qvel[:2] + p.oracle_noise_mps * jax.random.normal(ks["oracle"], (2,)), s.held.vel_xy_mps)
         meas = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=do_mag,
                                          sonar_range_m=rng, sonar_valid=son_ok & do_son,
-                                         vel_xy_mps=vel_meas, vel_valid=do_vel)
+                                         vel_xy_mps=vel_meas, vel_valid=do_vel,
+                                         flow_px=s.held.flow_px, flow_quality=s.held.flow_quality,
+                                         flow_valid=s.held.flow_new)
 
         # ---- estimation
         est_state, e = est_pipeline.step(s.est, meas, p.est)
@@ -229,39 +259,58 @@ class Engine:
 
         new = SimState(
             data=d_new, wind_x=wind_x, wind_w=wind_w, imu=imu,
-            held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=vel_meas, accel_w=accel_w),
+            held=s.held.replace(mag=mag, sonar_range_m=rng, vel_xy_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False)),
             est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
             n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
-            n_sonar=s.n_sonar + do_son.astype(jnp.int32))
+            n_sonar=s.n_sonar + do_son.astype(jnp.int32), flow_quality_sum=s.flow_quality_sum)
         # A failed rollout is frozen where it failed (its metrics stop too).
         frozen = tree_where(s.status.failed, s, new)
         return frozen.replace(status=tree_where(s.status.failed, s.status, status))
 
     # ------------------------------------------------------------ the batch
-    @functools.partial(jax.jit, static_argnums=(0, 2))
-    def run(self, params: Params, trace_idx: tuple[int, ...] = ()):
-        """Fly a batch. params leaves have a leading axis B.
+    @functools.partial(jax.jit, static_argnums=(0, 3))
+    def run(self, params: Params, bank, trace_idx: tuple[int, ...] = ()):
+        """Fly a batch. params leaves have a leading axis B; bank is the flat
+        texture atlas bank shared by all rollouts (not batched).
 
-        Returns (final SimState (B, ...), traces): traces is a dict of
-        (T, len(trace_idx), ...) arrays sampled every ``every_trace`` ticks,
-        or None when no trace is asked for."""
+        Scans: trace samples > camera frames > physics ticks.  Returns
+        (final SimState (B, ...), traces): traces is a dict of
+        (T, len(trace_idx), ...) arrays, or None when no trace is asked for."""
         st = self.static
         state = jax.vmap(self.init)(params)
         vstep = jax.vmap(self.step, in_axes=(0, None, 0))
+        vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None))
         idx = jnp.asarray(trace_idx, jnp.int32)
+        if st.camera:
+            frame0 = jax.vmap(self.frame, in_axes=(0, None, 0, None))(state, jnp.int32(-1), params, bank)
+        else:
+            frame0 = jnp.zeros((state.n_sonar.shape[0], 0), jnp.float32)
 
-        def inner(s, k):
+        def tick(s, k):
             return vstep(s, k, params), None
 
-        def outer(s, k0):
-            ks = k0 * st.every_trace + jnp.arange(st.every_trace)
-            s, _ = jax.lax.scan(inner, s, ks)
-            return s, (_trace(s, idx, (k0 + 1).astype(jnp.float32) * (st.every_trace * st.dt_s)) if trace_idx else None)
+        def period(carry, kf):  # one camera period of ticks, then the frame
+            s, fr = carry
+            s, _ = jax.lax.scan(tick, s, kf * st.every_cam + jnp.arange(st.every_cam))
+            if st.camera:
+                s, fr = vcam(s, fr, kf, params, bank)
+            return (s, fr), None
 
-        n_outer, rem = divmod(st.n_steps, st.every_trace)
-        state, traces = jax.lax.scan(outer, state, jnp.arange(n_outer))
-        if rem:
-            state, _ = jax.lax.scan(inner, state, n_outer * st.every_trace + jnp.arange(rem))
+        frames_per_trace = st.every_trace // st.every_cam
+        n_frames, rem_ticks = divmod(st.n_steps, st.every_cam)
+        n_outer, rem_frames = divmod(n_frames, frames_per_trace)
+
+        def outer(carry, kt):
+            carry, _ = jax.lax.scan(period, carry, kt * frames_per_trace + jnp.arange(frames_per_trace))
+            t = (kt + 1).astype(jnp.float32) * (st.every_trace * st.dt_s)
+            return carry, (_trace(carry[0], idx, t) if trace_idx else None)
+
+        carry, traces = jax.lax.scan(outer, (state, frame0), jnp.arange(n_outer))
+        if rem_frames:
+            carry, _ = jax.lax.scan(period, carry, n_outer * frames_per_trace + jnp.arange(rem_frames))
+        state = carry[0]
+        if rem_ticks:
+            state, _ = jax.lax.scan(tick, state, n_frames * st.every_cam + jnp.arange(rem_ticks))
         return state, traces
 
 
@@ -276,4 +325,5 @@ def _trace(s: SimState, idx, t):
         "est_vel_xy_mps": g(s.estimate.vel_xy_mps), "est_pos_xy_m": g(s.estimate.pos_xy_m),
         "h_sp_m": g(s.sp.h_m), "thrust_n": g(s.data.act), "sonar_range_m": g(s.held.sonar_range_m),
         "wind_mps": g(s.wind_w), "failed": g(s.status.failed),
+        "flow_px": g(s.held.flow_px), "flow_quality": g(s.held.flow_quality),
     }

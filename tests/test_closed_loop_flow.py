@@ -1,0 +1,69 @@
+"""The seed's flow pipeline closing the horizontal loop (short CPU flights;
+the 64 x 30 s done-when figures are in the README, from `harness run`)."""
+import math
+
+import numpy as np
+import pytest
+
+from harness import config, runner
+from reports import summary
+
+GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+
+BODY = f'''include = ["{GAINS}"]
+name = "flow_loop_test"
+seed = 5
+rollouts = 2
+[sim]
+duration_s = 10.0
+[flight]
+takeoff_at_s = 0.5
+climb_rate_mps = 0.8
+hold_start_s = 5.0
+[estimator]
+variant = "paper"
+compensation = "corrected"
+[[design.cases]]
+name = "gravel"
+set = {{ "floor.texture" = "gravel" }}
+[[design.cases]]
+name = "white"
+set = {{ "floor.texture" = "white" }}
+'''
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    p = tmp_path_factory.mktemp("flow") / "t.toml"
+    p.write_text(BODY)
+    sc, raw = config.load(p)
+    res = runner.run(sc, raw, str(p))
+    per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
+    rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
+    return per, rows
+
+
+def test_flow_closes_the_loop_over_texture(flights):
+    per, rows = flights
+    s = per["gravel"]
+    assert s["n_failed"] == 0
+    assert s["avg_pos_err_m"] < 0.15 and s["max_pos_err_m"] < 0.4
+    assert s["vel_est_rmse_mps"] < 0.05
+    for r in rows["gravel"]:
+        # the gate: camera on from 0.5 m in the climb, so most but not all frames
+        assert 0.7 < r["camera_on_frac"] < 1.0
+        assert r["flow_quality_mean"] > 0.8
+
+
+def test_blank_floor_degrades_without_nan_and_reports_it(flights):
+    per, rows = flights
+    for r in rows["white"]:
+        assert r["flow_quality_mean"] < 0.05           # nothing to track
+        metrics = [r[k] for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "vel_est_rmse_mps")]
+        if r["failed"]:
+            assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
+        else:
+            assert all(math.isfinite(m) for m in metrics)
+    # without flow the velocity is taken as zero: the true drift shows in the
+    # position error, and the velocity estimate error is the drift speed
+    assert per["white"]["vel_est_rmse_mps"] > per["gravel"]["vel_est_rmse_mps"]
