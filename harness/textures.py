@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 TILE_PX = 512
@@ -56,6 +55,7 @@ def _perlin_tileable(n: int, period: int, rng: np.random.Generator) -> np.ndarra
 def make(kind: str, tile_m: float, contrast: float = 1.0, checker_m: float = 0.125,
          feature_m: float = 0.1, seed: int = 0, base_dir: Path | None = None) -> np.ndarray:
     """One tile, float32 (TILE_PX, TILE_PX) in [0, 1]."""
+    import cv2
     n = TILE_PX
     if kind == "checker":
         sq = max(1, int(round(n * checker_m / tile_m)))
@@ -85,6 +85,7 @@ def make(kind: str, tile_m: float, contrast: float = 1.0, checker_m: float = 0.1
 
 def pyramid(tile: np.ndarray) -> list[np.ndarray]:
     """Mip levels of a tile: level l has TILE_PX / 2**l texels a side."""
+    import cv2
     levels = [tile.astype(np.float32)]
     while levels[-1].shape[0] > 1:
         t = levels[-1]

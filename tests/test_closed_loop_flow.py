@@ -64,6 +64,10 @@ def test_blank_floor_degrades_without_nan_and_reports_it(flights):
             assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
         else:
             assert all(math.isfinite(m) for m in metrics)
-    # without flow the velocity is taken as zero: the true drift shows in the
-    # position error, and the velocity estimate error is the drift speed
-    assert per["white"]["vel_est_rmse_mps"] > per["gravel"]["vel_est_rmse_mps"]
+        assert math.isfinite(r["final_pos_err_m"]) and math.isfinite(r["drift_mps"])
+    # Without flow the velocity is taken as zero and the vehicle drifts on
+    # its attitude-estimate error; the drift is reported (and a 10 m excursion
+    # is flagged as a flyaway, not averaged in).
+    drift_white = np.mean([r["drift_mps"] for r in rows["white"]])
+    drift_gravel = np.mean([r["drift_mps"] for r in rows["gravel"]])
+    assert drift_white > 5 * drift_gravel
