@@ -61,11 +61,11 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
         cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
         cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
         # Horizontal drift, also for failed rollouts (frozen where they failed).
-        qpos = np.asarray(state.data.qpos)
+        qpos = np.asarray(state.data.qpos, np.float64)
         sp = np.asarray(p.flight.pos_xy_sp_m)
         t_end = np.where(cols["failed"], cols["t_fail_s"], key[0].n_steps * key[0].dt_s)
         flown = np.maximum(t_end - np.asarray(p.flight.takeoff_at_s), 1e-3)
-        cols["final_pos_err_m"] = np.linalg.norm(qpos[:, :2] - sp, axis=-1)
+        cols["final_pos_err_m"] = np.hypot(qpos[:, 0] - sp[:, 0], qpos[:, 1] - sp[:, 1])
         cols["drift_mps"] = cols["final_pos_err_m"] / flown
         cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
         cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)

@@ -263,8 +263,10 @@ class Engine:
             est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
             n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
             n_sonar=s.n_sonar + do_son.astype(jnp.int32), flow_quality_sum=s.flow_quality_sum)
-        # A failed rollout is frozen where it failed (its metrics stop too).
-        frozen = tree_where(s.status.failed, s, new)
+        # A failed rollout is frozen where it failed (its metrics stop too);
+        # a step that produced non-finite numbers is not taken at all, so the
+        # frozen state stays finite.
+        frozen = tree_where(s.status.failed | ~finite, s, new)
         return frozen.replace(status=tree_where(s.status.failed, s.status, status))
 
     # ------------------------------------------------------------ the batch
