@@ -22,7 +22,7 @@ class AltitudeParams:
     reset_count: jnp.ndarray    # () consistent rejections before re-initialising
     reset_tol_m: jnp.ndarray    # () rejections within this of each other are 'consistent'
     accel_input: jnp.ndarray    # () 1.0: drive prediction with accelerometer; 0.0: CV model
-    sonar_offset_m: jnp.ndarray  # () h = range + offset (sensor below the CG)
+    offset_m: jnp.ndarray      # () h = measurement + offset (sonar: sensor below the CG; baro: CG at rest)
 
 
 @pytree
@@ -55,8 +55,8 @@ def predict(s: AltitudeState, accel_up_mps2, dt_s, p: AltitudeParams) -> Altitud
 
 
 def update(s: AltitudeState, range_m, valid, p: AltitudeParams) -> AltitudeState:
-    """Sonar update (masked by valid)."""
-    z = range_m + p.sonar_offset_m
+    """Height update from a sonar range or a barometric altitude (masked by valid)."""
+    z = range_m + p.offset_m
     R = p.r_sonar_m ** 2
     nu = z - s.x[0]
     S = s.P[0, 0] + R

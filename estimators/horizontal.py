@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from estimators.struct import pytree, static, tree_where
+from estimators.struct import pytree, tree_where
 
 
 @pytree
@@ -48,7 +48,6 @@ class FlowNavParams:
     ppr_axis: jnp.ndarray      # (2,) per image axis (R_x / F_alpha, R_y / F_beta), px/rad
     cam_pos_b: jnp.ndarray     # (3,) camera position from the CG, body FLU, m
     frame_dt_s: jnp.ndarray    # () camera frame period
-    compensation: str = static("seed")
 
 
 @pytree
@@ -69,19 +68,22 @@ def flow_nav_init(rpy0, p: FlowNavParams) -> FlowNavState:
                         gyro_int=jnp.zeros(3, rpy0.dtype), n_frames=z, n_on=z, comp_px=z2)
 
 
-def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams):
+def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams, compensation: str):
     """Image flow (u, v) px that an attitude change alone produces.
 
     Pitching nose-down by d_theta moves the floor under the camera toward
     +u (the nose); rolling right-side-down by d_phi moves it toward +v.
     ``seed``: the paper's u_e = d_theta R_y / F_alpha, v_e = d_phi R_x / F_beta
     (note its axes are crossed); ``corrected``: each axis's own pixels per
-    radian; ``gyro``: the integrated body rates times the focal length (PX4)."""
-    if p.compensation == "seed":
+    radian; ``gyro``: the integrated body rates times the focal length (PX4);
+    ``none``: no compensation (an ablation)."""
+    if compensation == "seed":
         return jnp.stack([d_rpy[1] * p.ppr_seed[0], d_rpy[0] * p.ppr_seed[1]])
-    if p.compensation == "corrected":
+    if compensation == "corrected":
         return jnp.stack([d_rpy[1] * p.ppr_axis[0], d_rpy[0] * p.ppr_axis[1]])
-    return p.f_px * jnp.stack([gyro_int[1], gyro_int[0]])
+    if compensation == "gyro":
+        return p.f_px * jnp.stack([gyro_int[1], gyro_int[0]])
+    return jnp.zeros(2, d_rpy.dtype)
 
 
 def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
@@ -96,10 +98,12 @@ def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
 
 
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
-               p: FlowNavParams):
+               p: FlowNavParams, compensation: str = "seed", flow_kf: bool = True):
     """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
-    Outside the altitude gate, or on a poor frame, the velocity is taken as
-    zero (the seed's camera is off there) and the position is held."""
+    h_m is the height that scales the flow (and gates it).  Outside the
+    altitude gate, or on a poor frame, the velocity is taken as zero (the
+    seed's camera is off there) and the position is held.  flow_kf=False
+    takes the raw flow (an ablation)."""
     gyro_int = fs.gyro_int + rate_rps * dt_s
     use = quality >= p.quality_min
     P_pred = fs.flow_P + jnp.eye(2, dtype=fs.flow_P.dtype) * p.q_px ** 2
@@ -108,9 +112,11 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     P_upd = (jnp.eye(2, dtype=K.dtype) - K) @ P_pred
     x = jnp.where(use, x_upd, fs.flow_x)
     P = jnp.where(use, P_upd, P_pred)
+    if not flow_kf:
+        x = jnp.where(use, flow_px, fs.flow_x)
     d = rpy - fs.rpy_prev
     d_rpy = jnp.arctan2(jnp.sin(d), jnp.cos(d))
-    comp = rotation_flow_px(d_rpy, gyro_int, p)
+    comp = rotation_flow_px(d_rpy, gyro_int, p, compensation)
     h_cam = h_m + p.cam_pos_b[2]
     v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
     on = (h_m >= p.gate_h_min_m) & (h_m <= p.gate_h_max_m)

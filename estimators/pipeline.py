@@ -13,8 +13,8 @@ import jax.numpy as jnp
 
 from estimators import altitude, attitude, frames, horizontal
 from estimators.struct import pytree, static
+from estimators.variants import VARIANTS
 
-VARIANTS = ("oracle", "paper")
 
 
 @pytree
@@ -25,6 +25,8 @@ class Measurements:
     mag_valid: jnp.ndarray       # () bool
     sonar_range_m: jnp.ndarray   # () as reported by the sensor (assumes 20 C)
     sonar_valid: jnp.ndarray     # () bool: new sample, within the driver's range
+    baro_alt_m: jnp.ndarray      # () barometric altitude above the take-off point
+    baro_valid: jnp.ndarray      # () bool
     vel_xy_mps: jnp.ndarray      # (2,) world ENU (oracle velocity sensor)
     vel_valid: jnp.ndarray       # () bool
     flow_px: jnp.ndarray         # (2,) flow sensor output, px/frame (u, v), averaged regions
@@ -36,6 +38,7 @@ class Measurements:
 class EstimatorParams:
     attitude: attitude.AttitudeParams
     altitude: altitude.AltitudeParams
+    baro: altitude.AltitudeParams
     flow: horizontal.FlowNavParams
     dt_s: jnp.ndarray            # () IMU period
     variant: str = static("oracle")
@@ -44,7 +47,8 @@ class EstimatorParams:
 @pytree
 class EstimatorState:
     attitude: attitude.AttitudeState
-    altitude: altitude.AltitudeState
+    altitude: altitude.AltitudeState      # sonar
+    baro: altitude.AltitudeState          # barometer
     horizontal: horizontal.HorizontalState
     flow: horizontal.FlowNavState
 
@@ -66,6 +70,7 @@ def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorStat
     return EstimatorState(
         attitude=att,
         altitude=altitude.init(jnp.asarray(h0_m, m0.accel_mps2.dtype), p.altitude),
+        baro=altitude.init(jnp.asarray(h0_m, m0.accel_mps2.dtype), p.baro),
         horizontal=horizontal.init(pos_xy0_m),
         flow=horizontal.flow_nav_init(frames.quat_wxyz_to_euler(att.quat_wxyz), p.flow),
     )
@@ -75,19 +80,23 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     """One IMU period. Returns (state, Estimate)."""
     att, rate = attitude.step(s.attitude, m.gyro_rps, m.accel_mps2, m.mag, m.mag_valid, p.dt_s, p.attitude)
     a_world = frames.rotate_body_to_world(att.quat_wxyz, m.accel_mps2)
-    alt = altitude.predict(s.altitude, a_world[2] - p.attitude.gravity_mps2, p.dt_s, p.altitude)
+    a_up = a_world[2] - p.attitude.gravity_mps2
+    alt = altitude.predict(s.altitude, a_up, p.dt_s, p.altitude)
     alt = altitude.update(alt, m.sonar_range_m, m.sonar_valid, p.altitude)
+    baro = altitude.predict(s.baro, a_up, p.dt_s, p.baro)
+    baro = altitude.update(baro, m.baro_alt_m, m.baro_valid, p.baro)
+    v = VARIANTS[p.variant]
+    hold = alt if v.hold_source == "sonar" else baro
+    scale = alt if v.scale_source == "sonar" else baro
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
     fs = s.flow
-    if p.variant == "oracle":
+    if v.horizontal == "oracle":
         hor = horizontal.oracle_step(s.horizontal, m.vel_xy_mps, m.vel_valid, p.dt_s)
-    elif p.variant == "paper":
+    else:
         hor, fs = horizontal.paper_step(s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate,
-                                        alt.x[0], p.dt_s, p.flow)
-    else:  # pragma: no cover - guarded by the scenario schema
-        raise ValueError(f"unknown estimator variant {p.variant!r}")
+                                        scale.x[0], p.dt_s, p.flow, compensation=v.compensation, flow_kf=v.flow_kf)
     est = Estimate(
         quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
-        h_m=alt.x[0], h_dot_mps=alt.x[1], vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
+        h_m=hold.x[0], h_dot_mps=hold.x[1], vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
     )
-    return EstimatorState(attitude=att, altitude=alt, horizontal=hor, flow=fs), est
+    return EstimatorState(attitude=att, altitude=alt, baro=baro, horizontal=hor, flow=fs), est

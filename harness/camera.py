@@ -33,6 +33,7 @@ class CameraParams:
     f_px: jnp.ndarray            # () focal length in (binned) pixels
     texel_m: jnp.ndarray         # () texture texel size at mip level 0
     tex_id: jnp.ndarray          # () int32 index into the texture bank
+    pos_b_m: jnp.ndarray         # (3,) camera position from the CG, body FLU
     exposure: jnp.ndarray        # () fraction of full well at grey level 1
     full_well_e: jnp.ndarray     # ()
     read_noise_e: jnp.ndarray    # ()
@@ -83,12 +84,12 @@ def _sample(bank_flat, base, p_xy, lod, texel_m):
     return (1 - w1) * bilinear(l0) + w1 * bilinear(l1)
 
 
-def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, cam_pos_b, shape: tuple[int, int]):
+def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tuple[int, int]):
     """One frame (H, W) float32 DN.  qpos (7,) free joint; bank_flat
     (n_tex * atlas_len,) all textures' atlases; shape (H, W) static."""
     height, width = shape
     R = frames.quat_wxyz_to_rotmat(qpos[3:7])
-    c_w = qpos[:3] + R @ cam_pos_b
+    c_w = qpos[:3] + R @ cp.pos_b_m
     d_c = pixel_rays_cam(width, height, cp.f_px)
     d_w = cam_to_body(d_c) @ R.T                         # (H, W, 3)
     down = -d_w[..., 2]

@@ -17,6 +17,8 @@ from typing import Annotated, Any, Literal
 import annotated_types as at
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from estimators.variants import VARIANTS
+
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
 
@@ -154,9 +156,18 @@ class Oracle(Section):
 
 
 class Estimator(Section):
-    variant: Literal["oracle", "paper"] = Field("oracle", description="horizontal estimator in the loop")
-    compensation: Literal["seed", "corrected", "gyro"] = Field(
-        "seed", description="rotation compensation of the flow: the paper's formula, per-axis px/rad, or integrated gyro")
+    variant: Literal[tuple(VARIANTS)] = Field("oracle", description="a named estimator configuration (estimators/pipeline.py)")
+
+
+class Baro(Section):
+    # MS5611 (Pixhawk's barometer) datasheet: RMS resolution 0.012 mbar at
+    # OSR 4096 = 0.10 m at sea level; 9 ms per conversion (~50 Hz with the
+    # temperature channel).  The slow drift is an assumption (thermal and
+    # airflow effects have no datasheet figure): a Gauss-Markov process.
+    rate_hz: int = Field(50, ge=1, le=500, description="[Hz]")
+    noise_m: float = F(0.10, 0, 100, unit="m", doc="white noise, 1 sigma")
+    drift_sigma_m: float = F(0.3, 0, 100, unit="m", doc="stationary std of the drift (assumption)")
+    drift_tau_s: float = F(20.0, gt=0.1, hi=1e5, unit="s", doc="drift correlation time (assumption)")
 
 
 class Floor(Section):
@@ -190,6 +201,7 @@ class Camera(Section):
     flicker_amp: float = F(0.0, 0, 1, doc="relative illumination flicker amplitude")
     flicker_hz: float = F(100.0, 0, 1000, unit="Hz")
     blackout: bool = Field(False, description="lens covered (a degradation test)")
+    mount_offset_m: Vec3 | None = Field(None, description="camera position from the CG, body FLU (default: the MJCF's, 4 cm below) [m]")
     people: list[Blob] = Field(default_factory=list, description="moving dark blobs on the floor")
 
     @model_validator(mode="after")
@@ -230,7 +242,7 @@ class AttitudeFilterGains(Section):
 
 class AltitudeKfGains(Section):
     accel_psd: float = F(..., gt=0, hi=1e4, unit="m^2/s^3", doc="process noise PSD")
-    r_sonar_m: float = F(..., gt=0, hi=10, unit="m", doc="measurement std")
+    r_sonar_m: float = F(..., gt=0, hi=10, unit="m", doc="measurement std (sonar or baro)")
     gate_sigma: float = F(..., gt=0, hi=1e6, doc="innovation gate (1e6: no gate)")
     reset_count: int = Field(..., ge=1, le=1000, description="consistent rejections before re-initialising")
     reset_tol_m: float = F(..., gt=0, hi=10, unit="m", doc="rejections this close are consistent")
@@ -277,6 +289,7 @@ class FlowEstimatorGains(Section):
 
 class Gains(Section):
     flow: FlowEstimatorGains
+    baro_kf: AltitudeKfGains
     attitude_filter: AttitudeFilterGains
     altitude_kf: AltitudeKfGains
     rate_loop: RateLoopGains
@@ -313,6 +326,7 @@ class Scenario(Section):
     world: World = World()
     imu: Imu = Imu()
     sonar: Sonar = Sonar()
+    baro: Baro = Baro()
     oracle: Oracle = Oracle()
     estimator: Estimator = Estimator()
     floor: Floor = Floor()
@@ -327,7 +341,7 @@ class Scenario(Section):
     def _consistent(self):
         hz = self.sim.physics_hz
         for key, rate in (("imu.mag_rate_hz", self.imu.mag_rate_hz), ("sonar.rate_hz", self.sonar.rate_hz),
-                          ("camera.rate_hz", self.camera.rate_hz),
+                          ("camera.rate_hz", self.camera.rate_hz), ("baro.rate_hz", self.baro.rate_hz),
                           ("oracle.rate_hz", self.oracle.rate_hz), ("control.attitude_hz", self.control.attitude_hz),
                           ("control.position_hz", self.control.position_hz), ("output.trace_hz", self.output.trace_hz)):
             if rate > hz or hz % rate:

@@ -12,6 +12,7 @@ import numpy as np
 from estimators import altitude, attitude, horizontal
 from estimators import flow as est_flow
 from estimators import pipeline as est_pipeline
+from estimators.variants import VARIANTS
 from harness import camera, control, sensors, sim, textures, vehicle, wind
 from harness.config import Scenario
 
@@ -25,7 +26,13 @@ def static_of(sc: Scenario) -> sim.Static:
         every_mag=hz // sc.imu.mag_rate_hz, every_sonar=hz // sc.sonar.rate_hz,
         every_oracle=hz // sc.oracle.rate_hz, every_att=hz // sc.control.attitude_hz,
         every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz,
-        every_cam=hz // sc.camera.rate_hz, cam_shape=image_shape(sc), camera=sc.estimator.variant != "oracle")
+        every_cam=hz // sc.camera.rate_hz, every_baro=hz // sc.baro.rate_hz, cam_shape=image_shape(sc),
+        camera=VARIANTS[sc.estimator.variant].horizontal != "oracle")
+
+
+def rest_height_m(geo: vehicle.Geometry, mass_kg: float) -> float:
+    """CG height of the vehicle standing on its landing gear."""
+    return -float(geo.gear_pos_b[0, 2]) - mass_kg * GRAVITY / (4 * vehicle.GEAR_K_N_PER_M)
 
 
 def image_shape(sc: Scenario) -> tuple[int, int]:
@@ -42,9 +49,14 @@ def focal_px(sc: Scenario) -> float:
 def shape_key(sc: Scenario) -> tuple:
     """Conditions with equal keys share a compiled batch (and one Params treedef)."""
     f = sc.flow
-    return (static_of(sc), sc.estimator.variant, sc.estimator.compensation, len(sc.world.boxes),
+    return (static_of(sc), sc.estimator.variant, len(sc.world.boxes),
             len(sc.disturbance.pulses), len(sc.camera.people),
-            (f.method, f.region_px, f.iters, f.levels, f.search_px, f.lb_mode, f.lb_bounds))
+            (f.method, f.region_px, f.iters, f.levels, f.search_px, lb_mode(sc), f.lb_bounds))
+
+
+def lb_mode(sc: Scenario) -> str:
+    """The flow sensor's Liang-Barsky mode: the scenario's, or off for the ablation."""
+    return sc.flow.lb_mode if VARIANTS[sc.estimator.variant].lb_filter else "off"
 
 
 def texture_key(sc: Scenario) -> tuple:
@@ -84,6 +96,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
     mag_ref = _mag_ref(sc.imu.mag_inclination_deg)
     cam, fl = sc.camera, sc.flow
     f_px = focal_px(sc)
+    cam_pos = cam.mount_offset_m if cam.mount_offset_m is not None else np.asarray(geo.camera_pos_b).tolist()
+    z_rest = float(rest_height_m(geo, mass))
     H_img, W_img = image_shape(sc)
     fov_a = 2 * math.atan(W_img / 2 / f_px)   # horizontal (along u) field of view, rad
     fov_b = 2 * math.atan(H_img / 2 / f_px)   # vertical (along v)
@@ -119,8 +133,11 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             top_z_m=f32([b.height_m for b in boxes]), absorption=f32([b.absorption for b in boxes])),
         pulses=f32(np.reshape([[p.start_s, p.duration_s, *p.force_n, *p.torque_nm] for p in sc.disturbance.pulses], (-1, 8))),
         oracle_noise_mps=f32(sc.oracle.velocity_noise_mps),
+        baro=sensors.BaroParams(noise_m=f32(sc.baro.noise_m), drift_sigma_m=f32(sc.baro.drift_sigma_m),
+                                drift_a=f32(math.exp(-1.0 / (sc.baro.rate_hz * sc.baro.drift_tau_s)))),
         camera=camera.CameraParams(
             f_px=f32(f_px), texel_m=f32(sc.floor.tile_m / textures.TILE_PX), tex_id=np.asarray(tex_id, np.int32),
+            pos_b_m=f32(cam_pos),
             exposure=f32(cam.exposure), full_well_e=f32(cam.full_well_e), read_noise_e=f32(cam.read_noise_e),
             adc_levels=f32(2 ** cam.adc_bits - 1 if cam.adc_bits else 0), flicker_amp=f32(cam.flicker_amp),
             flicker_hz=f32(cam.flicker_hz), blackout=f32(1.0 if cam.blackout else 0.0),
@@ -128,7 +145,7 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
         flow=est_flow.FlowParams(
             min_eig=f32(fl.min_eig), max_flow_px=f32(fl.max_flow_px), lb_k=f32(fl.lb_k),
             lb_min_halfwidth_px=f32(fl.lb_min_halfwidth_px), lb_fixed=f32(fl.lb_fixed_px), region_px=fl.region_px,
-            method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px, lb_mode=fl.lb_mode,
+            method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px, lb_mode=lb_mode(sc),
             lb_bounds=fl.lb_bounds),
         est=est_pipeline.EstimatorParams(
             attitude=attitude.AttitudeParams(
@@ -138,13 +155,17 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
                 accel_psd=f32(g.altitude_kf.accel_psd), r_sonar_m=f32(g.altitude_kf.r_sonar_m),
                 gate_sigma=f32(g.altitude_kf.gate_sigma), reset_count=f32(g.altitude_kf.reset_count),
                 reset_tol_m=f32(g.altitude_kf.reset_tol_m), accel_input=f32(1.0 if g.altitude_kf.accel_input else 0.0),
-                sonar_offset_m=f32(sc.sonar.mount_offset_m)),
+                offset_m=f32(sc.sonar.mount_offset_m)),
             flow=horizontal.FlowNavParams(
                 q_px=f32(g.flow.q_px), r_px=f32(g.flow.r_px), quality_min=f32(g.flow.quality_min),
                 gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m), f_px=f32(f_px),
                 ppr_seed=f32([H_img / fov_a, W_img / fov_b]), ppr_axis=f32([W_img / fov_a, H_img / fov_b]),
-                cam_pos_b=f32(geo.camera_pos_b), frame_dt_s=f32(1.0 / cam.rate_hz),
-                compensation=sc.estimator.compensation),
+                cam_pos_b=f32(cam_pos), frame_dt_s=f32(1.0 / cam.rate_hz)),
+            baro=altitude.AltitudeParams(
+                accel_psd=f32(g.baro_kf.accel_psd), r_sonar_m=f32(g.baro_kf.r_sonar_m),
+                gate_sigma=f32(g.baro_kf.gate_sigma), reset_count=f32(g.baro_kf.reset_count),
+                reset_tol_m=f32(g.baro_kf.reset_tol_m), accel_input=f32(1.0 if g.baro_kf.accel_input else 0.0),
+                offset_m=f32(z_rest)),
             dt_s=f32(dt), variant=sc.estimator.variant),
         ctrl=control.ControlParams(
             rate_kp=f32(g.rate_loop.kp), rate_ki=f32(g.rate_loop.ki), rate_kd=f32(g.rate_loop.kd),

@@ -48,6 +48,20 @@ class SonarParams:
 
 
 @pytree
+class BaroParams:
+    noise_m: jnp.ndarray        # () white noise
+    drift_a: jnp.ndarray        # () Gauss-Markov step factor exp(-dt / tau) at the baro rate
+    drift_sigma_m: jnp.ndarray  # () stationary std
+
+
+def baro_sample(drift, key, z_m, p: BaroParams):
+    """Barometric altitude (m above the take-off point) and the advanced drift."""
+    k1, k2 = jax.random.split(key)
+    drift = p.drift_a * drift + p.drift_sigma_m * jnp.sqrt(1.0 - p.drift_a ** 2) * jax.random.normal(k1, ())
+    return z_m + drift + p.noise_m * jax.random.normal(k2, ()), drift
+
+
+@pytree
 class ImuState:
     gyro_bias_rps: jnp.ndarray   # (3,)
     accel_bias_mps2: jnp.ndarray  # (3,)

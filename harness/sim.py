@@ -37,6 +37,7 @@ class Static:
     every_pos: int
     every_trace: int
     every_cam: int
+    every_baro: int
     cam_shape: tuple[int, int]   # (H, W) binned image
     camera: bool                 # render and compute flow (the flow variants)
 
@@ -67,6 +68,7 @@ class Params:
     boxes: vehicle.Boxes
     pulses: jnp.ndarray          # (n_pulses, 8)
     oracle_noise_mps: jnp.ndarray
+    baro: sensors.BaroParams
     camera: camera.CameraParams
     flow: est_flow.FlowParams
     est: est_pipeline.EstimatorParams
@@ -83,6 +85,8 @@ class Held:
     flow_px: jnp.ndarray       # (2,) the flow sensor's last output, px/frame
     flow_quality: jnp.ndarray  # ()
     flow_new: jnp.ndarray      # () bool, until the estimator has taken it
+    baro_alt_m: jnp.ndarray    # () last barometric altitude
+    baro_drift_m: jnp.ndarray  # () the barometer's slow drift (its state)
 
 
 @pytree
@@ -112,7 +116,7 @@ class SimState:
 
 
 # Per-sensor streams: one key each, split from the rollout key at start.
-STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle", "camera")
+STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle", "camera", "baro")
 
 
 def _keys(key):
@@ -130,23 +134,27 @@ class Engine:
         self.data0 = mjx.make_data(self.mx)
 
     # ------------------------------------------------------------ one rollout
+    def _z0(self, p: Params):
+        """CG height at rest on the landing gear (the take-off point)."""
+        return -self.geo.gear_pos_b[0, 2] - p.vehicle.mass_kg * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
+
     def init(self, p: Params) -> SimState:
         st, geo = self.static, self.geo
         ks = _keys(p.key)
         q0 = frames.euler_to_quat_wxyz(jnp.stack([0.0, 0.0, p.flight.yaw0_rad]))
-        z_rest = -geo.gear_pos_b[0, 2] - p.vehicle.mass_kg * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
-        qpos = jnp.concatenate([jnp.stack([0.0, 0.0, z_rest]), q0])
+        qpos = jnp.concatenate([jnp.stack([0.0, 0.0, self._z0(p)]), q0])
         data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
-        k_imu, k_mag, k_son, k_w, k_b = jax.random.split(ks["init"], 5)
+        k_imu, k_mag, k_son, k_w, k_b, k_b2 = jax.random.split(ks["init"], 6)
         imu = sensors.imu_init(k_b, p.imu)
         imu, gyro, acc = sensors.imu_sample(imu, k_imu, jnp.zeros(3), jnp.zeros(3), q0, st.dt_s, p.imu)
         mag = sensors.mag_sample(k_mag, q0, p.imu)
         rng, valid, _ = sensors.sonar_sample(k_son, qpos, geo, p.boxes, p.sonar)
         m0 = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=jnp.array(True),
                                        sonar_range_m=rng, sonar_valid=valid,
+                                       baro_alt_m=jnp.zeros(()), baro_valid=jnp.array(False),
                                        vel_xy_mps=jnp.zeros(2), vel_valid=jnp.array(False),
                                        flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_valid=jnp.array(False))
-        h0 = jnp.where(valid, rng + p.est.altitude.sonar_offset_m, 0.0)
+        h0 = jnp.where(valid, rng + p.est.altitude.offset_m, p.est.baro.offset_m)
         est = est_pipeline.init(m0, h0, p.flight.pos_xy_sp_m * 0.0, p.est)
         _, estimate = est_pipeline.step(est, m0, p.est)
         wx = wind.init_state(k_w, p.wind)
@@ -154,7 +162,8 @@ class Engine:
         return SimState(
             data=data, wind_x=wx, wind_w=wind.velocity(wx, p.wind), imu=imu,
             held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=jnp.zeros(2), accel_w=jnp.zeros(3),
-                      flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_new=jnp.array(False)),
+                      flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_new=jnp.array(False),
+                      baro_alt_m=jnp.zeros(()), baro_drift_m=p.baro.drift_sigma_m * jax.random.normal(k_b2, ())),
             est=est, estimate=estimate, ctrl=control.init(p.ctrl),
             sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad),
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
@@ -167,7 +176,7 @@ class Engine:
         st = self.static
         t = (kf + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
         key = jax.random.fold_in(_keys(p.key)["camera"], kf)
-        return camera.render(s.data.qpos, t, key, p.camera, bank, p.boxes, self.geo.camera_pos_b, st.cam_shape)
+        return camera.render(s.data.qpos, t, key, p.camera, bank, p.boxes, st.cam_shape)
 
     def camera_update(self, s: SimState, prev, kf, p: Params, bank):
         """Render frame kf, run the flow sensor against the previous frame and
@@ -195,10 +204,15 @@ class Engine:
         rng, son_ok = jax.lax.cond(
             do_son, lambda: sensors.sonar_sample(ks["sonar"], qpos, geo, p.boxes, p.sonar)[:2],
             lambda: (s.held.sonar_range_m, jnp.array(False)))
+        do_baro = k % st.every_baro == 0
+        baro_new, drift_new = sensors.baro_sample(s.held.baro_drift_m, ks["baro"], qpos[2] - self._z0(p), p.baro)
+        baro_alt = jnp.where(do_baro, baro_new, s.held.baro_alt_m)
+        baro_drift = jnp.where(do_baro, drift_new, s.held.baro_drift_m)
         do_vel = k % st.every_oracle == 0
         vel_meas = jnp.where(do_vel, qvel[:2] + p.oracle_noise_mps * jax.random.normal(ks["oracle"], (2,)), s.held.vel_xy_mps)
         meas = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=do_mag,
                                          sonar_range_m=rng, sonar_valid=son_ok & do_son,
+                                         baro_alt_m=baro_alt, baro_valid=do_baro,
                                          vel_xy_mps=vel_meas, vel_valid=do_vel,
                                          flow_px=s.held.flow_px, flow_quality=s.held.flow_quality,
                                          flow_valid=s.held.flow_new)
@@ -259,7 +273,8 @@ class Engine:
 
         new = SimState(
             data=d_new, wind_x=wind_x, wind_w=wind_w, imu=imu,
-            held=s.held.replace(mag=mag, sonar_range_m=rng, vel_xy_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False)),
+            held=s.held.replace(mag=mag, sonar_range_m=rng, vel_xy_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False),
+                                baro_alt_m=baro_alt, baro_drift_m=baro_drift),
             est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
             n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
             n_sonar=s.n_sonar + do_son.astype(jnp.int32), flow_quality_sum=s.flow_quality_sum)

@@ -21,8 +21,9 @@ def cam(**kw):
     base = dict(f_px=F, texel_m=1 / 512, tex_id=0, exposure=1.0, full_well_e=1e30, read_noise_e=0.0, adc_levels=0.0,
                 flicker_amp=0.0, flicker_hz=0.0, blackout=0.0)
     base.update(kw)
-    vals = {k: (jnp.int32(v) if k == "tex_id" else jnp.float32(v)) for k, v in base.items()}
-    return camera.CameraParams(blobs=jnp.asarray(kw.get("blobs", np.zeros((0, 6))), jnp.float32), **{k: v for k, v in vals.items() if k != "blobs"})
+    vals = {k: (jnp.int32(v) if k == "tex_id" else jnp.float32(v)) for k, v in base.items() if k != "blobs"}
+    return camera.CameraParams(blobs=jnp.asarray(kw.get("blobs", np.zeros((0, 6))), jnp.float32),
+                               pos_b_m=jnp.asarray(CAM_B), **vals)
 
 
 def qpos(x, y, z, rpy=(0.0, 0.0, 0.0)):
@@ -30,13 +31,12 @@ def qpos(x, y, z, rpy=(0.0, 0.0, 0.0)):
     return np.concatenate([[x, y, z], q]).astype(np.float32)
 
 
-_render = jax.jit(camera.render, static_argnums=(7,))
+_render = jax.jit(camera.render, static_argnums=(6,))
 
 
 def render(tile, qp, cp=None, boxes=NO_BOXES, t=0.0, key=0):
     bank = jnp.asarray(textures.atlas(tile))
-    return np.asarray(_render(jnp.asarray(qp), jnp.float32(t), jax.random.key(key), cp or cam(), bank, boxes,
-                              jnp.asarray(CAM_B), (H, W)))
+    return np.asarray(_render(jnp.asarray(qp), jnp.float32(t), jax.random.key(key), cp or cam(), bank, boxes, (H, W)))
 
 
 def opencv_render(tile, qp, plane_z=0.0):

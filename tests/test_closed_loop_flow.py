@@ -21,8 +21,7 @@ takeoff_at_s = 0.5
 climb_rate_mps = 0.8
 hold_start_s = 5.0
 [estimator]
-variant = "paper"
-compensation = "corrected"
+variant = "paper_corrected"
 [[design.cases]]
 name = "gravel"
 set = {{ "floor.texture" = "gravel" }}

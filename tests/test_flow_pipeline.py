@@ -18,14 +18,11 @@ DT = 1.0 / SC.camera.rate_hz
 _frame_flow = jax.jit(flow.frame_flow)
 
 
-def nav(mode):
-    return P.est.flow.replace(compensation=mode)
-
-
 def test_scenario_camera_is_the_px4flow_geometry():
     assert params.image_shape(SC) == (H, W)
     assert float(P.est.flow.f_px) == pytest.approx(F, rel=1e-3)
     np.testing.assert_allclose(np.asarray(GEO.camera_pos_b), CAM_B)
+    np.testing.assert_allclose(np.asarray(P.camera.pos_b_m), CAM_B)
 
 
 @pytest.mark.parametrize("kind", ["gravel", "noise", "grass"])
@@ -64,8 +61,8 @@ def test_pure_rotation_is_compensated(axis, capsys):
     raw_v = horizontal.flow_to_body_velocity(mean, jnp.float32(0.96), jnp.zeros(3), P.est.flow)
     out = {}
     for mode in ("seed", "corrected", "gyro"):
-        comp = horizontal.rotation_flow_px(d_rpy, gyro_int, nav(mode))
-        v = horizontal.flow_to_body_velocity(mean - comp, jnp.float32(0.96), rate, nav(mode))
+        comp = horizontal.rotation_flow_px(d_rpy, gyro_int, P.est.flow, mode)
+        v = horizontal.flow_to_body_velocity(mean - comp, jnp.float32(0.96), rate, P.est.flow)
         out[mode] = (np.asarray(mean - comp), np.asarray(v))
     with capsys.disabled():
         print(f"\n{axis} 0.5 deg: raw flow {np.asarray(mean).round(3)} px = {np.asarray(raw_v).round(3)} m/s")

@@ -1,0 +1,33 @@
+"""Named estimator configurations (``estimator.variant``).  No JAX here, so
+the scenario schema can list them without importing the numerics."""
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """A named estimator configuration (compile-time)."""
+    horizontal: str = "flow"        # "oracle" or "flow"
+    compensation: str = "seed"      # "seed", "corrected", "gyro" or "none"
+    flow_kf: bool = True            # the seed's Kalman filter on the raw flow
+    lb_filter: bool = True          # the seed's Liang-Barsky filter (applied by the flow sensor)
+    hold_source: str = "sonar"      # height that the altitude loop holds: "sonar" or "baro"
+    scale_source: str = "sonar"     # height that scales flow to velocity
+
+
+VARIANTS: dict[str, Variant] = {
+    "oracle": Variant(horizontal="oracle"),
+    # the seed's pipeline, and one ablation of each of its parts
+    "paper": Variant(),
+    "paper_no_lb": Variant(lb_filter=False),
+    "paper_no_flow_kf": Variant(flow_kf=False),
+    "paper_no_comp": Variant(compensation="none"),
+    "paper_corrected": Variant(compensation="corrected"),
+    "paper_gyro": Variant(compensation="gyro"),
+    # the seed's baseline row: no sonar, a barometer for the hold and the scale
+    "flow_only": Variant(hold_source="baro", scale_source="baro"),
+    # flow_only with one mechanism removed at a time
+    "flow_only_sonar_scale": Variant(hold_source="baro", scale_source="sonar"),   # no scale error
+    "flow_only_sonar_hold": Variant(hold_source="sonar", scale_source="baro"),    # no noisier altitude loop
+}
