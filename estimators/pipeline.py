@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from estimators import altitude, attitude, frames, horizontal
+from estimators import altitude, attitude, ekf, frames, horizontal
 from estimators.struct import pytree, static
 from estimators.variants import VARIANTS
 
@@ -40,6 +40,7 @@ class EstimatorParams:
     altitude: altitude.AltitudeParams
     baro: altitude.AltitudeParams
     flow: horizontal.FlowNavParams
+    ekf: ekf.EkfParams
     dt_s: jnp.ndarray            # () IMU period
     variant: str = static("oracle")
 
@@ -51,6 +52,7 @@ class EstimatorState:
     baro: altitude.AltitudeState          # barometer
     horizontal: horizontal.HorizontalState
     flow: horizontal.FlowNavState
+    ekf: ekf.EkfState
 
 
 @pytree
@@ -73,6 +75,7 @@ def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorStat
         baro=altitude.init(jnp.asarray(h0_m, m0.accel_mps2.dtype), p.baro),
         horizontal=horizontal.init(pos_xy0_m),
         flow=horizontal.flow_nav_init(frames.quat_wxyz_to_euler(att.quat_wxyz), p.flow),
+        ekf=ekf.init(jnp.asarray(h0_m, m0.accel_mps2.dtype)),
     )
 
 
@@ -86,17 +89,25 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     baro = altitude.predict(s.baro, a_up, p.dt_s, p.baro)
     baro = altitude.update(baro, m.baro_alt_m, m.baro_valid, p.baro)
     v = VARIANTS[p.variant]
-    hold = alt if v.hold_source == "sonar" else baro
-    scale = alt if v.scale_source == "sonar" else baro
+    kf = s.ekf
+    if v.horizontal == "ekf":
+        kf = ekf.predict(kf, att.quat_wxyz, m.accel_mps2, rate, p.dt_s, p.ekf, p.attitude.gravity_mps2)
+        kf = ekf.update_range(kf, m.sonar_range_m, m.sonar_valid, p.ekf)
+        kf = ekf.update_flow(kf, m.flow_px, m.flow_quality, m.flow_valid, att.quat_wxyz, rate, p.flow, p.ekf)
+    src = {"sonar": (alt.x[0], alt.x[1]), "baro": (baro.x[0], baro.x[1]), "ekf": (kf.x[2], kf.x[5])}
+    hold_h, hold_hdot = src[v.hold_source]
+    scale_h = src[v.scale_source][0]
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
     fs = s.flow
     if v.horizontal == "oracle":
         hor = horizontal.oracle_step(s.horizontal, m.vel_xy_mps, m.vel_valid, p.dt_s)
+    elif v.horizontal == "ekf":
+        hor = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2], age_s=s.horizontal.age_s)
     else:
         hor, fs = horizontal.paper_step(s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate,
-                                        scale.x[0], p.dt_s, p.flow, compensation=v.compensation, flow_kf=v.flow_kf)
+                                        scale_h, p.dt_s, p.flow, compensation=v.compensation, flow_kf=v.flow_kf)
     est = Estimate(
         quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
-        h_m=hold.x[0], h_dot_mps=hold.x[1], vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
+        h_m=hold_h, h_dot_mps=hold_hdot, vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
     )
-    return EstimatorState(attitude=att, altitude=alt, baro=baro, horizontal=hor, flow=fs), est
+    return EstimatorState(attitude=att, altitude=alt, baro=baro, horizontal=hor, flow=fs, ekf=kf), est

@@ -8,11 +8,11 @@ import dataclasses
 @dataclasses.dataclass(frozen=True)
 class Variant:
     """A named estimator configuration (compile-time)."""
-    horizontal: str = "flow"        # "oracle" or "flow"
+    horizontal: str = "flow"        # "oracle", "flow" (the seed's chain) or "ekf"
     compensation: str = "seed"      # "seed", "corrected", "gyro" or "none"
     flow_kf: bool = True            # the seed's Kalman filter on the raw flow
     lb_filter: bool = True          # the seed's Liang-Barsky filter (applied by the flow sensor)
-    hold_source: str = "sonar"      # height that the altitude loop holds: "sonar" or "baro"
+    hold_source: str = "sonar"      # height that the altitude loop holds: "sonar", "baro" or "ekf"
     scale_source: str = "sonar"     # height that scales flow to velocity
 
 
@@ -30,4 +30,6 @@ VARIANTS: dict[str, Variant] = {
     # flow_only with one mechanism removed at a time
     "flow_only_sonar_scale": Variant(hold_source="baro", scale_source="sonar"),   # no scale error
     "flow_only_sonar_hold": Variant(hold_source="sonar", scale_source="baro"),    # no noisier altitude loop
+    # joint EKF on IMU + flow + range (PX4 EKF2 / Crazyflie style)
+    "ekf": Variant(horizontal="ekf", hold_source="ekf", scale_source="ekf"),
 }

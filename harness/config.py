@@ -287,8 +287,17 @@ class FlowEstimatorGains(Section):
     gate_h_max_m: float = F(..., 0, 20, unit="m", doc="and below this height")
 
 
+class EkfGains(Section):
+    accel_psd: float = F(..., gt=0, hi=1e4, unit="m^2/s^3", doc="velocity random walk from accelerometer noise and bias")
+    r_range_m: float = F(..., gt=0, hi=10, unit="m")
+    flow_noise_px: float = F(..., gt=0, hi=100, unit="px/frame", doc="flow noise at quality 1")
+    gate_sigma: float = F(..., gt=0, hi=1e6, doc="range innovation gate")
+    gate_chi2_flow: float = F(..., gt=0, hi=1e6, doc="flow gate on the 2-dof normalised innovation")
+
+
 class Gains(Section):
     flow: FlowEstimatorGains
+    ekf: EkfGains
     baro_kf: AltitudeKfGains
     attitude_filter: AttitudeFilterGains
     altitude_kf: AltitudeKfGains

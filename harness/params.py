@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from estimators import altitude, attitude, horizontal
+from estimators import altitude, attitude, ekf, horizontal
 from estimators import flow as est_flow
 from estimators import pipeline as est_pipeline
 from estimators.variants import VARIANTS
@@ -161,6 +161,10 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
                 gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m), f_px=f32(f_px),
                 ppr_seed=f32([H_img / fov_a, W_img / fov_b]), ppr_axis=f32([W_img / fov_a, H_img / fov_b]),
                 cam_pos_b=f32(cam_pos), frame_dt_s=f32(1.0 / cam.rate_hz)),
+            ekf=ekf.EkfParams(
+                accel_psd=f32(g.ekf.accel_psd), r_range_m=f32(g.ekf.r_range_m), flow_noise_px=f32(g.ekf.flow_noise_px),
+                gate_sigma=f32(g.ekf.gate_sigma), gate_chi2_flow=f32(g.ekf.gate_chi2_flow),
+                range_offset_m=f32(sc.sonar.mount_offset_m)),
             baro=altitude.AltitudeParams(
                 accel_psd=f32(g.baro_kf.accel_psd), r_sonar_m=f32(g.baro_kf.r_sonar_m),
                 gate_sigma=f32(g.baro_kf.gate_sigma), reset_count=f32(g.baro_kf.reset_count),
