@@ -104,6 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # a texture file that exists but is not an image
+        from harness.textures import TextureError
+        if not isinstance(e, TextureError):
+            raise
+        print(f"harness: error: floor.texture: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("harness: interrupted", file=sys.stderr)
         return 130

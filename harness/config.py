@@ -178,6 +178,20 @@ class Floor(Section):
     feature_m: float = F(0.1, gt=0.001, hi=10, unit="m", doc="noise base wavelength")
     texture_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the procedural noise texture")
 
+    @model_validator(mode="after")
+    def _texture_exists(self):
+        _check_texture(self.texture)
+        return self
+
+
+TEXTURE_KINDS = ("checker", "noise", "white", "grass", "gravel", "brick")
+
+
+def _check_texture(texture: str) -> None:
+    if texture not in TEXTURE_KINDS and not Path(texture).is_file():
+        raise ValueError(f"floor.texture: {texture!r} is neither a kind ({', '.join(TEXTURE_KINDS)}) "
+                         "nor an image file (paths are relative to the working directory)")
+
 
 class Blob(Section):
     start_m: Vec2 = Field(..., description="position at t = 0, world ENU [m]")

@@ -69,9 +69,10 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
         cols["drift_mps"] = cols["final_pos_err_m"] / flown
         cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
         cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)
-        n_frames = np.maximum(np.asarray(state.est.flow.n_frames), 1.0)
-        cols["camera_on_frac"] = np.asarray(state.est.flow.n_on) / n_frames if key[0].camera else np.full(len(scs) * n, np.nan)
-        cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if key[0].camera else np.full(len(scs) * n, np.nan)
+        n_frames = np.maximum(np.asarray(state.n_frames), 1.0)
+        none = np.full(len(scs) * n, np.nan)
+        cols["camera_on_frac"] = np.asarray(state.n_camera_on) / n_frames if key[0].camera else none
+        cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if key[0].camera else none
         for j, ci in enumerate(members):
             for r in range(n):
                 b = j * n + r

@@ -113,6 +113,8 @@ class SimState:
     n_sonar_valid: jnp.ndarray  # () int32
     n_sonar: jnp.ndarray        # () int32
     flow_quality_sum: jnp.ndarray  # () over frames
+    n_frames: jnp.ndarray          # () frames taken
+    n_camera_on: jnp.ndarray       # () frames with the height estimate inside the flow gate
 
 
 # Per-sensor streams: one key each, split from the rollout key at start.
@@ -168,7 +170,7 @@ class Engine:
             sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad),
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
-            flow_quality_sum=z,
+            flow_quality_sum=z, n_frames=z, n_camera_on=z,
         )
 
     def frame(self, s: SimState, kf, p: Params, bank):
@@ -184,7 +186,11 @@ class Engine:
         cur = self.frame(s, kf, p, bank)
         flow_px, quality, _, _, _ = est_flow.frame_flow(prev, cur, p.flow)
         held = s.held.replace(flow_px=flow_px, flow_quality=quality, flow_new=jnp.array(True))
-        return s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality), cur
+        nav = p.est.flow
+        on = (s.estimate.h_m >= nav.gate_h_min_m) & (s.estimate.h_m <= nav.gate_h_max_m)
+        new = s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality, n_frames=s.n_frames + 1.0,
+                        n_camera_on=s.n_camera_on + on.astype(jnp.float32))
+        return tree_where(s.status.failed, s, new), cur
 
     def step(self, s: SimState, k, p: Params) -> SimState:
         """One physics tick of one rollout; k is the (unbatched) tick index."""
@@ -277,7 +283,8 @@ class Engine:
                                 baro_alt_m=baro_alt, baro_drift_m=baro_drift),
             est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
             n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
-            n_sonar=s.n_sonar + do_son.astype(jnp.int32), flow_quality_sum=s.flow_quality_sum)
+            n_sonar=s.n_sonar + do_son.astype(jnp.int32), flow_quality_sum=s.flow_quality_sum,
+            n_frames=s.n_frames, n_camera_on=s.n_camera_on)
         # A failed rollout is frozen where it failed (its metrics stop too);
         # a step that produced non-finite numbers is not taken at all, so the
         # frozen state stays finite.

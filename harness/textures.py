@@ -22,7 +22,7 @@ import numpy as np
 
 TILE_PX = 512
 N_LEVELS = 10  # 512 .. 1 texel
-KINDS = ("checker", "noise", "white", "grass", "gravel", "brick")
+KINDS = ("checker", "noise", "white", "grass", "gravel", "brick")  # = harness.config.TEXTURE_KINDS
 
 
 class TextureError(Exception):

@@ -70,3 +70,51 @@ def test_blank_floor_degrades_without_nan_and_reports_it(flights):
     drift_white = np.mean([r["drift_mps"] for r in rows["white"]])
     drift_gravel = np.mean([r["drift_mps"] for r in rows["gravel"]])
     assert drift_white > 5 * drift_gravel
+
+
+VARIANTS_BODY = BODY.split("[[design.cases]]")[0].replace('variant = "paper_corrected"', 'variant = "paper"') + '''
+[[design.cases]]
+name = "paper"
+[[design.cases]]
+name = "ekf"
+set = { "estimator.variant" = "ekf" }
+[[design.cases]]
+name = "flow_only"
+set = { "estimator.variant" = "flow_only" }
+'''
+
+
+@pytest.fixture(scope="module")
+def variants(tmp_path_factory):
+    p = tmp_path_factory.mktemp("variants") / "v.toml"
+    p.write_text(VARIANTS_BODY.replace("rollouts = 2", "rollouts = 3"))
+    sc, raw = config.load(p)
+    res = runner.run(sc, raw, str(p))
+    per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
+    rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
+    return per, rows
+
+
+def test_variants_fly_in_one_run_without_nan(variants):
+    per, rows = variants
+    for name, rs in rows.items():
+        assert {r["estimator"] for r in rs} == {name}
+        for r in rs:
+            assert r["failed"] or all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "vel_est_rmse_mps"))
+            assert 0.0 <= r["flow_quality_mean"] <= 1.0 and 0.0 <= r["camera_on_frac"] <= 1.0
+
+
+def test_ekf_estimates_velocity_better_than_the_seed_chain(variants):
+    per, _ = variants
+    assert per["ekf"]["n_failed"] == 0 and per["paper"]["n_failed"] == 0
+    assert per["ekf"]["vel_est_rmse_mps"] < per["paper"]["vel_est_rmse_mps"]
+
+
+def test_flow_only_holds_height_on_the_barometer_worse_than_on_sonar(variants):
+    """The seed's baseline row: without the sonar, the height (barometer,
+    MS5611 noise and an assumed drift) wanders by ~0.1 m instead of ~mm."""
+    per, rows = variants
+    ok = [r for r in rows["flow_only"] if not r["failed"]]
+    assert ok, "every flow_only rollout failed"
+    assert np.mean([r["alt_std_m"] for r in ok]) > 10 * per["paper"]["alt_std_m"]
+    assert np.mean([r["alt_est_rmse_m"] for r in ok]) > 10 * per["paper"]["alt_est_rmse_m"]

@@ -102,3 +102,19 @@ def test_shipped_scenarios_validate(root):
     r = harness("list", cwd=root)
     assert r.returncode == 0 and "invalid" not in r.stdout
     assert "hover" in r.stdout and "smoke" in r.stdout
+
+
+def test_missing_texture_file_is_one_line(tmp_path, root):
+    p = write(tmp_path, '[floor]\ntexture = "no/such/floor.png"\n')
+    r = harness("validate", str(p), cwd=root)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "floor.texture" in r.stderr and "no/such/floor.png" in r.stderr and "gravel" in r.stderr
+
+
+def test_unreadable_texture_file_is_one_line(tmp_path, root):
+    bad = tmp_path / "floor.png"
+    bad.write_text("not an image")
+    p = write(tmp_path, f'[floor]\ntexture = "{bad}"\n[estimator]\nvariant = "paper"\n')
+    r = harness("run", str(p), "--set", "rollouts=1", "--set", "sim.duration_s=0.5", "--set", "flight.hold_start_s=0.1", cwd=root)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "floor.png" in r.stderr and "unreadable" in r.stderr
