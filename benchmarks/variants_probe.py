@@ -9,8 +9,11 @@ import jax, jax.numpy as jnp, numpy as np
 print("devices", jax.devices(), "jax", jax.__version__, flush=True)
 from harness import config, params, runner
 from reports import summary
-bank = jnp.asarray(np.load(".whl/bank_gravel.npy"))
-params.texture_bank = lambda scs: (bank, [0] * len(scs))   # gravel, made on the dev machine (no OpenCV here)
+try:
+    import cv2  # noqa: F401  (textures are made here)
+except ImportError:  # the GPU image has no OpenCV: use the atlas made elsewhere
+    bank = jnp.asarray(np.load(".whl/bank_gravel.npy"))
+    params.texture_bank = lambda scs: (bank, [0] * len(scs))
 keys = ("n_rollouts", "n_failed", "failure_causes", "avg_pos_err_m", "avg_pos_err_m_ci95", "max_pos_err_m", "max_pos_err_m_mean",
         "alt_std_m", "rollpitch_std_deg", "vel_est_rmse_mps", "pos_est_rmse_m", "alt_est_rmse_m")
 for spec in sys.argv[1:]:

@@ -83,6 +83,15 @@ def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams, compensation: str):
     return jnp.zeros(2, d_rpy.dtype)
 
 
+def divergence_flow_px(rpy, vz_mps, h_cam_m, p: FlowNavParams):
+    """Mean region flow (u, v) px/frame that vertical motion alone produces
+    under tilt: the image expands about the nadir, which a tilt moves off the
+    centre of the (centred) region grid by f tan(angle), so the average picks
+    up (f tan(pitch), f tan(roll)) * vz dt / h."""
+    k = p.f_px * vz_mps * p.frame_dt_s / h_cam_m
+    return jnp.stack([jnp.tan(rpy[1]), jnp.tan(rpy[0])]) * k
+
+
 def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
     """Compensated flow (u, v) px/frame -> CG velocity (x, y) body m/s.
 
@@ -95,12 +104,13 @@ def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
 
 
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
-               p: FlowNavParams, compensation: str = "seed", flow_kf: bool = True):
+               p: FlowNavParams, compensation: str = "seed", flow_kf: bool = True, vz_for_divergence=None):
     """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
     h_m is the height that scales the flow (and gates it).  Outside the
     altitude gate, or on a poor frame, the velocity is taken as zero (the
     seed's camera is off there) and the position is held.  flow_kf=False
-    takes the raw flow (an ablation)."""
+    takes the raw flow (an ablation); vz_for_divergence (m/s, up) removes the
+    divergence term of vertical motion under tilt (an ablation)."""
     gyro_int = fs.gyro_int + rate_rps * dt_s
     use = quality >= p.quality_min
     P_pred = fs.flow_P + jnp.eye(2, dtype=fs.flow_P.dtype) * p.q_px ** 2
@@ -115,6 +125,8 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     d_rpy = jnp.arctan2(jnp.sin(d), jnp.cos(d))
     comp = rotation_flow_px(d_rpy, gyro_int, p, compensation)
     h_cam = h_m + p.cam_pos_b[2]
+    if vz_for_divergence is not None:
+        comp = comp + divergence_flow_px(rpy, vz_for_divergence, jnp.maximum(h_cam, 0.05), p)
     v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
     on = (h_m >= p.gate_h_min_m) & (h_m <= p.gate_h_max_m)
     good = on & use

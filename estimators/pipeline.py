@@ -27,7 +27,7 @@ class Measurements:
     sonar_valid: jnp.ndarray     # () bool: new sample, within the driver's range
     baro_alt_m: jnp.ndarray      # () barometric altitude above the take-off point
     baro_valid: jnp.ndarray      # () bool
-    vel_xy_mps: jnp.ndarray      # (2,) world ENU (oracle velocity sensor)
+    vel_mps: jnp.ndarray         # (3,) world ENU (oracle velocity sensor: truth + noise)
     vel_valid: jnp.ndarray       # () bool
     flow_px: jnp.ndarray         # (2,) flow sensor output, px/frame (u, v), averaged regions
     flow_quality: jnp.ndarray    # () fraction of regions kept, 0..1
@@ -100,12 +100,14 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
     fs = s.flow
     if v.horizontal == "oracle":
-        hor = horizontal.oracle_step(s.horizontal, m.vel_xy_mps, m.vel_valid, p.dt_s)
+        hor = horizontal.oracle_step(s.horizontal, m.vel_mps[:2], m.vel_valid, p.dt_s)
     elif v.horizontal == "ekf":
         hor = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2], age_s=s.horizontal.age_s)
     else:
+        vz = m.vel_mps[2] if v.divergence == "oracle" else None
         hor, fs = horizontal.paper_step(s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate,
-                                        scale_h, p.dt_s, p.flow, compensation=v.compensation, flow_kf=v.flow_kf)
+                                        scale_h, p.dt_s, p.flow, compensation=v.compensation, flow_kf=v.flow_kf,
+                                        vz_for_divergence=vz)
     est = Estimate(
         quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
         h_m=hold_h, h_dot_mps=hold_hdot, vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,

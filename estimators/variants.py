@@ -14,6 +14,8 @@ class Variant:
     lb_filter: bool = True          # the seed's Liang-Barsky filter (applied by the flow sensor)
     hold_source: str = "sonar"      # height that the altitude loop holds: "sonar", "baro" or "ekf"
     scale_source: str = "sonar"     # height that scales flow to velocity
+    divergence: str = "kept"        # "oracle": remove the divergence of vertical motion under tilt,
+                                    # using the true vertical velocity (an ablation, not an estimator)
 
 
 VARIANTS: dict[str, Variant] = {
@@ -30,6 +32,7 @@ VARIANTS: dict[str, Variant] = {
     # flow_only with one mechanism removed at a time
     "flow_only_sonar_scale": Variant(hold_source="baro", scale_source="sonar"),   # no scale error
     "flow_only_sonar_hold": Variant(hold_source="sonar", scale_source="baro"),    # no noisier altitude loop
+    "flow_only_no_divergence": Variant(hold_source="baro", scale_source="baro", divergence="oracle"),
     # joint EKF on IMU + flow + range (PX4 EKF2 / Crazyflie style)
     "ekf": Variant(horizontal="ekf", hold_source="ekf", scale_source="ekf"),
 }

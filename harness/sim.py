@@ -80,7 +80,7 @@ class Held:
     """Latest sample of the slower sensors (what a driver would hold)."""
     mag: jnp.ndarray           # (3,)
     sonar_range_m: jnp.ndarray
-    vel_xy_mps: jnp.ndarray    # (2,)
+    vel_mps: jnp.ndarray       # (3,) oracle velocity sample
     accel_w: jnp.ndarray       # (3,) kinematic acceleration over the last tick
     flow_px: jnp.ndarray       # (2,) the flow sensor's last output, px/frame
     flow_quality: jnp.ndarray  # ()
@@ -154,7 +154,7 @@ class Engine:
         m0 = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=jnp.array(True),
                                        sonar_range_m=rng, sonar_valid=valid,
                                        baro_alt_m=jnp.zeros(()), baro_valid=jnp.array(False),
-                                       vel_xy_mps=jnp.zeros(2), vel_valid=jnp.array(False),
+                                       vel_mps=jnp.zeros(3), vel_valid=jnp.array(False),
                                        flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_valid=jnp.array(False))
         h0 = jnp.where(valid, rng + p.est.altitude.offset_m, p.est.baro.offset_m)
         est = est_pipeline.init(m0, h0, p.flight.pos_xy_sp_m * 0.0, p.est)
@@ -163,7 +163,7 @@ class Engine:
         z = jnp.zeros((), jnp.float32)
         return SimState(
             data=data, wind_x=wx, wind_w=wind.velocity(wx, p.wind), imu=imu,
-            held=Held(mag=mag, sonar_range_m=rng, vel_xy_mps=jnp.zeros(2), accel_w=jnp.zeros(3),
+            held=Held(mag=mag, sonar_range_m=rng, vel_mps=jnp.zeros(3), accel_w=jnp.zeros(3),
                       flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_new=jnp.array(False),
                       baro_alt_m=jnp.zeros(()), baro_drift_m=p.baro.drift_sigma_m * jax.random.normal(k_b2, ())),
             est=est, estimate=estimate, ctrl=control.init(p.ctrl),
@@ -215,11 +215,11 @@ class Engine:
         baro_alt = jnp.where(do_baro, baro_new, s.held.baro_alt_m)
         baro_drift = jnp.where(do_baro, drift_new, s.held.baro_drift_m)
         do_vel = k % st.every_oracle == 0
-        vel_meas = jnp.where(do_vel, qvel[:2] + p.oracle_noise_mps * jax.random.normal(ks["oracle"], (2,)), s.held.vel_xy_mps)
+        vel_meas = jnp.where(do_vel, qvel[:3] + p.oracle_noise_mps * jax.random.normal(ks["oracle"], (3,)), s.held.vel_mps)
         meas = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=do_mag,
                                          sonar_range_m=rng, sonar_valid=son_ok & do_son,
                                          baro_alt_m=baro_alt, baro_valid=do_baro,
-                                         vel_xy_mps=vel_meas, vel_valid=do_vel,
+                                         vel_mps=vel_meas, vel_valid=do_vel,
                                          flow_px=s.held.flow_px, flow_quality=s.held.flow_quality,
                                          flow_valid=s.held.flow_new)
 
@@ -279,7 +279,7 @@ class Engine:
 
         new = SimState(
             data=d_new, wind_x=wind_x, wind_w=wind_w, imu=imu,
-            held=s.held.replace(mag=mag, sonar_range_m=rng, vel_xy_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False),
+            held=s.held.replace(mag=mag, sonar_range_m=rng, vel_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False),
                                 baro_alt_m=baro_alt, baro_drift_m=baro_drift),
             est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
             n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),

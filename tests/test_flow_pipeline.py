@@ -80,3 +80,19 @@ def test_pure_rotation_is_compensated(axis, capsys):
         # for roll the seed uses R_x / F_beta on v: it over-compensates
         over = d * (W - H) / (2 * math.atan(H / 2 / F))
         assert seed_res[1] == pytest.approx(-over * 0.96 / (F * DT), rel=0.1)
+
+
+@pytest.mark.parametrize("rpy_deg", [(0.0, 5.0, 0.0), (5.0, 0.0, 0.0), (0.0, -8.0, 40.0)])
+def test_vertical_motion_under_tilt_reads_as_translation(rpy_deg):
+    """Climbing at 0.5 m/s while tilted: the expansion about the nadir, which
+    the tilt moves off the image centre, leaves a mean flow of
+    (f tan(pitch), f tan(roll)) vz dt / h; divergence_flow_px predicts it."""
+    tile = textures.make("gravel", 1.0)
+    rpy = tuple(math.radians(a) for a in rpy_deg)
+    vz = 0.5
+    a = render(tile, qpos(0.0, 0.0, 1.0, rpy))
+    b = render(tile, qpos(0.0, 0.0, 1.0 + vz * DT, rpy))
+    mean, *_ = _frame_flow(jnp.asarray(a), jnp.asarray(b), P.flow)
+    pred = horizontal.divergence_flow_px(jnp.asarray(rpy, jnp.float32), jnp.float32(vz), jnp.float32(0.96), P.est.flow)
+    assert np.abs(np.asarray(pred)).max() > 0.25      # a real effect: ~0.3 px, 0.045 m/s
+    np.testing.assert_allclose(np.asarray(mean), np.asarray(pred), atol=0.02)
