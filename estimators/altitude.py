@@ -17,7 +17,7 @@ from estimators.struct import pytree, tree_where
 @pytree
 class AltitudeParams:
     accel_psd: jnp.ndarray      # () process noise PSD of vertical accel, m^2/s^3
-    r_sonar_m: jnp.ndarray      # () sonar measurement std, m
+    r_m: jnp.ndarray            # () measurement std (sonar or barometer), m
     gate_sigma: jnp.ndarray     # () reject if |innovation| > gate_sigma * sqrt(S)
     reset_count: jnp.ndarray    # () consistent rejections before re-initialising
     reset_tol_m: jnp.ndarray    # () rejections within this of each other are 'consistent'
@@ -57,7 +57,7 @@ def predict(s: AltitudeState, accel_up_mps2, dt_s, p: AltitudeParams) -> Altitud
 def update(s: AltitudeState, range_m, valid, p: AltitudeParams) -> AltitudeState:
     """Height update from a sonar range or a barometric altitude (masked by valid)."""
     z = range_m + p.offset_m
-    R = p.r_sonar_m ** 2
+    R = p.r_m ** 2
     nu = z - s.x[0]
     S = s.P[0, 0] + R
     accept = nu * nu <= (p.gate_sigma ** 2) * S

@@ -256,7 +256,7 @@ class AttitudeFilterGains(Section):
 
 class AltitudeKfGains(Section):
     accel_psd: float = F(..., gt=0, hi=1e4, unit="m^2/s^3", doc="process noise PSD")
-    r_sonar_m: float = F(..., gt=0, hi=10, unit="m", doc="measurement std (sonar or baro)")
+    r_m: float = F(..., gt=0, hi=10, unit="m", doc="measurement std (sonar or baro)")
     gate_sigma: float = F(..., gt=0, hi=1e6, doc="innovation gate (1e6: no gate)")
     reset_count: int = Field(..., ge=1, le=1000, description="consistent rejections before re-initialising")
     reset_tol_m: float = F(..., gt=0, hi=10, unit="m", doc="rejections this close are consistent")

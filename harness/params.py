@@ -80,6 +80,15 @@ def _mag_ref(incl_deg: float) -> np.ndarray:
     return np.array([0.0, math.cos(i), -math.sin(i)])  # north = +y in ENU, dipping down
 
 
+def _altitude_params(kf, offset_m: float) -> altitude.AltitudeParams:
+    """The [h, h_dot] filter's parameters from a gains section (sonar or baro)."""
+    f32 = lambda x: np.asarray(x, np.float32)
+    return altitude.AltitudeParams(
+        accel_psd=f32(kf.accel_psd), r_m=f32(kf.r_m), gate_sigma=f32(kf.gate_sigma),
+        reset_count=f32(kf.reset_count), reset_tol_m=f32(kf.reset_tol_m),
+        accel_input=f32(1.0 if kf.accel_input else 0.0), offset_m=f32(offset_m))
+
+
 def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Params:
     """Numpy leaves of :class:`sim.Params` for one condition (no key, no batch axis)."""
     st = static_of(sc)
@@ -151,11 +160,7 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             attitude=attitude.AttitudeParams(
                 kp=f32(g.attitude_filter.kp), ki=f32(g.attitude_filter.ki), k_mag=f32(g.attitude_filter.k_mag),
                 accel_gate=f32(g.attitude_filter.accel_gate), mag_ref_world=f32(mag_ref), gravity_mps2=f32(GRAVITY)),
-            altitude=altitude.AltitudeParams(
-                accel_psd=f32(g.altitude_kf.accel_psd), r_sonar_m=f32(g.altitude_kf.r_sonar_m),
-                gate_sigma=f32(g.altitude_kf.gate_sigma), reset_count=f32(g.altitude_kf.reset_count),
-                reset_tol_m=f32(g.altitude_kf.reset_tol_m), accel_input=f32(1.0 if g.altitude_kf.accel_input else 0.0),
-                offset_m=f32(sc.sonar.mount_offset_m)),
+            altitude=_altitude_params(g.altitude_kf, sc.sonar.mount_offset_m),
             flow=horizontal.FlowNavParams(
                 q_px=f32(g.flow.q_px), r_px=f32(g.flow.r_px), quality_min=f32(g.flow.quality_min),
                 gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m), f_px=f32(f_px),
@@ -165,11 +170,7 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
                 accel_psd=f32(g.ekf.accel_psd), r_range_m=f32(g.ekf.r_range_m), flow_noise_px=f32(g.ekf.flow_noise_px),
                 gate_sigma=f32(g.ekf.gate_sigma), gate_chi2_flow=f32(g.ekf.gate_chi2_flow),
                 range_offset_m=f32(sc.sonar.mount_offset_m)),
-            baro=altitude.AltitudeParams(
-                accel_psd=f32(g.baro_kf.accel_psd), r_sonar_m=f32(g.baro_kf.r_sonar_m),
-                gate_sigma=f32(g.baro_kf.gate_sigma), reset_count=f32(g.baro_kf.reset_count),
-                reset_tol_m=f32(g.baro_kf.reset_tol_m), accel_input=f32(1.0 if g.baro_kf.accel_input else 0.0),
-                offset_m=f32(z_rest)),
+            baro=_altitude_params(g.baro_kf, z_rest),
             dt_s=f32(dt), variant=sc.estimator.variant),
         ctrl=control.ControlParams(
             rate_kp=f32(g.rate_loop.kp), rate_ki=f32(g.rate_loop.ki), rate_kd=f32(g.rate_loop.kd),

@@ -31,15 +31,19 @@ set = {{ "floor.texture" = "white" }}
 '''
 
 
-@pytest.fixture(scope="module")
-def flights(tmp_path_factory):
-    p = tmp_path_factory.mktemp("flow") / "t.toml"
-    p.write_text(BODY)
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
+def fly(path, body):
+    """Run a scenario text; (summary per case, rows per case)."""
+    path.write_text(body)
+    sc, raw = config.load(path)
+    res = runner.run(sc, raw, str(path))
     per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
     rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
     return per, rows
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    return fly(tmp_path_factory.mktemp("flow") / "t.toml", BODY)
 
 
 def test_flow_closes_the_loop_over_texture(flights):
@@ -86,13 +90,7 @@ set = { "estimator.variant" = "flow_only" }
 
 @pytest.fixture(scope="module")
 def variants(tmp_path_factory):
-    p = tmp_path_factory.mktemp("variants") / "v.toml"
-    p.write_text(VARIANTS_BODY.replace("rollouts = 2", "rollouts = 3"))
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
-    per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
-    rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
-    return per, rows
+    return fly(tmp_path_factory.mktemp("variants") / "v.toml", VARIANTS_BODY.replace("rollouts = 2", "rollouts = 3"))
 
 
 def test_variants_fly_in_one_run_without_nan(variants):

@@ -13,7 +13,7 @@ DT = 0.002
 
 
 def alt_params(**kw):
-    base = dict(accel_psd=0.5, r_sonar_m=R_SONAR, gate_sigma=4.0, reset_count=5.0, reset_tol_m=0.05,
+    base = dict(accel_psd=0.5, r_m=R_SONAR, gate_sigma=4.0, reset_count=5.0, reset_tol_m=0.05,
                 accel_input=0.0, offset_m=0.0)
     base.update(kw)
     return altitude.AltitudeParams(**{k: jnp.float32(v) for k, v in base.items()})
