@@ -56,13 +56,12 @@ class FlowNavState:
     flow_P: jnp.ndarray     # (2, 2)
     rpy_prev: jnp.ndarray   # (3,) attitude estimate at the last frame
     gyro_int: jnp.ndarray   # (3,) body rate integrated since the last frame, rad
-    comp_px: jnp.ndarray    # (2,) last rotation compensation, px/frame (diagnostics)
 
 
 def flow_nav_init(rpy0, p: FlowNavParams) -> FlowNavState:
     z2 = jnp.zeros(2, rpy0.dtype)
     return FlowNavState(flow_x=z2, flow_P=jnp.eye(2, dtype=rpy0.dtype) * p.r_px ** 2, rpy_prev=rpy0,
-                        gyro_int=jnp.zeros(3, rpy0.dtype), comp_px=z2)
+                        gyro_int=jnp.zeros(3, rpy0.dtype))
 
 
 def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams, compensation: str):
@@ -133,7 +132,7 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     c, sn = jnp.cos(rpy[2]), jnp.sin(rpy[2])
     v_w = jnp.stack([c * v_b[0] - sn * v_b[1], sn * v_b[0] + c * v_b[1]])
     vel_frame = jnp.where(good, v_w, 0.0)
-    fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int), comp_px=comp)
+    fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int))
     fs = tree_where(frame, fs_new, fs.replace(gyro_int=gyro_int))
     vel = jnp.where(frame, vel_frame, s.vel_xy_mps)
     age = jnp.where(frame & good, 0.0, s.age_s + dt_s)

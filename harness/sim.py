@@ -2,12 +2,15 @@
 
     step(state, k, params) -> state          (one physics tick, one rollout)
 
-Per tick, in order: sensors (IMU every tick; mag, sonar and oracle velocity
-on their step counters), estimator step, control (rate loop every tick,
-attitude and position loops on counters), wind, external wrench, MJX step,
-failure check, metric accumulation.  Rates use ``lax.cond`` on the scalar
-step counter ``k``; ``k`` is not batched, so under ``vmap`` the conditionals
-stay real branches and the body is the same every tick.
+Per tick, in order: sensors (IMU every tick; mag, sonar, barometer and
+oracle velocity on their step counters), estimator step, control (rate loop
+every tick, attitude and position loops on counters), wind, external wrench,
+MJX step, failure check, metric accumulation.  Rates use ``lax.cond`` or
+masks on the scalar step counter ``k``; ``k`` is not batched, so under
+``vmap`` the conditionals stay real branches and the body is the same every
+tick.  The camera runs between scans of one frame period's ticks
+(``camera_update``): render, flow, and a held measurement that the
+estimator takes on the next tick.
 """
 from __future__ import annotations
 

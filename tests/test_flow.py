@@ -97,3 +97,21 @@ def test_lb_filter_rejects_or_clips_outliers():
     mean = lambda v, k: (np.asarray(v) * np.asarray(k)[:, None]).sum(0) / np.asarray(k).sum()
     assert np.abs(mean(vec, kept) - [-1.5, 0.8]).max() < 0.05
     assert np.abs(mean(vec_o, kept_o) - [-1.5, 0.8]).max() > 0.2
+
+
+def test_liang_barsky_rejects_a_person_walking_through_the_view():
+    """A dark blob crossing the view at 1 m/s (the floor and camera still):
+    the regions it darkens report its motion.  Rejecting them cuts the frame's
+    mean flow error (truth: zero) by more than half; clipping helps less."""
+    from test_camera import cam
+    tile = textures.make("gravel", 1.0)
+    cp = cam(blobs=np.array([[-0.02, 0.01, 1.0, 0.0, 0.03, 0.8]]))
+    a = render(tile, qpos(0.0, 0.0, 1.0), cp, t=0.0)
+    b = render(tile, qpos(0.0, 0.0, 1.0), cp, t=0.01)
+    err = {}
+    for mode in ("off", "reject", "clip"):
+        mean, *_ = _frame_flow(jnp.asarray(a), jnp.asarray(b), FP.replace(lb_mode=mode))
+        err[mode] = float(np.linalg.norm(np.asarray(mean)))
+    assert err["off"] > 0.1
+    assert err["reject"] < 0.5 * err["off"]
+    assert err["clip"] < err["off"]
