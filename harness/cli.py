@@ -40,19 +40,24 @@ def cmd_run(a) -> int:
     sc, raw = config.load(a.scenario, a.set)
     result = runner.run(sc, raw, a.scenario)
     overall, per = _summaries(result)
+    from reports import summary
+    factors = summary.variant_factors(result.rows, result.conditions)
     if a.json:
         obj = dict(overall, scenario=sc.name)
         if len(per) > 1:
             obj["conditions"] = [dict(c) for c in per]
+        if factors:
+            obj["variant_factors"] = factors
         json.dump(obj, sys.stdout, default=float)
         sys.stdout.write("\n")
     else:
-        from reports import summary
         print(f"{sc.name}: {overall['n_rollouts']} rollouts x {sc.sim.duration_s:g} s "
               f"(hold from {sc.flight.hold_start_s:g} s), estimator {sc.estimator.variant}")
         print(summary.text_table(overall, per))
         if overall["n_failed"]:
             print(f"failed: {overall['n_failed']} ({overall['failure_causes']}), excluded from the averages")
+        for line in summary.factor_lines(factors):
+            print(line)
     return 0
 
 
@@ -71,10 +76,13 @@ def cmd_sweep(a) -> int:
     if result.traces:
         rundir.write_traces(out / "traces.npz", result.traces)
     overall, per = _summaries(result)
-    rundir.write_json(out / "summary.json", {"overall": overall, "conditions": per})
+    factors = summary.variant_factors(result.rows, result.conditions)
+    rundir.write_json(out / "summary.json", {"overall": overall, "conditions": per, "variant_factors": factors})
     rundir.write_json(out / "provenance.json", rundir.provenance(sc, started, ended, [str(d) for d in jax.devices()]))
     rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))
     print(summary.text_table(overall, per))
+    for line in summary.factor_lines(factors):
+        print(line)
     print(f"results: {out / 'results' / 'rollouts.parquet'}")
     print(f"report:  {out / 'report.md'}")
     return 0

@@ -111,3 +111,51 @@ def markdown_report(name: str, description: str, overall, per_cond) -> str:
         "", markdown_table(overall, per_cond), "",
         "Position error is horizontal, from the setpoint, over the hold phase, from the true state.",
         "Max pos err is the worst rollout's; std columns pool the within-flight variance of all rollouts.", ""])
+
+
+def variant_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], reference: str = "paper",
+                    metric: str = "avg_pos_err_m", n_resamples: int = 2000) -> list[dict[str, Any]]:
+    """Ratio of each variant's mean `metric` to the reference variant's, for
+    conditions that differ only in the estimator, with a 95% percentile
+    bootstrap interval (scipy.stats.bootstrap, rollouts resampled within each
+    variant; failed rollouts excluded and counted)."""
+    def group_key(ci):
+        return tuple(sorted((k, repr(v)) for k, v in conditions[ci].items() if k not in ("case", "estimator.variant")))
+
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    for r in rows:
+        groups.setdefault(group_key(r["condition"]), {}).setdefault(r["estimator"], []).append(r)
+    out = []
+    for key, by_variant in groups.items():
+        if reference not in by_variant:
+            continue
+        ref = np.array([r[metric] for r in by_variant[reference] if not r["failed"]], np.float64)
+        for name, rs in sorted(by_variant.items()):
+            if name == reference:
+                continue
+            x = np.array([r[metric] for r in rs if not r["failed"]], np.float64)
+            item = {"variant": name, "reference": reference, "metric": metric, "condition": dict((k, v) for k, v in key),
+                    "n": [len(rs), len(by_variant[reference])],
+                    "failed": [sum(r["failed"] for r in rs), sum(r["failed"] for r in by_variant[reference])],
+                    "factor": None, "ci95": None}
+            if x.size and ref.size and ref.mean() > 0:
+                item["factor"] = float(x.mean() / ref.mean())
+                if x.size > 1 and ref.size > 1:
+                    res = stats.bootstrap((x, ref), lambda a, b, axis=-1: a.mean(axis) / b.mean(axis),
+                                          n_resamples=n_resamples, method="percentile", vectorized=True,
+                                          rng=np.random.default_rng(0))
+                    item["ci95"] = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+            out.append(item)
+    return out
+
+
+def factor_lines(factors: list[dict[str, Any]]) -> list[str]:
+    lines = []
+    for f in factors:
+        if f["factor"] is None:
+            continue
+        ci = f" (95% CI {f['ci95'][0]:.2f} to {f['ci95'][1]:.2f})" if f["ci95"] else ""
+        cond = ", ".join(f"{k}={v}" for k, v in f["condition"].items())
+        lines.append(f"{f['variant']} / {f['reference']} {f['metric']}: {f['factor']:.2f}x{ci}; failed "
+                     f"{f['failed'][0]}/{f['n'][0]} vs {f['failed'][1]}/{f['n'][1]}" + (f" [{cond}]" if cond else ""))
+    return lines

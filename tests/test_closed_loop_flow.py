@@ -116,3 +116,22 @@ def test_flow_only_holds_height_on_the_barometer_worse_than_on_sonar(variants):
     assert ok, "every flow_only rollout failed"
     assert np.mean([r["alt_std_m"] for r in ok]) > 10 * per["paper"]["alt_std_m"]
     assert np.mean([r["alt_est_rmse_m"] for r in ok]) > 10 * per["paper"]["alt_est_rmse_m"]
+
+
+def test_run_reports_the_factor_between_variants(tmp_path, root):
+    """`harness run` on a design over variants prints each variant's factor to
+    `paper` (here on 3 short rollouts: the plumbing, not the figure)."""
+    import json
+    import subprocess
+    import sys
+    p = tmp_path / "v.toml"
+    p.write_text(VARIANTS_BODY.replace("rollouts = 2", "rollouts = 3"))
+    r = subprocess.run([sys.executable, "-m", "harness", "run", str(p), "--json"], capture_output=True, text=True,
+                       cwd=root, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    names = {f["variant"]: f for f in out["variant_factors"]}
+    assert set(names) == {"ekf", "flow_only"}
+    for f in names.values():
+        assert f["reference"] == "paper" and f["n"] == [3, 3]
+        assert f["factor"] is None or (f["factor"] > 0 and (f["ci95"] is None or f["ci95"][0] <= f["factor"] <= f["ci95"][1]))
