@@ -142,6 +142,8 @@ class Sonar(Section):
     spike_prob: float = F(0.005, 0, 1, doc="probability per sample of an interference echo")
     dropout_prob: float = F(0.01, 0, 1, doc="probability per sample of no echo")
     mount_offset_m: float = F(0.04, 0, 0.5, unit="m", doc="sensor below the CG, along body -z")
+    outage_start_s: float = F(0.0, 0, 600, unit="s", doc="start of a window with no echo at all")
+    outage_duration_s: float = F(0.0, 0, 600, unit="s", doc="its length (0: none)")
 
     @model_validator(mode="after")
     def _range_order(self):
@@ -552,6 +554,7 @@ def conditions(sc: Scenario, raw: dict, source: str = "scenario") -> list[tuple[
             if case is not None:
                 values["case"] = case.name
                 for k, v in case.set.items():
+                    values[k] = v
                     tree = set_dotted(tree, k, v, source=f"{source}: design.cases[{case.name}]")
             for k, v in zip(grid_keys, combo):
                 values[k] = v

@@ -135,7 +135,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             half_angle_rad=f32(math.radians(sc.sonar.beam_half_angle_deg)), min_range_m=f32(sc.sonar.min_range_m),
             max_range_m=f32(sc.sonar.max_range_m), time_resolution_s=f32(sc.sonar.time_resolution_s),
             timing_jitter_s=f32(sc.sonar.timing_jitter_s), spike_prob=f32(sc.sonar.spike_prob),
-            dropout_prob=f32(sc.sonar.dropout_prob), floor_absorption=f32(sc.world.floor_absorption)),
+            dropout_prob=f32(sc.sonar.dropout_prob), floor_absorption=f32(sc.world.floor_absorption),
+            outage=f32([sc.sonar.outage_start_s, sc.sonar.outage_duration_s])),
         boxes=vehicle.Boxes(
             center_xy_m=f32(np.reshape([b.center_m for b in boxes], (-1, 2))),
             half_xy_m=f32(np.reshape([[s / 2 for s in b.size_m] for b in boxes], (-1, 2))),

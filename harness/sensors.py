@@ -45,6 +45,7 @@ class SonarParams:
     spike_prob: jnp.ndarray
     dropout_prob: jnp.ndarray
     floor_absorption: jnp.ndarray
+    outage: jnp.ndarray          # (2,) start, duration of a window with no echo, s
 
 
 @pytree
@@ -142,7 +143,7 @@ def cone_range(s_w, axis_w, half_angle, boxes: Boxes, floor_absorption):
     return jnp.where(use_box, nearest_box, d_floor), jnp.where(use_box, boxes.absorption[j], floor_absorption)
 
 
-def sonar_sample(key, qpos, geo: Geometry, boxes: Boxes, p: SonarParams):
+def sonar_sample(key, qpos, geo: Geometry, boxes: Boxes, p: SonarParams, t_s=0.0):
     """One ranging. Returns (reported range m, valid bool, true nearest range m).
 
     Time of flight at the true speed of sound, jittered and quantised, is
@@ -159,9 +160,10 @@ def sonar_sample(key, qpos, geo: Geometry, boxes: Boxes, p: SonarParams):
     tof_q = jnp.where(tick > 0, jnp.floor(tof / jnp.where(tick > 0, tick, 1.0)) * tick, tof)
     d_rep = 0.5 * speed_of_sound(p.assumed_temperature_c) * tof_q
     p_echo = (1.0 - p.dropout_prob) * (1.0 - absorb)
-    echo = (jax.random.uniform(k_echo, ()) < p_echo) & jnp.isfinite(d_true)
+    in_outage = (t_s >= p.outage[0]) & (t_s < p.outage[0] + p.outage[1])
+    echo = (jax.random.uniform(k_echo, ()) < p_echo) & jnp.isfinite(d_true) & ~in_outage
     spike = jax.random.uniform(k_spk, ()) < p.spike_prob
     d_spike = p.min_range_m + (p.max_range_m - p.min_range_m) * jax.random.uniform(k_val, ())
     d_out = jnp.where(spike, d_spike, d_rep)
-    valid = (echo | spike) & (d_out >= p.min_range_m) & (d_out <= p.max_range_m)
+    valid = (echo | (spike & ~in_outage)) & (d_out >= p.min_range_m) & (d_out <= p.max_range_m)
     return jnp.where(valid, d_out, p.max_range_m), valid, d_true

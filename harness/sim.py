@@ -211,7 +211,7 @@ class Engine:
         mag = jnp.where(do_mag, sensors.mag_sample(ks["mag"], quat, p.imu), s.held.mag)
         do_son = k % st.every_sonar == 0
         rng, son_ok = jax.lax.cond(
-            do_son, lambda: sensors.sonar_sample(ks["sonar"], qpos, geo, p.boxes, p.sonar)[:2],
+            do_son, lambda: sensors.sonar_sample(ks["sonar"], qpos, geo, p.boxes, p.sonar, t)[:2],
             lambda: (s.held.sonar_range_m, jnp.array(False)))
         do_baro = k % st.every_baro == 0
         baro_new, drift_new = sensors.baro_sample(s.held.baro_drift_m, ks["baro"], qpos[2] - self._z0(p), p.baro)

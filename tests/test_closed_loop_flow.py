@@ -85,6 +85,12 @@ set = { "estimator.variant" = "ekf" }
 [[design.cases]]
 name = "flow_only"
 set = { "estimator.variant" = "flow_only" }
+[[design.cases]]
+name = "paper_blind"
+set = { "estimator.variant" = "paper", "camera.blackout" = true, "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
+[[design.cases]]
+name = "ekf_blind"
+set = { "estimator.variant" = "ekf", "camera.blackout" = true, "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
 '''
 
 
@@ -96,10 +102,28 @@ def variants(tmp_path_factory):
 def test_variants_fly_in_one_run_without_nan(variants):
     per, rows = variants
     for name, rs in rows.items():
-        assert {r["estimator"] for r in rs} == {name}
+        assert {r["estimator"] for r in rs} == {name.replace("_blind", "")}
         for r in rs:
             assert r["failed"] or all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "vel_est_rmse_mps"))
             assert 0.0 <= r["flow_quality_mean"] <= 1.0 and 0.0 <= r["camera_on_frac"] <= 1.0
+
+
+def test_blacked_out_camera_and_silent_sonar_degrade_without_nan(variants):
+    """Lens covered for the whole flight and no echo for 3 s of the hold:
+    quality is zero, the flow chains take no velocity, the height is
+    predicted through the outage; the rollouts either fly on (finite
+    metrics) or are flagged with a cause, never NaN."""
+    per, rows = variants
+    for name in ("paper_blind", "ekf_blind"):
+        for r in rows[name]:
+            assert r["flow_quality_mean"] == 0.0
+            assert math.isfinite(r["final_pos_err_m"]) and math.isfinite(r["drift_mps"])
+            if r["failed"]:
+                assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
+            else:
+                assert r["sonar_valid_frac"] < 0.8             # the 3 s outage happened
+                assert all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "alt_est_rmse_m"))
+                assert r["alt_std_m"] < 0.1
 
 
 def test_ekf_estimates_velocity_better_than_the_seed_chain(variants):

@@ -77,9 +77,9 @@ def test_surface_absorption_is_the_nearest_surfaces():
 def params(**kw):
     base = dict(temperature_c=20.0, assumed_temperature_c=20.0, half_angle_rad=ALPHA, min_range_m=0.02,
                 max_range_m=4.0, time_resolution_s=1.75e-5, timing_jitter_s=0.0, spike_prob=0.0, dropout_prob=0.0,
-                floor_absorption=0.0)
+                floor_absorption=0.0, outage=[0.0, 0.0])
     base.update(kw)
-    return sensors.SonarParams(**{k: jnp.float32(v) for k, v in base.items()})
+    return sensors.SonarParams(**{k: jnp.asarray(v, jnp.float32) for k, v in base.items()})
 
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
@@ -134,6 +134,15 @@ def test_spikes_are_valid_looking_outliers_at_the_stated_rate():
     p_far = 0.1 * (1 - 0.1 / (4.0 - 0.02))  # a spike within 5 cm of the truth is not 'far'
     assert binom_ok(far.sum(), far.size, p_far)
     assert rng.min() >= 0.02 and rng.max() <= 4.0
+
+
+def test_outage_window_has_no_echo_not_even_spikes():
+    p = params(spike_prob=0.5, outage=[1.0, 2.0])
+    qpos = jnp.concatenate([jnp.asarray([0.0, 0.0, 1.04], jnp.float32), jnp.asarray([1.0, 0, 0, 0], jnp.float32)])
+    keys = jax.random.split(jax.random.key(3), 500)
+    f = jax.jit(jax.vmap(lambda k, t: sensors.sonar_sample(k, qpos, GEO, NO_BOXES, p, t)[1], in_axes=(0, None)))
+    assert not np.asarray(f(keys, jnp.float32(1.5))).any()
+    assert np.asarray(f(keys, jnp.float32(3.5))).all()
 
 
 def test_out_of_range_is_invalid():
