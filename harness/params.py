@@ -114,7 +114,7 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
                     sc.wind.w20_mps if sc.wind.w20_mps is not None else sc.wind.mean_speed_mps,
                     sc.flight.altitude_setpoint_m, dt)
     tree = sim.Params(
-        key=None,
+        keys=None,
         flight=sim.FlightParams(
             h_set_m=f32(sc.flight.altitude_setpoint_m), takeoff_at_s=f32(sc.flight.takeoff_at_s),
             climb_rate_mps=f32(sc.flight.climb_rate_mps), hold_start_s=f32(sc.flight.hold_start_s),
@@ -205,4 +205,4 @@ def batch_params(conds: list[tuple[int, Scenario]], rollouts: int, seed: int, ge
         kc = jax.random.fold_in(root, ci)
         keys.append(jax.vmap(lambda r: jax.random.fold_in(kc, r))(jnp.arange(rollouts)))
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, 0)), *trees)
-    return stacked.replace(key=jnp.concatenate(keys, 0))
+    return stacked.replace(keys=jax.vmap(sim.stream_keys)(jnp.concatenate(keys, 0)))

@@ -62,7 +62,7 @@ class FlightParams:
 @pytree
 class Params:
     """Everything one rollout needs; leaves get a leading batch axis."""
-    key: jax.Array
+    keys: jax.Array              # (n_streams,) one key per sensor/disturbance stream (STREAMS)
     flight: FlightParams
     vehicle: vehicle.VehicleParams
     wind: wind.WindParams
@@ -120,12 +120,18 @@ class SimState:
     n_camera_on: jnp.ndarray       # () frames with the height estimate inside the flow gate
 
 
-# Per-sensor streams: one key each, split from the rollout key at start.
+# Per-sensor streams: one key each, split once from the rollout key
+# (params.batch_params); each use folds in the tick or frame index.
 STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle", "camera", "baro")
 
 
-def _keys(key):
-    return dict(zip(STREAMS, jax.random.split(key, len(STREAMS))))
+def stream_keys(key):
+    """(n_streams,) keys of one rollout, in STREAMS order."""
+    return jax.random.split(key, len(STREAMS))
+
+
+def _keys(p: "Params"):
+    return dict(zip(STREAMS, p.keys))
 
 
 class Engine:
@@ -145,7 +151,7 @@ class Engine:
 
     def init(self, p: Params) -> SimState:
         st, geo = self.static, self.geo
-        ks = _keys(p.key)
+        ks = _keys(p)
         q0 = frames.euler_to_quat_wxyz(jnp.stack([0.0, 0.0, p.flight.yaw0_rad]))
         qpos = jnp.concatenate([jnp.stack([0.0, 0.0, self._z0(p)]), q0])
         data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
@@ -180,7 +186,7 @@ class Engine:
         """The camera's frame kf (rendered at the end of its period), (H, W) DN."""
         st = self.static
         t = (kf + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
-        key = jax.random.fold_in(_keys(p.key)["camera"], kf)
+        key = jax.random.fold_in(p.keys[STREAMS.index("camera")], kf)
         return camera.render(s.data.qpos, t, key, p.camera, bank, p.boxes, st.cam_shape)
 
     def camera_update(self, s: SimState, prev, kf, p: Params, bank):
@@ -200,7 +206,7 @@ class Engine:
         st, geo = self.static, self.geo
         dt = st.dt_s
         t = k.astype(jnp.float32) * dt
-        ks = {n: jax.random.fold_in(v, k) for n, v in _keys(p.key).items()}
+        ks = {n: jax.random.fold_in(v, k) for n, v in _keys(p).items()}
         d = s.data
         qpos, qvel = d.qpos, d.qvel
         quat = qpos[3:7]
