@@ -20,19 +20,16 @@ from estimators.struct import pytree, tree_where
 class HorizontalState:
     vel_xy_mps: jnp.ndarray   # (2,) world ENU
     pos_xy_m: jnp.ndarray     # (2,) world ENU, dead-reckoned
-    age_s: jnp.ndarray        # () time since the last valid velocity
 
 
 def init(pos_xy_m) -> HorizontalState:
-    z = jnp.zeros((), pos_xy_m.dtype)
-    return HorizontalState(vel_xy_mps=jnp.zeros(2, pos_xy_m.dtype), pos_xy_m=pos_xy_m, age_s=z)
+    return HorizontalState(vel_xy_mps=jnp.zeros(2, pos_xy_m.dtype), pos_xy_m=pos_xy_m)
 
 
 def oracle_step(s: HorizontalState, vel_xy_meas, valid, dt_s) -> HorizontalState:
     """Take the measured velocity when valid, then integrate over dt_s."""
     vel = jnp.where(valid, vel_xy_meas, s.vel_xy_mps)
-    age = jnp.where(valid, 0.0, s.age_s + dt_s)
-    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s, age_s=age)
+    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s)
 
 
 @pytree
@@ -135,5 +132,4 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int))
     fs = tree_where(frame, fs_new, fs.replace(gyro_int=gyro_int))
     vel = jnp.where(frame, vel_frame, s.vel_xy_mps)
-    age = jnp.where(frame & good, 0.0, s.age_s + dt_s)
-    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s, age_s=age), fs
+    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s), fs

@@ -102,7 +102,7 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     if v.horizontal == "oracle":
         hor = horizontal.oracle_step(s.horizontal, m.vel_mps[:2], m.vel_valid, p.dt_s)
     elif v.horizontal == "ekf":
-        hor = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2], age_s=s.horizontal.age_s)
+        hor = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2])
     else:
         vz = m.vel_mps[2] if v.divergence == "oracle" else None
         hor, fs = horizontal.paper_step(s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate,
