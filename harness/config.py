@@ -116,12 +116,18 @@ class Imu(Section):
     # gyro rate noise 0.005 deg/s/sqrt(Hz), accel 400 ug/sqrt(Hz).
     gyro_noise_density: float = F(8.727e-5, 0, 1, unit="rad/s/sqrt(Hz)", doc="gyro white noise")
     accel_noise_density: float = F(3.924e-3, 0, 10, unit="m/s^2/sqrt(Hz)", doc="accel white noise")
-    # Bias random walk and turn-on bias: the RotorS / PX4 SITL IMU defaults
-    # (Furrer et al., RotorS, 2016; from the ADIS16448 datasheet).
+    # Bias random walks and the gyro's turn-on bias: the RotorS / PX4 SITL IMU
+    # defaults (Furrer et al., RotorS, 2016; from the ADIS16448 datasheet);
+    # the MPU-6000 datasheet gives no bias instability.
     gyro_bias_rw: float = F(3.8785e-5, 0, 1, unit="rad/s^2/sqrt(Hz)", doc="gyro bias random walk")
     accel_bias_rw: float = F(6.0e-3, 0, 10, unit="m/s^3/sqrt(Hz)", doc="accel bias random walk")
     gyro_bias_sigma: float = F(8.7e-3, 0, 1, unit="rad/s", doc="turn-on gyro bias, 1 sigma per axis")
-    accel_bias_sigma: float = F(0.196, 0, 5, unit="m/s^2", doc="turn-on accel bias, 1 sigma per axis")
+    # Accel bias left after the Pixhawk's six-position calibration (which
+    # removes the MPU-6000's +-50 mg initial zero-g tolerance): the zero-g
+    # drift with temperature, +-35 mg over 0-70 C (X, Y), taken over a 10 C
+    # change since calibration: 5 mg = 0.049 m/s^2.  RotorS uses 0.196
+    # (20 mg, the uncalibrated ADIS16448's); README "Findings" flies both.
+    accel_bias_sigma: float = F(0.049, 0, 5, unit="m/s^2", doc="accel bias after calibration, 1 sigma per axis")
     noise_scale: float = F(1.0, 0, 1000, doc="attitude-noise knob: multiplies all IMU white noise")
     # Magnetometer: HMC5883L datasheet, 2 mGauss noise floor in ~0.5 Gauss.
     mag_rate_hz: int = Field(100, ge=1, le=1000, description="magnetometer rate [Hz]")

@@ -191,18 +191,33 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
     return tree
 
 
+def noise_groups(conditions: list[dict]) -> list[int]:
+    """Common-random-number index of each condition: conditions whose values
+    differ only in the estimator (``estimator.*``, ``gains.*``, the case name)
+    fly the same world, so their rollout r draws the same wind, IMU biases and
+    sensor noise streams, and variants are compared on paired flights."""
+    ids: dict[tuple, int] = {}
+    out = []
+    for values in conditions:
+        world = tuple(sorted((k, repr(v)) for k, v in values.items()
+                             if k != "case" and not k.startswith(("estimator.", "gains."))))
+        out.append(ids.setdefault(world, len(ids)))
+    return out
+
+
 def batch_params(conds: list[tuple[int, Scenario]], rollouts: int, seed: int, geo: vehicle.Geometry,
                  tex_ids: list[int] | None = None) -> sim.Params:
     """Stack conditions x rollouts into one Params with a leading batch axis.
 
-    conds: [(condition index, scenario)]; rollout r of condition c gets the key
-    fold_in(fold_in(key(seed), c), r), independent of how rollouts are batched."""
+    conds: [(noise group, scenario)] (see :func:`noise_groups`); rollout r of
+    noise group g gets the key fold_in(fold_in(key(seed), g), r), independent
+    of how rollouts are batched."""
     trees, keys = [], []
     root = jax.random.key(seed)
-    for j, (ci, sc) in enumerate(conds):
+    for j, (gi, sc) in enumerate(conds):
         t = condition_params(sc, geo, tex_ids[j] if tex_ids else 0)
         trees.append(jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (rollouts,) + np.shape(x)), t))
-        kc = jax.random.fold_in(root, ci)
+        kc = jax.random.fold_in(root, gi)
         keys.append(jax.vmap(lambda r: jax.random.fold_in(kc, r))(jnp.arange(rollouts)))
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, 0)), *trees)
     return stacked.replace(keys=jax.vmap(sim.stream_keys)(jnp.concatenate(keys, 0)))

@@ -43,6 +43,7 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
     groups: dict[tuple, list[int]] = {}
     for ci, (_, csc) in enumerate(conds):
         groups.setdefault(params.shape_key(csc), []).append(ci)
+    noise = params.noise_groups([c[0] for c in conds])
     n = sc.rollouts
     rows: list[dict[str, Any]] = []
     traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
@@ -53,7 +54,7 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
             bank, tex_ids = params.texture_bank(scs)
         else:
             bank, tex_ids = jnp.zeros(1, jnp.float32), [0] * len(scs)
-        p = params.batch_params([(ci, conds[ci][1]) for ci in members], n, sc.seed, eng.geo, tex_ids)
+        p = params.batch_params([(noise[ci], conds[ci][1]) for ci in members], n, sc.seed, eng.geo, tex_ids)
         trace_local = [(j, r) for j in range(len(members)) for r in sc.output.trace_rollouts]
         trace_idx = tuple(j * n + r for j, r in trace_local)
         state, tr = eng.run(p, bank, trace_idx)
@@ -76,7 +77,7 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
         for j, ci in enumerate(members):
             for r in range(n):
                 b = j * n + r
-                row = {"condition": ci, "rollout": r, "seed": sc.seed, "estimator": conds[ci][1].estimator.variant}
+                row = {"condition": ci, "noise_group": noise[ci], "rollout": r, "seed": sc.seed, "estimator": conds[ci][1].estimator.variant}
                 row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
                 row.update({k: (v[b].item() if hasattr(v[b], "item") else v[b]) for k, v in cols.items()})
                 rows.append(row)

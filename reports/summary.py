@@ -113,14 +113,24 @@ def markdown_report(name: str, description: str, overall, per_cond) -> str:
         "Max pos err is the worst rollout's; std columns pool the within-flight variance of all rollouts.", ""])
 
 
+def _ratio_of_means(a, b, axis=-1):
+    return np.nanmean(a, axis) / np.nanmean(b, axis)
+
+
 def variant_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], reference: str = "paper",
                     metric: str = "avg_pos_err_m", n_resamples: int = 2000) -> list[dict[str, Any]]:
     """Ratio of each variant's mean `metric` to the reference variant's, for
     conditions that differ only in the estimator, with a 95% percentile
-    bootstrap interval (scipy.stats.bootstrap, rollouts resampled within each
-    variant; failed rollouts excluded and counted)."""
+    bootstrap interval (scipy.stats.bootstrap).  Failed rollouts are excluded
+    from the means and counted.  Where both variants flew the same noise
+    draws (rows' `noise_group` and `rollout` match: common random numbers),
+    the bootstrap resamples the flight pairs (``paired``); otherwise it
+    resamples each variant's rollouts on their own."""
     def group_key(ci):
         return tuple(sorted((k, repr(v)) for k, v in conditions[ci].items() if k not in ("case", "estimator.variant")))
+
+    def flights(rs):
+        return {(r.get("noise_group"), r["rollout"]): (np.nan if r["failed"] else float(r[metric])) for r in rs}
 
     groups: dict[tuple, dict[str, list[dict]]] = {}
     for r in rows:
@@ -129,21 +139,26 @@ def variant_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]
     for key, by_variant in groups.items():
         if reference not in by_variant:
             continue
-        ref = np.array([r[metric] for r in by_variant[reference] if not r["failed"]], np.float64)
+        ref = flights(by_variant[reference])
         for name, rs in sorted(by_variant.items()):
             if name == reference:
                 continue
-            x = np.array([r[metric] for r in rs if not r["failed"]], np.float64)
+            got = flights(rs)
+            paired = None not in {g for g, _ in got} and got.keys() == ref.keys()
+            order = sorted(ref) if paired else None
+            x = np.array([got[k] for k in order] if paired else list(got.values()), np.float64)
+            y = np.array([ref[k] for k in order] if paired else list(ref.values()), np.float64)
             item = {"variant": name, "reference": reference, "metric": metric, "condition": dict((k, v) for k, v in key),
                     "n": [len(rs), len(by_variant[reference])],
                     "failed": [sum(r["failed"] for r in rs), sum(r["failed"] for r in by_variant[reference])],
-                    "factor": None, "ci95": None}
-            if x.size and ref.size and ref.mean() > 0:
-                item["factor"] = float(x.mean() / ref.mean())
-                if x.size > 1 and ref.size > 1:
-                    res = stats.bootstrap((x, ref), lambda a, b, axis=-1: a.mean(axis) / b.mean(axis),
-                                          n_resamples=n_resamples, method="percentile", vectorized=True,
-                                          rng=np.random.default_rng(0))
+                    "paired": paired, "factor": None, "ci95": None}
+            nx, ny = np.isfinite(x).sum(), np.isfinite(y).sum()
+            if nx and ny and np.nanmean(y) > 0:
+                item["factor"] = float(_ratio_of_means(x, y))
+                if nx > 1 and ny > 1:
+                    data = (x, y) if paired else (x[np.isfinite(x)], y[np.isfinite(y)])
+                    res = stats.bootstrap(data, _ratio_of_means, paired=paired, n_resamples=n_resamples,
+                                          method="percentile", vectorized=True, rng=np.random.default_rng(0))
                     item["ci95"] = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
             out.append(item)
     return out
@@ -156,6 +171,7 @@ def factor_lines(factors: list[dict[str, Any]]) -> list[str]:
             continue
         ci = f" (95% CI {f['ci95'][0]:.2f} to {f['ci95'][1]:.2f})" if f["ci95"] else ""
         cond = ", ".join(f"{k}={v}" for k, v in f["condition"].items())
+        ci = ci and (ci[:-1] + ", paired)" if f.get("paired") else ci)
         lines.append(f"{f['variant']} / {f['reference']} {f['metric']}: {f['factor']:.2f}x{ci}; failed "
                      f"{f['failed'][0]}/{f['n'][0]} vs {f['failed'][1]}/{f['n'][1]}" + (f" [{cond}]" if cond else ""))
     return lines

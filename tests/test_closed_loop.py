@@ -63,6 +63,9 @@ set = { "gains.altitude_kf.accel_input" = true }
 name = "imu_noise_x10"
 set = { "imu.noise_scale" = 10.0 }
 [[design.cases]]
+name = "baseline_gain_restated"
+set = { "gains.horizontal_loop.kp_pos" = 0.95 }
+[[design.cases]]
 name = "wind3_body_drag_only"
 set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "vehicle.rotor_drag_coeff" = 0.0 }
 """
@@ -124,6 +127,20 @@ def test_a_rollout_does_not_depend_on_its_batch(cases, tmp_path):
             assert a[k] == pytest.approx(b[k], rel=2e-3), k
 
 
+def test_conditions_that_differ_only_in_the_estimator_fly_the_same_draws(cases):
+    """Common random numbers: a case that only restates a gain (the default
+    kp_pos) is the same world as the baseline, so rollout r draws the same
+    IMU biases and noise and flies the same flight; the windy case does not."""
+    *_, by = cases
+    base, again, wind = by["baseline"][0], by["baseline_gain_restated"][0], by["wind3"][0]
+    assert {r["noise_group"] for r in base} == {r["noise_group"] for r in again} != {r["noise_group"] for r in wind}
+    for a, b in zip(base, again):
+        for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "att_est_rmse_deg"):
+            assert a[k] == pytest.approx(b[k], rel=1e-6), k
+    # and different rollouts of one condition are different flights
+    assert len({round(r["att_est_rmse_deg"], 6) for r in base}) == len(base)
+
+
 def test_spikes_are_rejected_by_the_gate(cases):
     *_, by = cases
     base, spk, nog = by["baseline"][1], by["spikes"][1], by["spikes_no_gate"][1]
@@ -157,7 +174,7 @@ def test_accelerometer_driven_altitude_filter_flies(cases):
 def test_attitude_noise_knob_raises_attitude_error(cases):
     """imu.noise_scale multiplies the IMU white noise: the flight's roll/pitch
     jitter grows with it.  (The attitude-estimate RMSE is dominated by the
-    accelerometer's turn-on bias, ~1 deg per 0.2 m/s^2, which the knob leaves
+    accelerometer's bias, ~0.3 deg per 0.05 m/s^2, which the knob leaves
     alone, so it is not the quantity to compare.)"""
     *_, by = cases
     lo, hi = by["baseline"][1], by["imu_noise_x10"][1]

@@ -5,9 +5,10 @@ import pytest
 from reports import summary
 
 
-def rows_for(variant, values, cond, failed=()):
+def rows_for(variant, values, cond, failed=(), noise_group=None):
     return [{"condition": cond, "estimator": variant, "avg_pos_err_m": float(v), "failed": i in failed,
-             "failure_cause": "flyaway" if i in failed else ""} for i, v in enumerate(values)]
+             "failure_cause": "flyaway" if i in failed else "", "rollout": i,
+             **({} if noise_group is None else {"noise_group": noise_group})} for i, v in enumerate(values)]
 
 
 def test_variant_factor_and_its_bootstrap_interval():
@@ -43,3 +44,36 @@ def test_summary_excludes_failed_rollouts():
     s = summary.summarize(rows)
     assert s["n_failed"] == 1 and s["failure_causes"] == {"flyaway": 1}
     assert s["avg_pos_err_m"] == pytest.approx(0.2)
+
+
+def test_paired_flights_narrow_the_factor_interval():
+    """Flights differ from each other far more than the variants differ on one
+    flight (ratio 2 +- 2%): resampling pairs gives a tight interval around 2,
+    resampling each variant alone a wide one.  A failed flight leaves only its
+    own variant's mean."""
+    rng = np.random.default_rng(2)
+    ref = np.exp(rng.normal(np.log(0.1), 0.6, 128))
+    x = 2.0 * ref * (1 + 0.02 * rng.standard_normal(128))
+    conds = [{"estimator.variant": "paper"}, {"estimator.variant": "flow_only"}]
+    paired = summary.variant_factors(rows_for("paper", ref, 0, noise_group=0)
+                                     + rows_for("flow_only", x, 1, noise_group=0), conds)[0]
+    alone = summary.variant_factors(rows_for("paper", ref, 0) + rows_for("flow_only", x, 1), conds)[0]
+    assert paired["paired"] and not alone["paired"]
+    failed = summary.variant_factors(rows_for("paper", ref, 0, noise_group=0)
+                                     + rows_for("flow_only", x, 1, failed={5}, noise_group=0), conds)[0]
+    keep = np.arange(128) != 5
+    assert failed["paired"] and failed["factor"] == pytest.approx(x[keep].mean() / ref.mean())
+    lo, hi = paired["ci95"]
+    assert lo < 2.0 < hi and hi - lo < 0.02
+    lo_a, hi_a = alone["ci95"]
+    assert lo_a < 2.0 < hi_a and hi_a - lo_a > 10 * (hi - lo)
+    assert "paired" in summary.factor_lines([paired])[0]
+
+
+def test_noise_groups_share_draws_across_estimators_only():
+    from harness import params
+    conds = [{"case": "a", "estimator.variant": "paper", "wind.mean_speed_mps": 0.0},
+             {"case": "b", "estimator.variant": "flow_only", "wind.mean_speed_mps": 0.0},
+             {"case": "c", "gains.flow.q_px": 1.0, "wind.mean_speed_mps": 0.0},
+             {"case": "d", "estimator.variant": "paper", "wind.mean_speed_mps": 3.0}]
+    assert params.noise_groups(conds) == [0, 0, 0, 1]
