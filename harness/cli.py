@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import sys
 from pathlib import Path
@@ -21,6 +20,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("scenario")
     s.add_argument("--out", type=Path, default=None, metavar="RUN_DIR")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--ray", default=None, metavar="ADDRESS", help="send batches to a Ray cluster ('local' starts one here)")
+    s.add_argument("--batch-rollouts", type=int, default=None, metavar="N",
+                   help="rollouts per batch (default: 256 on a CPU, sized to memory on an accelerator)")
     v = sub.add_parser("validate", help="check a scenario file without running it")
     v.add_argument("scenario")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -62,29 +64,24 @@ def cmd_run(a) -> int:
 
 
 def cmd_sweep(a) -> int:
-    import jax
-    from harness import rundir, runner
+    from harness import sweep
     from reports import summary
     sc, raw = config.load(a.scenario, a.set)
-    out = a.out or rundir.default_dir(sc)
-    (out / "results").mkdir(parents=True, exist_ok=True)
-    rundir.write_text(out / "scenario.resolved.toml", rundir.resolved_toml(sc))
-    started = dt.datetime.now(dt.timezone.utc)
-    result = runner.run(sc, raw, a.scenario)
-    ended = dt.datetime.now(dt.timezone.utc)
-    rundir.write_rows(out / "results" / "rollouts.parquet", result.rows)
-    if result.traces:
-        rundir.write_traces(out / "traces.npz", result.traces)
-    overall, per = _summaries(result)
-    factors = summary.variant_factors(result.rows, result.conditions)
-    rundir.write_json(out / "summary.json", {"overall": overall, "conditions": per, "variant_factors": factors})
-    rundir.write_json(out / "provenance.json", rundir.provenance(sc, started, ended, [str(d) for d in jax.devices()]))
-    rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))
+    if a.batch_rollouts is not None and a.batch_rollouts < 1:
+        raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
+    backend = sweep.local_backend
+    if a.ray:
+        from harness import ray_backend
+        backend = ray_backend.backend(a.ray)
+    res = sweep.sweep(sc, raw, a.scenario, a.out, a.batch_rollouts, backend)
+    overall = summary.summarize(res.result.rows)
+    per = summary.by_condition(res.result.rows, res.result.conditions)
     print(summary.text_table(overall, per))
-    for line in summary.factor_lines(factors):
+    for line in summary.factor_lines(summary.variant_factors(res.result.rows, res.result.conditions)):
         print(line)
-    print(f"results: {out / 'results' / 'rollouts.parquet'}")
-    print(f"report:  {out / 'report.md'}")
+    print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
+    print(f"results: {res.out / 'results'}")
+    print(f"report:  {res.out / 'report.md'}")
     return 0
 
 
@@ -112,8 +109,15 @@ def main(argv: list[str] | None = None) -> int:
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # an unwritable or full output folder outside a sweep's own handling
+        print(f"harness: error: {getattr(e, 'filename', '') or ''}: {e.strerror or e}", file=sys.stderr)
+        return 2
     except Exception as e:  # a texture file that exists but is not an image
+        from harness.sweep import RunDirError
         from harness.textures import TextureError
+        if isinstance(e, RunDirError):
+            print(f"harness: error: {e}", file=sys.stderr)
+            return 2
         if not isinstance(e, TextureError):
             raise
         print(f"harness: error: floor.texture: {e}", file=sys.stderr)

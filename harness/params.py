@@ -205,19 +205,22 @@ def noise_groups(conditions: list[dict]) -> list[int]:
     return out
 
 
-def batch_params(conds: list[tuple[int, Scenario]], rollouts: int, seed: int, geo: vehicle.Geometry,
+def batch_params(slices: list[tuple[int, Scenario, int, int]], rollouts: int, seed: int, geo: vehicle.Geometry,
                  tex_ids: list[int] | None = None) -> sim.Params:
-    """Stack conditions x rollouts into one Params with a leading batch axis.
+    """Stack rollout slices into one Params with a leading batch axis.
 
-    conds: [(noise group, scenario)] (see :func:`noise_groups`); rollout r of
-    noise group g gets the key fold_in(fold_in(key(seed), g), r), independent
-    of how rollouts are batched."""
+    slices: [(noise group, scenario, r0, r1)] for rollouts r0 <= r < r1 (see
+    :func:`noise_groups`); rollout r of noise group g gets the key
+    fold_in(fold_in(key(seed), g), r), independent of how rollouts are batched.
+    rollouts: per condition (bounds r1)."""
     trees, keys = [], []
     root = jax.random.key(seed)
-    for j, (gi, sc) in enumerate(conds):
+    for j, (gi, sc, r0, r1) in enumerate(slices):
+        if not 0 <= r0 < r1 <= rollouts:
+            raise ValueError(f"rollout slice [{r0}, {r1}) outside [0, {rollouts})")
         t = condition_params(sc, geo, tex_ids[j] if tex_ids else 0)
-        trees.append(jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (rollouts,) + np.shape(x)), t))
+        trees.append(jax.tree_util.tree_map(lambda x: np.broadcast_to(x, (r1 - r0,) + np.shape(x)), t))
         kc = jax.random.fold_in(root, gi)
-        keys.append(jax.vmap(lambda r: jax.random.fold_in(kc, r))(jnp.arange(rollouts)))
+        keys.append(jax.vmap(lambda r: jax.random.fold_in(kc, r))(jnp.arange(r0, r1)))
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, 0)), *trees)
     return stacked.replace(keys=jax.vmap(sim.stream_keys)(jnp.concatenate(keys, 0)))

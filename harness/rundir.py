@@ -68,12 +68,9 @@ def provenance(sc: config.Scenario, started: dt.datetime, ended: dt.datetime, de
     }
 
 
-def default_dir(sc: config.Scenario, base: Path = Path("runs")) -> Path:
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return base / f"{sc.name}-{stamp}"
-
-
-def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
+def write_rows(path: Path, rows: list[dict[str, Any]], meta: dict[str, str] | None = None) -> None:
+    """Rows as one Parquet file (lists and dicts as JSON text); `meta` goes
+    into the file's schema metadata."""
     cols: dict[str, list] = {}
     for r in rows:
         for k in r:
@@ -83,6 +80,8 @@ def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
             v = r.get(k)
             cols[k].append(json.dumps(v) if isinstance(v, (list, dict)) else v)
     table = pa.table(cols)
+    if meta:
+        table = table.replace_schema_metadata({k.encode(): v.encode() for k, v in meta.items()})
     _atomic(path, lambda p: pq.write_table(table, p))
 
 
@@ -90,9 +89,27 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     return pq.read_table(path).to_pylist()
 
 
+def read_meta(path: Path) -> tuple[dict[str, str], int]:
+    """(schema metadata, row count) of a Parquet file; reads every column, so a
+    truncated or corrupted file raises."""
+    t = pq.read_table(path)
+    meta = {k.decode(): v.decode() for k, v in (t.schema.metadata or {}).items()}
+    return meta, t.num_rows
+
+
 def write_traces(path: Path, traces: dict[tuple[int, int], dict[str, np.ndarray]]) -> None:
     flat = {f"c{c}_r{r}/{k}": v for (c, r), tr in traces.items() for k, v in tr.items()}
     _atomic(path, lambda p: np.savez_compressed(open(p, "wb"), **flat))
+
+
+def read_traces(path: Path) -> dict[tuple[int, int], dict[str, np.ndarray]]:
+    out: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    with np.load(path) as z:
+        for name in z.files:
+            cr, k = name.split("/", 1)
+            c, r = cr[1:].split("_r")
+            out.setdefault((int(c), int(r)), {})[k] = z[name]
+    return out
 
 
 def write_json(path: Path, obj: Any) -> None:

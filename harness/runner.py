@@ -1,10 +1,13 @@
-"""Fly a scenario: expand its design, group conditions by compiled shape, run
-each group as one jitted batch, and return one row per rollout."""
+"""Fly a scenario: expand its design, plan batches (one compiled shape per
+group of conditions, batches of a fixed size within a group), fly each batch
+as one jitted call, and return one row per rollout.  No files here: the run
+directory, resume and backends are :mod:`harness.sweep`."""
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +16,11 @@ import numpy as np
 from harness import config, metrics, params, sim
 
 _ENGINES: dict[sim.Static, sim.Engine] = {}
+_COMPILED: dict[tuple, Any] = {}
 CACHE_DIR = Path(__file__).resolve().parent.parent / ".cache" / "jax"
+CPU_BATCH_ROLLOUTS = 256      # on a CPU memory is not the limit: batches this size keep resume fine-grained
+MAX_BATCH_ROLLOUTS = 65536
+MEMORY_FRACTION = 0.6         # of the accelerator's free memory one batch may use
 
 
 def _enable_compile_cache() -> None:
@@ -31,59 +38,214 @@ def engine(static: sim.Static) -> sim.Engine:
     return _ENGINES[static]
 
 
+@dataclasses.dataclass(frozen=True)
+class Slice:
+    """Rollouts r0 <= r < r1 of condition `cond`."""
+    cond: int
+    r0: int
+    r1: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """One jitted call: `slices` flown side by side, padded to `size` rollouts
+    (every batch of a group has the same size, so a group compiles once)."""
+    index: int
+    group: int
+    size: int
+    slices: tuple[Slice, ...]
+
+    @property
+    def n_rollouts(self) -> int:
+        return sum(s.r1 - s.r0 for s in self.slices)
+
+
+@dataclasses.dataclass
+class Plan:
+    conditions: list[tuple[dict, config.Scenario]]   # (condition values, scenario), by condition index
+    noise: list[int]                                 # noise group of each condition
+    groups: list[tuple]                              # shape key of each group
+    batches: list[Batch]
+    rollouts: int                                    # per condition
+    seed: int
+    trace_rollouts: tuple[int, ...]
+
+    def flight_s(self, b: Batch) -> float:
+        """Simulated flight seconds in a batch (padding excluded)."""
+        return sum((s.r1 - s.r0) * self.conditions[s.cond][1].sim.duration_s for s in b.slices)
+
+
+def default_batch_rollouts() -> int:
+    """CPU: CPU_BATCH_ROLLOUTS.  Accelerators: sized per group from the compiled
+    executable's memory (see :func:`_fit_batch`); this is only the upper bound."""
+    return CPU_BATCH_ROLLOUTS if jax.default_backend() == "cpu" else MAX_BATCH_ROLLOUTS
+
+
+def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None) -> Plan:
+    """Group conditions by compiled shape (first-appearance order) and cut each
+    group's (condition, rollout) list into batches of at most batch_rollouts."""
+    conds = config.conditions(sc, raw, source)
+    cap = batch_rollouts or default_batch_rollouts()
+    keys: dict[tuple, list[int]] = {}
+    for ci, (_, csc) in enumerate(conds):
+        keys.setdefault(params.shape_key(csc), []).append(ci)
+    batches: list[Batch] = []
+    n = sc.rollouts
+    for g, members in enumerate(keys.values()):
+        units = [(ci, r) for ci in members for r in range(n)]
+        size = _fit_batch(conds[members[0]][1], min(cap, len(units)))
+        ndev = jax.local_device_count()
+        size = -(-size // ndev) * ndev       # the rollout axis is sharded over the local devices
+        for start in range(0, len(units), size):
+            chunk = units[start:start + size]
+            slices, (c0, r0), prev = [], chunk[0], chunk[0]
+            for ci, r in chunk[1:] + [(-1, -1)]:
+                if ci != prev[0] or r != prev[1] + 1:
+                    slices.append(Slice(c0, r0, prev[1] + 1))
+                    c0, r0 = ci, r
+                prev = (ci, r)
+            batches.append(Batch(index=len(batches), group=g, size=size, slices=tuple(slices)))
+    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), groups=list(keys),
+                batches=batches, rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts))
+
+
+def _fit_batch(sc: config.Scenario, cap: int) -> int:
+    """The largest batch (<= cap) whose compiled run fits MEMORY_FRACTION of the
+    accelerator's memory, from XLA's memory analysis of a 64-rollout batch.
+    CPU (no memory stats): cap."""
+    dev = jax.devices()[0]
+    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if not stats or "bytes_limit" not in stats or cap <= 64:
+        return cap
+    probe = 64
+    eng = engine(params.static_of(sc))
+    p = params.batch_params([(0, sc, 0, probe)], probe, sc.seed, eng.geo)
+    bank = _bank_for([sc], eng.static.camera)[0]
+    mem = sim.Engine.run.lower(eng, p, bank, jnp.zeros(0, jnp.int32)).compile().memory_analysis()
+    per = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / probe
+    free = (stats["bytes_limit"] - stats.get("bytes_in_use", 0)) * jax.local_device_count()
+    return int(max(probe, min(cap, MEMORY_FRACTION * free // max(per, 1.0))))
+
+
+def _bank_for(scs: list[config.Scenario], camera_on: bool):
+    if camera_on:
+        return params.texture_bank(scs)
+    return jnp.zeros(1, jnp.float32), [0] * len(scs)
+
+
+def _shard(p: sim.Params, bank):
+    """Split the rollout axis over this host's devices (no-op on one device);
+    the texture bank is replicated."""
+    devs = jax.local_devices()
+    if len(devs) == 1:
+        return p, bank
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+    mesh = Mesh(np.array(devs), ("rollout",))
+    return (jax.device_put(p, NamedSharding(mesh, P("rollout"))),
+            jax.device_put(bank, NamedSharding(mesh, P())))
+
+
+def _pad(p: sim.Params, size: int) -> sim.Params:
+    """Repeat the last rollout up to `size` (padding rows are dropped later)."""
+    b = jax.tree_util.tree_leaves(p)[0].shape[0]
+    if b == size:
+        return p
+    return jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], size - b, 0)], 0), p)
+
+
+@dataclasses.dataclass
+class BatchResult:
+    rows: list[dict[str, Any]]
+    traces: dict[tuple[int, int], dict[str, np.ndarray]]
+    compile_s: float    # lowering + compiling (about 0 when cached in this process)
+    run_s: float        # the jitted call itself
+
+
+def run_batch(pl: Plan, b: Batch) -> BatchResult:
+    """Fly one batch and turn its final state into rows."""
+    conds = pl.conditions
+    members = [conds[s.cond][1] for s in b.slices]
+    group_members = sorted({s.cond for bb in pl.batches if bb.group == b.group for s in bb.slices})
+    eng = engine(params.static_of(members[0]))
+    # The texture bank is built over the whole group, so every batch of it has one shape.
+    bank, tex_ids = _bank_for([conds[ci][1] for ci in group_members], eng.static.camera)
+    tex_of = dict(zip(group_members, tex_ids))
+    p = params.batch_params([(pl.noise[s.cond], conds[s.cond][1], s.r0, s.r1) for s in b.slices],
+                            pl.rollouts, pl.seed, eng.geo, [tex_of[s.cond] for s in b.slices])
+    p, bank = _shard(_pad(p, b.size), bank)
+    where = [(s.cond, r) for s in b.slices for r in range(s.r0, s.r1)]
+    traced = [(i, cr) for i, cr in enumerate(where) if cr[1] in pl.trace_rollouts]
+    n_tr = _trace_slots(pl, b.group)
+    idx = np.zeros(n_tr, np.int32)
+    idx[:len(traced)] = [i for i, _ in traced]
+    t0 = time.perf_counter()
+    ckey = (eng.static, b.size, n_tr, tuple(np.shape(bank)), jax.tree_util.tree_structure(p),
+            tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)))
+    if ckey not in _COMPILED:
+        _COMPILED[ckey] = sim.Engine.run.lower(eng, p, bank, jnp.asarray(idx)).compile()
+    t1 = time.perf_counter()
+    state, tr = _COMPILED[ckey](p, bank, jnp.asarray(idx))
+    state = jax.block_until_ready(jax.device_get(state))
+    t2 = time.perf_counter()
+    cols = _columns(state, p, eng.static)
+    rows = []
+    for i, (ci, r) in enumerate(where):
+        row = {"condition": ci, "noise_group": pl.noise[ci], "rollout": r, "seed": pl.seed,
+               "estimator": conds[ci][1].estimator.variant}
+        row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
+        row.update({k: (v[i].item() if hasattr(v[i], "item") else v[i]) for k, v in cols.items()})
+        rows.append(row)
+    traces = {}
+    if tr is not None:
+        tr = jax.device_get(tr)
+        for j, (_, cr) in enumerate(traced):
+            traces[cr] = {k: np.asarray(v)[:, j] for k, v in tr.items()}
+    return BatchResult(rows=rows, traces=traces, compile_s=t1 - t0, run_s=t2 - t1)
+
+
+def _trace_slots(pl: Plan, group: int) -> int:
+    """Trace positions compiled into the group's batches (the most any batch needs)."""
+    return max((sum(1 for s in b.slices for r in range(s.r0, s.r1) if r in pl.trace_rollouts)
+                for b in pl.batches if b.group == group), default=0)
+
+
+def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
+    """Per-rollout metric columns, (B,) each, from a batch's final state."""
+    cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
+    cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
+    # Horizontal drift, also for failed rollouts (frozen where they failed).
+    qpos = np.asarray(state.data.qpos, np.float64)
+    sp = np.asarray(p.flight.pos_xy_sp_m)
+    t_end = np.where(cols["failed"], cols["t_fail_s"], st.n_steps * st.dt_s)
+    flown = np.maximum(t_end - np.asarray(p.flight.takeoff_at_s), 1e-3)
+    cols["final_pos_err_m"] = np.hypot(qpos[:, 0] - sp[:, 0], qpos[:, 1] - sp[:, 1])
+    cols["drift_mps"] = cols["final_pos_err_m"] / flown
+    cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
+    cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)
+    n_frames = np.maximum(np.asarray(state.n_frames), 1.0)
+    none = np.full(qpos.shape[0], np.nan)
+    cols["camera_on_frac"] = np.asarray(state.n_camera_on) / n_frames if st.camera else none
+    cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if st.camera else none
+    return cols
+
+
 @dataclasses.dataclass
 class RunResult:
-    rows: list[dict[str, Any]]           # one per rollout
+    rows: list[dict[str, Any]]           # one per rollout, by (condition, rollout)
     conditions: list[dict[str, Any]]     # condition values, by condition index
     traces: dict[tuple[int, int], dict[str, np.ndarray]]  # (condition, rollout) -> time series
 
 
-def run(sc: config.Scenario, raw: dict, source: str = "scenario") -> RunResult:
-    conds = config.conditions(sc, raw, source)
-    groups: dict[tuple, list[int]] = {}
-    for ci, (_, csc) in enumerate(conds):
-        groups.setdefault(params.shape_key(csc), []).append(ci)
-    noise = params.noise_groups([c[0] for c in conds])
-    n = sc.rollouts
-    rows: list[dict[str, Any]] = []
-    traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
-    for key, members in groups.items():
-        eng = engine(key[0])
-        scs = [conds[ci][1] for ci in members]
-        if key[0].camera:
-            bank, tex_ids = params.texture_bank(scs)
-        else:
-            bank, tex_ids = jnp.zeros(1, jnp.float32), [0] * len(scs)
-        p = params.batch_params([(noise[ci], conds[ci][1]) for ci in members], n, sc.seed, eng.geo, tex_ids)
-        trace_local = [(j, r) for j in range(len(members)) for r in sc.output.trace_rollouts]
-        trace_idx = tuple(j * n + r for j, r in trace_local)
-        state, tr = eng.run(p, bank, trace_idx)
-        state = jax.device_get(state)
-        cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
-        cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
-        # Horizontal drift, also for failed rollouts (frozen where they failed).
-        qpos = np.asarray(state.data.qpos, np.float64)
-        sp = np.asarray(p.flight.pos_xy_sp_m)
-        t_end = np.where(cols["failed"], cols["t_fail_s"], key[0].n_steps * key[0].dt_s)
-        flown = np.maximum(t_end - np.asarray(p.flight.takeoff_at_s), 1e-3)
-        cols["final_pos_err_m"] = np.hypot(qpos[:, 0] - sp[:, 0], qpos[:, 1] - sp[:, 1])
-        cols["drift_mps"] = cols["final_pos_err_m"] / flown
-        cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
-        cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)
-        n_frames = np.maximum(np.asarray(state.n_frames), 1.0)
-        none = np.full(len(scs) * n, np.nan)
-        cols["camera_on_frac"] = np.asarray(state.n_camera_on) / n_frames if key[0].camera else none
-        cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if key[0].camera else none
-        for j, ci in enumerate(members):
-            for r in range(n):
-                b = j * n + r
-                row = {"condition": ci, "noise_group": noise[ci], "rollout": r, "seed": sc.seed, "estimator": conds[ci][1].estimator.variant}
-                row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
-                row.update({k: (v[b].item() if hasattr(v[b], "item") else v[b]) for k, v in cols.items()})
-                rows.append(row)
-        if tr is not None:
-            tr = jax.device_get(tr)
-            for i, (j, r) in enumerate(trace_local):
-                traces[(members[j], r)] = {k: np.asarray(v)[:, i] for k, v in tr.items()}
+def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
+        on_batch: Callable[[Batch, BatchResult], None] | None = None) -> RunResult:
+    """Fly every batch of the scenario's plan in this process."""
+    pl = plan(sc, raw, source, batch_rollouts)
+    rows, traces = [], {}
+    for b in pl.batches:
+        res = run_batch(pl, b)
+        rows += res.rows
+        traces.update(res.traces)
+        if on_batch:
+            on_batch(b, res)
     rows.sort(key=lambda r: (r["condition"], r["rollout"]))
-    return RunResult(rows=rows, conditions=[c[0] for c in conds], traces=traces)
+    return RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)

@@ -301,19 +301,22 @@ class Engine:
         return frozen.replace(status=tree_where(s.status.failed, s.status, status))
 
     # ------------------------------------------------------------ the batch
-    @functools.partial(jax.jit, static_argnums=(0, 3))
-    def run(self, params: Params, bank, trace_idx: tuple[int, ...] = ()):
+    @functools.partial(jax.jit, static_argnums=(0,))
+    def run(self, params: Params, bank, trace_idx):
         """Fly a batch. params leaves have a leading axis B; bank is the flat
-        texture atlas bank shared by all rollouts (not batched).
+        texture atlas bank shared by all rollouts (not batched); trace_idx:
+        (n,) int32 batch positions whose time series are kept (n may be 0;
+        only n is compiled in, not the positions).
 
         Scans: trace samples > camera frames > physics ticks.  Returns
-        (final SimState (B, ...), traces): traces is a dict of
-        (T, len(trace_idx), ...) arrays, or None when no trace is asked for."""
+        (final SimState (B, ...), traces): traces is a dict of (T, n, ...)
+        arrays, or None when n is 0."""
         st = self.static
         state = jax.vmap(self.init)(params)
         vstep = jax.vmap(self.step, in_axes=(0, None, 0))
         vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None))
         idx = jnp.asarray(trace_idx, jnp.int32)
+        traced = idx.shape[0] > 0
         if st.camera:
             frame0 = jax.vmap(self.frame, in_axes=(0, None, 0, None))(state, jnp.int32(-1), params, bank)
         else:
@@ -336,7 +339,7 @@ class Engine:
         def outer(carry, kt):
             carry, _ = jax.lax.scan(period, carry, kt * frames_per_trace + jnp.arange(frames_per_trace))
             t = (kt + 1).astype(jnp.float32) * (st.every_trace * st.dt_s)
-            return carry, (_trace(carry[0], idx, t) if trace_idx else None)
+            return carry, (_trace(carry[0], idx, t) if traced else None)
 
         carry, traces = jax.lax.scan(outer, (state, frame0), jnp.arange(n_outer))
         if rem_frames:

@@ -1,0 +1,53 @@
+"""Ray backend for sweeps: one task per batch, each worker on its own
+accelerator when the cluster has GPUs.  The driver writes the batch files
+(harness.sweep), so a batch is finished only once its result is back; a task
+whose worker dies is retried by Ray (max_retries)."""
+from __future__ import annotations
+
+import os
+
+from harness import runner
+
+MAX_RETRIES = 3
+# Fault injection for the tests: the first task to see this path absent
+# creates it and kills its own worker process, as a crashed node would.
+KILL_ONCE_ENV = "HARNESS_TEST_KILL_WORKER_ONCE"
+
+
+def _task(pl: runner.Plan, b: runner.Batch) -> runner.BatchResult:
+    marker = os.environ.get(KILL_ONCE_ENV)
+    if marker:
+        try:
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            pass
+        else:
+            os.write(fd, str(b.index).encode())
+            os.close(fd)
+            os._exit(1)
+    return runner.run_batch(pl, b)
+
+
+def backend(address: str):
+    """A sweep backend on the Ray cluster at `address` ("local": start one here)."""
+    import ray
+
+    def run(pl: runner.Plan, todo: list[runner.Batch]):
+        if not todo:
+            return
+        if not ray.is_initialized():
+            env = {k: v for k, v in os.environ.items() if k in (KILL_ONCE_ENV, "JAX_COMPILATION_CACHE_DIR", "JAX_PLATFORMS")}
+            env.setdefault("JAX_COMPILATION_CACHE_DIR", str(runner.CACHE_DIR))
+            ray.init(address=None if address == "local" else address, include_dashboard=False,
+                     log_to_driver=False, runtime_env={"env_vars": env}, logging_level="ERROR")
+        gpus = ray.cluster_resources().get("GPU", 0)
+        task = ray.remote(num_cpus=1, num_gpus=1 if gpus else 0, max_retries=MAX_RETRIES)(_task)
+        pl_ref = ray.put(pl)
+        refs = {task.remote(pl_ref, b): b for b in todo}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for r in ready:
+                yield refs[r], ray.get(r)
+
+    return run

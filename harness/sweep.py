@@ -1,0 +1,278 @@
+"""A sweep into a run directory: one Parquet file per finished batch, resumable.
+
+A run is keyed by the hash of the resolved scenario and the code version
+(:func:`run_key`).  ``RUN_DIR/manifest.json`` holds the key and the batch
+plan; ``results/batch-NNNNN.parquet`` (written to a temporary name and
+renamed) is a batch's commit marker, and carries the run key, batch index
+and row count in its metadata.  Re-running the same sweep skips every batch
+whose file checks out and recomputes the rest, including damaged ones, so an
+interrupted sweep ends with the rows of an uninterrupted one.
+
+Backends: this process (one or several local devices, the rollout axis
+sharded by :mod:`harness.runner`) or a Ray cluster, one task per batch."""
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import hashlib
+import json
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from harness import config, rundir, runner
+
+CODE_DIRS = ("harness", "estimators")
+CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class RunDirError(Exception):
+    """A run directory that cannot be used or written (one line, for the CLI)."""
+
+
+def code_version() -> str:
+    """Hash of the simulation and estimator sources and the numeric packages'
+    versions: what decides a rollout's numbers (reports/ is not in it)."""
+    h = hashlib.sha256()
+    for d in CODE_DIRS:
+        for p in sorted((ROOT / d).rglob("*")):
+            if p.suffix in (".py", ".xml") and "__pycache__" not in p.parts:
+                h.update(str(p.relative_to(ROOT)).encode() + b"\0" + p.read_bytes() + b"\0")
+    for pkg in CODE_PACKAGES:
+        try:
+            h.update(f"{pkg}={metadata.version(pkg)}\0".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{pkg}=-\0".encode())
+    return h.hexdigest()[:16]
+
+
+def run_key(sc: config.Scenario) -> str:
+    h = hashlib.sha256(rundir.resolved_toml(sc).encode() + b"\0" + code_version().encode())
+    return h.hexdigest()[:16]
+
+
+def default_dir(sc: config.Scenario, key: str, base: Path = Path("runs")) -> Path:
+    """Keyed by the run, so running the same sweep again resumes it."""
+    return base / f"{sc.name}-{key[:10]}"
+
+
+def batch_path(out: Path, i: int) -> Path:
+    return out / "results" / f"batch-{i:05d}.parquet"
+
+
+def trace_path(out: Path, i: int) -> Path:
+    return out / "traces" / f"batch-{i:05d}.npz"
+
+
+def _batch_to_json(b: runner.Batch) -> dict:
+    return {"index": b.index, "group": b.group, "size": b.size, "slices": [[s.cond, s.r0, s.r1] for s in b.slices]}
+
+
+def _batch_from_json(d: dict) -> runner.Batch:
+    return runner.Batch(index=d["index"], group=d["group"], size=d["size"],
+                        slices=tuple(runner.Slice(*s) for s in d["slices"]))
+
+
+def check_batch(out: Path, key: str, b: runner.Batch) -> str | None:
+    """None if the batch's files are whole and belong to this run, else why not."""
+    p = batch_path(out, b.index)
+    if not p.exists():
+        return "missing"
+    try:
+        meta, n = rundir.read_meta(p)
+    except Exception as e:  # noqa: BLE001 -- any unreadable file is damaged, never data
+        return f"unreadable ({type(e).__name__})"
+    if meta.get("run_key") != key or meta.get("batch") != str(b.index) or n != b.n_rollouts:
+        return "belongs to another run or has the wrong row count"
+    if meta.get("traces") == "1":
+        try:
+            rundir.read_traces(trace_path(out, b.index))
+        except Exception as e:  # noqa: BLE001
+            return f"trace file unreadable ({type(e).__name__})"
+    return None
+
+
+@dataclasses.dataclass
+class Progress:
+    """What the progress display shows, updated once per finished batch."""
+    rollouts_total: int
+    conditions_total: int
+    rollouts_done: int = 0
+    conditions_done: int = 0
+    flight_s: float = 0.0       # simulated, in batches flown by this invocation
+    run_s: float = 0.0          # their execution time (compile excluded)
+    compile_s: float = 0.0
+
+    @property
+    def flight_s_per_s(self) -> float:
+        return self.flight_s / self.run_s if self.run_s > 0 else float("nan")
+
+
+class Display:
+    """tqdm bar on a terminal; a line per batch otherwise (logs, CI)."""
+
+    def __init__(self, pr: Progress, name: str, stream=None):
+        self.pr, self.stream = pr, stream or sys.stderr
+        self.bar = None
+        if self.stream.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=pr.rollouts_total, initial=pr.rollouts_done, unit="rollout", desc=name,
+                            file=self.stream, dynamic_ncols=True, smoothing=0.0)
+
+    def update(self, n_rollouts: int) -> None:
+        pr = self.pr
+        text = (f"conditions {pr.conditions_done}/{pr.conditions_total}, "
+                f"{pr.flight_s_per_s:.3g} flight-s/s, compile {pr.compile_s:.0f} s")
+        if self.bar is not None:
+            self.bar.set_postfix_str(text, refresh=False)
+            self.bar.update(n_rollouts)
+        else:
+            print(f"[{pr.rollouts_done}/{pr.rollouts_total} rollouts] {text}", file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+BatchRunner = Callable[[runner.Plan, list[runner.Batch]], Iterator[tuple[runner.Batch, runner.BatchResult]]]
+
+
+def local_backend(pl: runner.Plan, todo: list[runner.Batch]):
+    for b in todo:
+        yield b, runner.run_batch(pl, b)
+
+
+@dataclasses.dataclass
+class SweepResult:
+    out: Path
+    result: runner.RunResult
+    computed: list[int]         # batch indices flown by this invocation
+    reused: list[int]           # batch indices found finished
+    progress: Progress
+
+
+def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, batch_rollouts: int | None = None,
+          backend: BatchRunner = local_backend, display: bool = True,
+          after_batch: Callable[[runner.Batch], None] | None = None) -> SweepResult:
+    """Fly the scenario's batches that `out` lacks, then gather every batch's rows.
+    Scenario errors surface before anything is written."""
+    conds = config.conditions(sc, raw, source)   # validates every condition first
+    key = run_key(sc)
+    out = Path(out) if out is not None else default_dir(sc, key)
+    manifest = out / "manifest.json"
+    started = dt.datetime.now(dt.timezone.utc)
+    try:
+        if manifest.exists():
+            m = json.loads(manifest.read_text())
+            if m.get("run_key") != key:
+                raise RunDirError(f"{out}: holds another sweep (run key {m.get('run_key')}, this one {key}); "
+                                  "pass another --out")
+            pl = runner.plan(sc, raw, source, m["batch_rollouts"])
+            pl.batches = [_batch_from_json(d) for d in m["batches"]]
+            started = dt.datetime.fromisoformat(m["started"])
+        else:
+            pl = runner.plan(sc, raw, source, batch_rollouts)
+            (out / "results").mkdir(parents=True, exist_ok=True)
+            rundir.write_text(out / "scenario.resolved.toml", rundir.resolved_toml(sc))
+            rundir.write_json(manifest, {"run_key": key, "code_version": code_version(), "scenario": sc.name,
+                                         "batch_rollouts": batch_rollouts or runner.default_batch_rollouts(),
+                                         "started": started.isoformat(timespec="seconds"),
+                                         "batches": [_batch_to_json(b) for b in pl.batches]})
+    except json.JSONDecodeError as e:
+        raise RunDirError(f"{manifest}: damaged manifest ({e.msg}); remove the run directory or pass another --out") from None
+    except OSError as e:
+        raise RunDirError(f"{out}: cannot write: {e.strerror or e}") from None
+    del conds
+    (out / "results").mkdir(parents=True, exist_ok=True)
+    reused, todo = [], []
+    for b in pl.batches:
+        why = check_batch(out, key, b)
+        if why is None:
+            reused.append(b.index)
+        else:
+            if why != "missing":
+                print(f"harness: batch {b.index}: {why}; recomputing it", file=sys.stderr)
+            todo.append(b)
+    done = set(reused)
+    cond_batches: dict[int, set[int]] = {}
+    for b in pl.batches:
+        for s in b.slices:
+            cond_batches.setdefault(s.cond, set()).add(b.index)
+    pr = Progress(rollouts_total=sum(b.n_rollouts for b in pl.batches), conditions_total=len(pl.conditions),
+                  rollouts_done=sum(b.n_rollouts for b in pl.batches if b.index in done))
+    pr.conditions_done = sum(1 for bs in cond_batches.values() if bs <= done)
+    disp = Display(pr, sc.name) if display else None
+    computed = []
+    try:
+        for b, res in backend(pl, todo):
+            try:
+                if res.traces:
+                    trace_path(out, b.index).parent.mkdir(exist_ok=True)
+                    rundir.write_traces(trace_path(out, b.index), res.traces)
+                rundir.write_rows(batch_path(out, b.index), res.rows,
+                                  {"run_key": key, "batch": str(b.index), "traces": "1" if res.traces else "0"})
+            except OSError as e:
+                raise RunDirError(f"{out}: cannot write batch {b.index}: {e.strerror or e}; "
+                                  f"{len(done)} finished batch(es) kept, run the same command again to resume") from None
+            done.add(b.index)
+            computed.append(b.index)
+            pr.rollouts_done += b.n_rollouts
+            pr.conditions_done = sum(1 for bs in cond_batches.values() if bs <= done)
+            pr.flight_s += pl.flight_s(b)
+            pr.run_s += res.run_s
+            pr.compile_s += res.compile_s
+            if disp:
+                disp.update(b.n_rollouts)
+            if after_batch:
+                after_batch(b)
+    finally:
+        if disp:
+            disp.close()
+    result = gather(out, pl)
+    ended = dt.datetime.now(dt.timezone.utc)
+    try:
+        _write_outputs(out, sc, pl, result, started, ended, pr, computed)
+    except OSError as e:
+        raise RunDirError(f"{out}: cannot write the summary: {e.strerror or e}; every batch is kept") from None
+    return SweepResult(out=out, result=result, computed=computed, reused=reused, progress=pr)
+
+
+def gather(out: Path, pl: runner.Plan) -> runner.RunResult:
+    """Every batch's rows (from their files, so a resumed run reads what an
+    uninterrupted one does), sorted by (condition, rollout)."""
+    rows: list[dict[str, Any]] = []
+    traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    for b in pl.batches:
+        rows += rundir.read_rows(batch_path(out, b.index))
+        tp = trace_path(out, b.index)
+        if tp.exists():
+            traces.update(rundir.read_traces(tp))
+    rows.sort(key=lambda r: (r["condition"], r["rollout"]))
+    return runner.RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)
+
+
+def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, started, ended, pr: Progress,
+                   computed: list[int]) -> None:
+    import jax
+    from reports import summary
+    overall = summary.summarize(result.rows)
+    per = summary.by_condition(result.rows, result.conditions)
+    factors = summary.variant_factors(result.rows, result.conditions)
+    rundir.write_json(out / "summary.json", {"overall": overall, "conditions": per, "variant_factors": factors})
+    prov = rundir.provenance(sc, started, ended, [str(d) for d in jax.devices()])
+    try:
+        before = json.loads((out / "provenance.json").read_text()).get("invocations", [])
+    except (OSError, ValueError):
+        before = []
+    this = {"ended": ended.isoformat(timespec="seconds"), "batches_flown": computed,
+            "flight_s": pr.flight_s, "run_s": pr.run_s, "compile_s": pr.compile_s,
+            "flight_s_per_s": pr.flight_s_per_s if computed else None}
+    prov.update(run_key=run_key(sc), code_version=code_version(), n_batches=len(pl.batches),
+                invocations=before + [this])
+    rundir.write_json(out / "provenance.json", prov)
+    rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))
