@@ -11,6 +11,7 @@ import copy
 import itertools
 import math
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -334,9 +335,36 @@ class Case(Section):
     set: dict[str, Any] = Field(default_factory=dict, description="dotted key -> value")
 
 
+class RandomDesign(Section):
+    method: Literal["sobol", "lhs"] = Field("sobol", description="scrambled Sobol points or a Latin hypercube (scipy.stats.qmc)")
+    n: int = Field(..., ge=1, le=100_000, description="number of points")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the scrambling / permutation")
+    ranges: dict[str, Annotated[list[float], at.Len(2, 2)]] = Field(..., min_length=1, description="dotted key -> [low, high] (float keys)")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        for k, (lo, hi) in self.ranges.items():
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"ranges.{k}: must be [low, high] with low < high (got [{lo}, {hi}])")
+        return self
+
+    def points(self) -> list[dict[str, float]]:
+        """n points over the box, in a fixed order (space-filling, seeded)."""
+        from scipy.stats import qmc
+        keys = list(self.ranges)
+        d = len(keys)
+        eng = qmc.Sobol(d, scramble=True, seed=self.seed) if self.method == "sobol" else qmc.LatinHypercube(d, seed=self.seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # Sobol balance warning for n not a power of 2
+            u = eng.random(self.n)
+        x = qmc.scale(u, [self.ranges[k][0] for k in keys], [self.ranges[k][1] for k in keys])
+        return [{k: float(v) for k, v in zip(keys, row)} for row in x]
+
+
 class Design(Section):
     grid: dict[str, list[Any]] = Field(default_factory=dict, description="dotted key -> values (full factorial)")
     cases: list[Case] = Field(default_factory=list, description="named conditions, crossed with the grid")
+    random: RandomDesign | None = Field(None, description="space-filling points, crossed with the cases and the grid")
 
 
 class Output(Section):
@@ -546,15 +574,17 @@ def load(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, dict]:
 # ---------------------------------------------------------------- design
 
 def conditions(sc: Scenario, raw: dict, source: str = "scenario") -> list[tuple[dict, Scenario]]:
-    """Expand the design into [(condition values, scenario)] (a single plain
-    condition when the design is empty).  Condition values are dotted keys."""
+    """Expand the design (cases x grid x random points) into [(condition
+    values, scenario)] (a single plain condition when the design is empty).
+    Condition values are dotted keys."""
     grid_keys = list(sc.design.grid)
     grid_vals = [sc.design.grid[k] for k in grid_keys]
     cases = sc.design.cases or [None]
     base = {k: v for k, v in raw.items() if k != "design"}
     out = []
+    points = sc.design.random.points() if sc.design.random else [{}]
     for case in cases:
-        for combo in itertools.product(*grid_vals) if grid_keys else [()]:
+        for combo, pt in itertools.product(itertools.product(*grid_vals) if grid_keys else [()], points):
             values: dict[str, Any] = {}
             tree = base
             if case is not None:
@@ -565,6 +595,9 @@ def conditions(sc: Scenario, raw: dict, source: str = "scenario") -> list[tuple[
             for k, v in zip(grid_keys, combo):
                 values[k] = v
                 tree = set_dotted(tree, k, v, source=f"{source}: design.grid.{k}")
+            for k, v in pt.items():
+                values[k] = v
+                tree = set_dotted(tree, k, v, source=f"{source}: design.random.ranges.{k}")
             try:
                 out.append((values, Scenario.model_validate(tree)))
             except ValidationError as err:

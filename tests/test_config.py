@@ -28,6 +28,11 @@ def write(tmp_path, text, name="s.toml"):
     ("[sonar]\nbeam_angle = 3.0\n", "sonar.beam_angle", "allowed here: assumed_temperature_c"),
     ("rollouts = 0\n", "rollouts", "[1, 1000000]"),
     ("[sonar]\nrate_hz = 60\n", "sonar.rate_hz", "must divide sim.physics_hz=500"),
+    ('[design.random]\nn = 4\nranges = { "wind.mean_speed_mps" = [3.0, 1.0] }\n', "design.random",
+     "ranges.wind.mean_speed_mps: must be [low, high] with low < high"),
+    ('[design.random]\nmethod = "halton"\nn = 4\nranges = { "wind.mean_speed_mps" = [0.0, 1.0] }\n',
+     "design.random.method", "'sobol' or 'lhs'"),
+    ('[design.random]\nn = 4\nranges = { "wind.mean_speed_mps" = [0.0, 40.0] }\n', "wind.mean_speed_mps", "[0, 30] m/s"),
 ])
 def test_bad_scenario_is_one_line_and_exit_2(tmp_path, root, body, key, allowed):
     p = write(tmp_path, body)
@@ -118,3 +123,32 @@ def test_unreadable_texture_file_is_one_line(tmp_path, root):
     r = harness("run", str(p), "--set", "rollouts=1", "--set", "sim.duration_s=0.5", "--set", "flight.hold_start_s=0.1", cwd=root)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().count("\n") == 0 and "floor.png" in r.stderr and "unreadable" in r.stderr
+
+
+@pytest.mark.parametrize("method", ["sobol", "lhs"])
+def test_random_design_is_space_filling_seeded_and_crossed(tmp_path, method):
+    p = write(tmp_path, f"""
+[[design.cases]]
+name = "a"
+[[design.cases]]
+name = "b"
+[design.random]
+method = "{method}"
+n = 16
+seed = 3
+ranges = {{ "wind.mean_speed_mps" = [0.0, 6.0], "flight.altitude_setpoint_m" = [0.3, 3.0] }}
+""")
+    sc, raw = config.load(p)
+    conds = config.conditions(sc, raw)
+    assert len(conds) == 32 and [v["case"] for v, _ in conds] == ["a"] * 16 + ["b"] * 16
+    w = [c.wind.mean_speed_mps for _, c in conds[:16]]
+    h = [c.flight.altitude_setpoint_m for _, c in conds[:16]]
+    # Each of 16 equal strata of each axis holds exactly one point (Latin
+    # hypercube by construction; a scrambled Sobol net of 16 = 2^4 points too).
+    for x, lo, hi in ((w, 0.0, 6.0), (h, 0.3, 3.0)):
+        assert sorted(int((v - lo) / (hi - lo) * 16) for v in x) == list(range(16))
+    assert [c.wind.mean_speed_mps for _, c in conds[16:]] == w          # the same points for every case
+    again = config.conditions(*config.load(p))
+    assert [v for v, _ in again] == [v for v, _ in conds]             # seeded
+    other = config.conditions(*config.load(p, ["design.random.seed=4"]))
+    assert [v for v, _ in other] != [v for v, _ in conds]
