@@ -3,10 +3,13 @@ PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-SCENARIO ?= scenarios/hover.toml
+# The default set of shipped scenarios (`make sweep`); SWEEP_ARGS is passed to
+# each `harness sweep` (on a GPU: SWEEP_ARGS="--set rollouts=1024").
+SWEEPS ?= paper_table altitude wind texture attitude_noise variance_law sonar_faults
+SWEEP_ARGS ?=
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
-.PHONY: venv sweep test lock clean
+.PHONY: venv sweep test docs lock clean
 
 venv: $(STAMP)
 
@@ -18,7 +21,12 @@ $(STAMP): requirements.lock pyproject.toml
 	touch $(STAMP)
 
 sweep: $(STAMP)
-	$(VENV)/bin/harness sweep $(SCENARIO)
+	@set -e; for s in $(SWEEPS); do \
+	  echo "== $$s"; $(VENV)/bin/harness sweep scenarios/$$s.toml $(SWEEP_ARGS); done
+
+# The scenario reference page, generated from the schema (a test checks it is current).
+docs: $(STAMP)
+	$(VENV)/bin/harness reference --out docs/scenario-reference.md
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -27,6 +27,8 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("scenario")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     sub.add_parser("list", help="list the shipped scenarios")
+    ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
+    ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
 
 
@@ -102,10 +104,20 @@ def cmd_list(a) -> int:
     return 0
 
 
+def cmd_reference(a) -> int:
+    text = config.reference_markdown() + "\n"
+    if a.out:
+        a.out.write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     try:
-        return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list}[a.cmd](a)
+        return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
+                "reference": cmd_reference}[a.cmd](a)
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2

@@ -488,6 +488,11 @@ def _field_info(loc: tuple) -> tuple[Any, str]:
         model = next((a for a in (ann, *args) if isinstance(a, type) and issubclass(a, BaseModel)), None)
     if info is None:
         return None, ""
+    return info, _range_text(info)
+
+
+def _range_text(info) -> str:
+    """A field's allowed interval, e.g. "(0.2, 10]", or "" when unbounded."""
     lo = hi = None
     lo_s = hi_s = ""
     for m in info.metadata:
@@ -499,10 +504,57 @@ def _field_info(loc: tuple) -> tuple[Any, str]:
             hi, hi_s = m.le, "]"
         elif isinstance(m, at.Lt):
             hi, hi_s = m.lt, ")"
-    rng = ""
-    if lo is not None or hi is not None:
-        rng = f"{lo_s or '('}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{hi_s or ')'}"
-    return info, rng
+    if lo is None and hi is None:
+        return ""
+    return f"{lo_s or '('}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{hi_s or ')'}"
+
+
+def _type_text(ann) -> str:
+    import re
+    text = repr(ann).replace("typing.", "").replace("annotated_types.", "")
+    text = text.replace("<class '", "").replace("'>", "").replace("harness.config.", "")
+    text = re.sub(r"Annotated\[([^,\]]+(?:\[[^\]]*\])?), Len\(min_length=(\d+), max_length=\2\)\]", r"\1 (\2)", text)
+    text = re.sub(r"Optional\[(.*)\]$", r"\1 or None", text)
+    return text.replace(" | ", " or ")
+
+
+def reference_markdown() -> str:
+    """The scenario schema as one Markdown page: every key with its type,
+    default, allowed range, unit and meaning (``harness reference``)."""
+    from pydantic_core import PydanticUndefined
+    lines = ["# Scenario reference", "",
+             "Generated from the schema in `harness/config.py` by `harness reference` "
+             "(`make docs`); a test keeps it current.  Units are in brackets; angles are "
+             "degrees in files and radians inside.  `required` keys have no default in code: "
+             "the shipped files set them in `scenarios/gains/default.toml`.", ""]
+
+    def walk(model, prefix):
+        rows, subs = [], []
+        for name, info in model.model_fields.items():
+            key = f"{prefix}{name}"
+            ann = info.annotation
+            args = getattr(ann, "__args__", ()) or ()
+            sub = next((a for a in (ann, *args) if isinstance(a, type) and issubclass(a, BaseModel)), None)
+            if sub is not None and not str(ann).startswith("list"):
+                subs.append((key, sub))
+                continue
+            if sub is not None:
+                subs.append((key + "[]", sub))     # a list of tables: its items' keys follow
+            if info.default is PydanticUndefined and info.default_factory is None:
+                default = "required"
+            else:
+                d = info.get_default(call_default_factory=True)
+                default = "`" + (repr(d) if not isinstance(d, BaseModel) else "...") + "`"
+            desc = (info.description or "").replace("|", "\\|")
+            rows.append(f"| `{key}` | {_type_text(ann)} | {default} | {_range_text(info) or '-'} | {desc} |")
+        if rows:
+            lines.extend([f"## `{prefix[:-1] or '(top level)'}`", "", "| key | type | default | allowed | meaning |",
+                          "|---|---|---|---|---|", *rows, ""])
+        for key, sub in subs:
+            walk(sub, key + ".")
+
+    walk(Scenario, "")
+    return "\n".join(lines)
 
 
 def _one_line(source: str, err: ValidationError) -> str:

@@ -152,3 +152,11 @@ ranges = {{ "wind.mean_speed_mps" = [0.0, 6.0], "flight.altitude_setpoint_m" = [
     assert [v for v, _ in again] == [v for v, _ in conds]             # seeded
     other = config.conditions(*config.load(p, ["design.random.seed=4"]))
     assert [v for v, _ in other] != [v for v, _ in conds]
+
+
+def test_reference_page_is_current(root):
+    """docs/scenario-reference.md is generated from the schema (`make docs`)."""
+    page = (root / "docs" / "scenario-reference.md").read_text()
+    assert page == config.reference_markdown() + "\n", "run `make docs` and commit docs/scenario-reference.md"
+    for key in ("`sonar.spike_prob`", "`camera.people[].radius_m`", "`design.random.method`", "`gains.flow.q_px`"):
+        assert key in page
