@@ -110,20 +110,29 @@ def test_variants_fly_in_one_run_without_nan(variants):
 
 def test_blacked_out_camera_and_silent_sonar_degrade_without_nan(variants):
     """Lens covered for the whole flight and no echo for 3 s of the hold:
-    quality is zero, the flow chains take no velocity, the height is
-    predicted through the outage; the rollouts either fly on (finite
-    metrics) or are flagged with a cause, never NaN."""
+    quality is zero, the flow chains take no velocity; the rollouts either fly
+    on (finite metrics) or are flagged with a cause, never NaN.  Through the
+    outage the EKF propagates height on the accelerometer and holds it.  The
+    seed's constant-velocity sonar filter cannot: its velocity estimate stays
+    at its last value, the altitude loop's velocity integrator winds up, and
+    the vehicle leaves its height (measured: up to 1.5 m in 3 s, README
+    "Findings"); the metrics report that as alt_std_m, and the filter
+    re-locks on the first echoes after the outage."""
     per, rows = variants
+    held = 0
     for name in ("paper_blind", "ekf_blind"):
         for r in rows[name]:
             assert r["flow_quality_mean"] == 0.0
             assert math.isfinite(r["final_pos_err_m"]) and math.isfinite(r["drift_mps"])
             if r["failed"]:
                 assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
-            else:
-                assert r["sonar_valid_frac"] < 0.8             # the 3 s outage happened
-                assert all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "alt_est_rmse_m"))
-                assert r["alt_std_m"] < 0.1
+                continue
+            assert r["sonar_valid_frac"] < 0.8             # the 3 s outage happened
+            assert all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "alt_est_rmse_m"))
+            if name == "ekf_blind":
+                assert r["alt_std_m"] < 0.02
+                held += 1
+    assert held >= 1
 
 
 def test_ekf_estimates_velocity_better_than_the_seed_chain(variants):
