@@ -27,6 +27,15 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("scenario")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     sub.add_parser("list", help="list the shipped scenarios")
+    rp = sub.add_parser("report", help="write the HTML report of run directories (and their tables as CSV/JSON)")
+    rp.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
+    rp.add_argument("--out", type=Path, default=None, help="report file (default: RUN_DIR/report.html for one run)")
+    rd = sub.add_parser("rundir", help="print the run directory `sweep` would use (takes sweep's options)")
+    rd.add_argument("scenario")
+    rd.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    rd.add_argument("--out", type=Path, default=None)
+    rd.add_argument("--ray", default=None)
+    rd.add_argument("--batch-rollouts", type=int, default=None)
     ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
     ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
@@ -83,7 +92,7 @@ def cmd_sweep(a) -> int:
         print(line)
     print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
     print(f"results: {res.out / 'results'}")
-    print(f"report:  {res.out / 'report.md'}")
+    print(f"report:  {res.out / 'report.html'}")
     return 0
 
 
@@ -104,6 +113,24 @@ def cmd_list(a) -> int:
     return 0
 
 
+def cmd_report(a) -> int:
+    from reports import html, rundata
+    if a.out is None and len(a.run_dirs) > 1:
+        raise config.ScenarioError("report: --out is needed for more than one RUN_DIR")
+    runs = [rundata.load(d) for d in a.run_dirs]
+    out = a.out or a.run_dirs[0] / "report.html"
+    html.write(runs, out)
+    print(f"report: {out}")
+    return 0
+
+
+def cmd_rundir(a) -> int:
+    from harness import sweep
+    sc, _ = config.load(a.scenario, a.set)
+    print(a.out or sweep.default_dir(sc, sweep.run_key(sc)))
+    return 0
+
+
 def cmd_reference(a) -> int:
     text = config.reference_markdown() + "\n"
     if a.out:
@@ -117,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     try:
         return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
-                "reference": cmd_reference}[a.cmd](a)
+                "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir}[a.cmd](a)
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2
@@ -127,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a texture file that exists but is not an image
         from harness.sweep import RunDirError
         from harness.textures import TextureError
-        if isinstance(e, RunDirError):
+        from reports.rundata import RunDataError
+        if isinstance(e, (RunDirError, RunDataError)):
             print(f"harness: error: {e}", file=sys.stderr)
             return 2
         if not isinstance(e, TextureError):

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimators import flow as est_flow
 from harness import config, metrics, params, sim
 
 _ENGINES: dict[sim.Static, sim.Engine] = {}
@@ -200,7 +201,32 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
         tr = jax.device_get(tr)
         for j, (_, cr) in enumerate(traced):
             traces[cr] = {k: np.asarray(v)[:, j] for k, v in tr.items()}
+    if eng.static.camera:
+        first = {}
+        for i, cr in traced:
+            first.setdefault(cr[0], (i, cr))
+        for i, cr in first.values():
+            traces[cr].update(example_frames(eng, state, p, bank, i))
     return BatchResult(rows=rows, traces=traces, compile_s=t1 - t0, run_s=t2 - t1)
+
+
+def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[str, np.ndarray]:
+    """A frame pair of rollout i at its final pose, the second one camera
+    period on at its final velocity, with the flow sensor's region vectors:
+    frame_prev, frame_cur (H, W) DN; flow_centres (n, 2) px; flow_vec (n, 2)
+    px/frame; flow_kept (n,) bool (False: untextured, out of range or
+    rejected by the Liang-Barsky filter)."""
+    one = jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]), state)
+    pi = jax.tree_util.tree_map(lambda x: x[i], p)
+    st = eng.static
+    kf = jnp.int32(st.n_steps // st.every_cam - 1)
+    dt = st.every_cam * st.dt_s
+    nxt = one.replace(data=one.data.replace(qpos=one.data.qpos.at[:3].add(one.data.qvel[:3] * dt)))
+    prev, cur = eng.frame(one, kf, pi, bank), eng.frame(nxt, kf + 1, pi, bank)
+    _, _, _, vec, kept = est_flow.frame_flow(prev, cur, pi.flow)
+    h, w = st.cam_shape
+    return {"frame_prev": np.asarray(prev), "frame_cur": np.asarray(cur), "flow_vec": np.asarray(vec),
+            "flow_kept": np.asarray(kept), "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
 
 
 def _trace_slots(pl: Plan, group: int) -> int:
@@ -226,6 +252,13 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     none = np.full(qpos.shape[0], np.nan)
     cols["camera_on_frac"] = np.asarray(state.n_camera_on) / n_frames if st.camera else none
     cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if st.camera else none
+    # Variance of the true roll/pitch change between camera frames over the hold (rad^2), both axes pooled.
+    w = state.dframe_rp
+    var = np.asarray(w.m2).sum(-1) / np.maximum(2.0 * (np.asarray(w.n) - 1.0), 1.0)
+    ok = st.camera & (np.asarray(w.n) >= 2) & ~cols["failed"]
+    cols["dframe_att_var_rad2"] = np.where(ok, var, np.nan)
+    cols["f_px"] = np.asarray(p.camera.f_px, np.float64)
+    cols["frame_dt_s"] = np.asarray(p.est.flow.frame_dt_s, np.float64)
     return cols
 
 

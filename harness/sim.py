@@ -118,6 +118,8 @@ class SimState:
     flow_quality_sum: jnp.ndarray  # () over frames
     n_frames: jnp.ndarray          # () frames taken
     n_camera_on: jnp.ndarray       # () frames with the height estimate inside the flow gate
+    rp_last_frame_rad: jnp.ndarray  # (2,) true roll, pitch at the last frame
+    dframe_rp: metrics.Welford      # (2,) true roll, pitch change between frames in the hold, rad
 
 
 # Per-sensor streams: one key each, split once from the rollout key
@@ -180,6 +182,7 @@ class Engine:
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z,
+            rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
         )
 
     def frame(self, s: SimState, kf, p: Params, bank):
@@ -197,8 +200,13 @@ class Engine:
         held = s.held.replace(flow_px=flow_px, flow_quality=quality, flow_new=jnp.array(True))
         nav = p.est.flow
         on = (s.estimate.h_m >= nav.gate_h_min_m) & (s.estimate.h_m <= nav.gate_h_max_m)
+        # Attitude change between frames (the variance law's sigma_dphi,dtheta), hold phase only.
+        rp = frames.quat_wxyz_to_euler(s.data.qpos[3:7])[:2]
+        t = (kf + 1).astype(jnp.float32) * (self.static.every_cam * self.static.dt_s)
+        in_hold = (t >= p.flight.hold_start_s) & (s.n_frames > 0)
         new = s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality, n_frames=s.n_frames + 1.0,
-                        n_camera_on=s.n_camera_on + on.astype(jnp.float32))
+                        n_camera_on=s.n_camera_on + on.astype(jnp.float32), rp_last_frame_rad=rp,
+                        dframe_rp=metrics.welford_add(s.dframe_rp, rp - s.rp_last_frame_rad, in_hold))
         return tree_where(s.status.failed, s, new), cur
 
     def step(self, s: SimState, k, p: Params) -> SimState:
@@ -286,14 +294,13 @@ class Engine:
             pos_est_err=jnp.linalg.norm(e.pos_xy_m - q_new[:2]),
             alt_est_err=e.h_m - h_true, att_err=jnp.sum((e.rpy_rad[:2] - rpy[:2]) ** 2), yaw_err=yaw_err)
 
-        new = SimState(
+        new = s.replace(
             data=d_new, wind_x=wind_x, wind_w=wind_w, imu=imu,
             held=s.held.replace(mag=mag, sonar_range_m=rng, vel_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False),
                                 baro_alt_m=baro_alt, baro_drift_m=baro_drift),
             est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
             n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
-            n_sonar=s.n_sonar + do_son.astype(jnp.int32), flow_quality_sum=s.flow_quality_sum,
-            n_frames=s.n_frames, n_camera_on=s.n_camera_on)
+            n_sonar=s.n_sonar + do_son.astype(jnp.int32))
         # A failed rollout is frozen where it failed (its metrics stop too);
         # a step that produced non-finite numbers is not taken at all, so the
         # frozen state stays finite.

@@ -182,7 +182,8 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
             rundir.write_json(manifest, {"run_key": key, "code_version": code_version(), "scenario": sc.name,
                                          "batch_rollouts": batch_rollouts or runner.default_batch_rollouts(),
                                          "started": started.isoformat(timespec="seconds"),
-                                         "batches": [_batch_to_json(b) for b in pl.batches]})
+                                         "batches": [_batch_to_json(b) for b in pl.batches],
+                                         "conditions": [c[0] for c in pl.conditions]})
     except json.JSONDecodeError as e:
         raise RunDirError(f"{manifest}: damaged manifest ({e.msg}); remove the run directory or pass another --out") from None
     except OSError as e:
@@ -276,3 +277,5 @@ def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, sta
                 invocations=before + [this])
     rundir.write_json(out / "provenance.json", prov)
     rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))
+    from reports import html, rundata
+    html.write([rundata.load(out)], out / "report.html")

@@ -1,0 +1,126 @@
+"""Statistics from rows (no simulation): bootstrap intervals against known
+distributions, error statistics, the paper's table verdicts, condition tables."""
+import numpy as np
+import pytest
+
+from reports import stats
+
+
+def rows_of(values, cond=0, variant="paper", failed=(), extra=None, column="avg_pos_err_m"):
+    out = []
+    for i, v in enumerate(values):
+        r = {"condition": cond, "rollout": i, "estimator": variant, "failed": i in failed,
+             "failure_cause": "flyaway" if i in failed else "", column: float(v)}
+        r.update(extra or {})
+        out.append(r)
+    return out
+
+
+def test_bootstrap_interval_covers_the_true_mean_at_its_nominal_rate():
+    """Over 1000 independent samples of 64 from N(0.1, 0.03^2), the 95%
+    interval of the mean covers 0.1 at close to 95% (the percentile bootstrap
+    runs a point or so low at n = 64: plug-in variance, normal quantiles;
+    binomial 3 sigma is +-0.02), and its width matches 2 * 1.96 * sigma / sqrt(n)."""
+    rng = np.random.default_rng(12345)
+    m = stats.BY_COLUMN["avg_pos_err_m"]
+    hits, widths = 0, []
+    for _ in range(1000):
+        lo, hi = stats.aggregate(rows_of(rng.normal(0.1, 0.03, 64)), m)["ci95"]
+        hits += lo <= 0.1 <= hi
+        widths.append(hi - lo)
+    assert 0.925 <= hits / 1000 <= 0.97
+    assert np.mean(widths) == pytest.approx(2 * 1.96 * 0.03 / 8, rel=0.05)
+
+
+def test_pooled_std_and_failures():
+    """alt_std_m pools within-flight variances (rms); failed rollouts are
+    counted and excluded, never averaged in."""
+    rows = rows_of([0.01, 0.02, 0.03, 99.0], failed={3}, column="alt_std_m")
+    agg = stats.aggregate(rows, stats.BY_COLUMN["alt_std_m"])
+    assert agg["value"] == pytest.approx(np.sqrt((0.01 ** 2 + 0.02 ** 2 + 0.03 ** 2) / 3))
+    assert agg["n"] == 4 and agg["n_failed"] == 1
+    lo, hi = agg["ci95"]
+    assert 0.01 <= lo <= agg["value"] <= hi <= 0.03 + 1e-12
+
+
+def test_max_is_the_worst_rollout_without_an_interval():
+    agg = stats.aggregate(rows_of([0.1, 0.5, 0.2], column="max_pos_err_m"), stats.BY_COLUMN["max_pos_err_m"])
+    assert agg["value"] == 0.5 and agg["ci95"] is None
+
+
+def test_drift_is_in_metres_per_minute():
+    rows = rows_of([0.0, 0.0], extra={"drift_mps": 0.01})
+    agg = stats.aggregate(rows, stats.BY_COLUMN["drift_m_per_min"])
+    assert agg["value"] == pytest.approx(0.6)
+
+
+def test_error_stats_columns():
+    s = stats.error_stats(np.array([3.0, 4.0, np.nan, -5.0]))
+    assert s == pytest.approx({"rmse": np.sqrt(50 / 3), "mean": 2 / 3, "median": 3.0, "std": np.std([3, 4, -5.0]),
+                               "min": -5.0, "max": 4.0})
+
+
+@pytest.mark.parametrize("op,limit,value,ci,verdict", [
+    ("<", 0.1, 0.05, [0.04, 0.06], "holds"), ("<", 0.1, 0.09, [0.08, 0.11], "inconclusive"),
+    ("<", 0.1, 0.2, [0.15, 0.25], "fails"), (">", 0.5, 0.3, [0.2, 0.4], "fails"),
+    (">", 0.5, 0.8, [0.6, 1.0], "holds"), ("~", 0.15, 0.16, [0.1, 0.2], "holds"),
+    ("~", 0.15, 0.01, [0.005, 0.02], "fails"), ("<", 0.3, 0.25, None, "holds"), ("<", 0.3, None, None, "no data"),
+])
+def test_bound_verdicts(op, limit, value, ci, verdict):
+    assert stats.Bound(op, limit).verdict(value, ci) == verdict
+
+
+def test_paper_table_rows_cells_and_verdicts():
+    rng = np.random.default_rng(1)
+    cols = {"avg_pos_err_m": 0.04, "max_pos_err_m": 0.2, "alt_std_m": 0.002, "rollpitch_std_deg": 0.8}
+    rows = []
+    for ci, scale in ((0, 1.0), (1, 10.0)):
+        for i in range(32):
+            rows.append({"condition": ci, "rollout": i, "estimator": "paper", "failed": False, "failure_cause": "",
+                         **{k: v * scale * (1 + 0.1 * rng.standard_normal()) for k, v in cols.items()}})
+    per = stats.condition_stats(rows, [{"case": "indoor"}, {"case": "flow_only"}])
+    table = stats.paper_table(per)
+    assert [r["row"] for r in table] == ["Optical Flow Only (No Altitude Hold)", "Proposed Hybrid System (Indoor)"]
+    flow, indoor = table
+    assert [c["verdict"] for c in indoor["cells"]] == ["holds"] * 4
+    assert [c["bound"] for c in indoor["cells"]] == ["< 0.1 m", "< 0.3 m", "< 0.03 m", "< 1 deg"]
+    # flow_only at 10x: 0.4 m average is not > 0.5; 2 m max is > 1.5; 0.02 m and 8 deg are not ~0.15 m, ~2.5 deg
+    assert [c["verdict"] for c in flow["cells"]] == ["fails", "holds", "fails", "fails"]
+
+
+def test_condition_table_groups_variants_by_condition():
+    conds = [{"wind.mean_speed_mps": w, "estimator.variant": v} for w in (0.0, 3.0) for v in ("paper", "ekf")]
+    rows = []
+    for ci, c in enumerate(conds):
+        rows += rows_of([0.1 * (ci + 1)] * 3, cond=ci, variant=c["estimator.variant"])
+    per = stats.condition_stats(rows, conds)
+    t = stats.condition_table(per)
+    assert t["columns"] == ["paper", "ekf"] and len(t["rows"]) == 2
+    assert t["rows"][1]["condition"] == {"wind.mean_speed_mps": 3.0}
+    assert t["rows"][1]["cells"]["ekf"]["value"] == pytest.approx(0.4)
+    assert stats.swept_keys(conds) == ["wind.mean_speed_mps"]
+
+
+def test_variance_law_recovers_known_exponents():
+    """Synthetic rollouts that obey sigma_u^2 = c (R/F)^2 sigma_dphi^2 exactly
+    (lognormal scatter): the pixel fit finds b = 1, and in metric units f
+    cancels (sigma_v^2 ~ sigma_dphi^2 alone, b = 1 there with R^2 near 1)."""
+    rng = np.random.default_rng(3)
+    rows, conds = [], []
+    for ci, (binning, noise) in enumerate((b, n) for b in (2, 4, 8) for n in (1.0, 10.0, 30.0)):
+        conds.append({"camera.binning": binning, "imu.noise_scale": noise})
+        f_px, dt, h = 2666.7 / binning, 0.01, 1.0
+        for r in range(16):
+            var_att = 1e-8 * noise ** 2 * np.exp(0.1 * rng.standard_normal())
+            var_u = 0.05 * f_px ** 2 * var_att * np.exp(0.05 * rng.standard_normal())
+            var_v = var_u * (h / (f_px * dt)) ** 2
+            rows.append({"condition": ci, "rollout": r, "failed": False, "dframe_att_var_rad2": var_att,
+                         "vel_est_rmse_mps": float(np.sqrt(var_v)), "f_px": f_px, "frame_dt_s": dt, "alt_mean_m": h})
+    rows.append(dict(rows[0], failed=True, vel_est_rmse_mps=float("nan")))
+    law = stats.variance_law(rows, conds)
+    assert law["n_points"] == 144
+    px, met, att = law["pixel"], law["metric"], law["metric_attitude_only"]
+    assert px["b_ci95"][0] < 1.0 < px["b_ci95"][1] and px["r2"] > 0.99
+    assert att["b_ci95"][0] < 1.0 < att["b_ci95"][1] and att["r2"] > 0.99
+    assert met["r2"] < att["r2"]     # adding (R/F)^2 to the metric regressor only adds scatter
+    assert len(law["per_condition"]) == 9
