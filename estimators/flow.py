@@ -203,10 +203,10 @@ def lb_filter(d, valid, p: FlowParams):
     return d, valid & inside
 
 
-def frame_flow(prev, cur, p: FlowParams):
-    """The flow sensor's output for one frame pair: (flow_px (2,), quality (),
-    n_valid (), region vectors (n, 2), kept mask (n,)).  Quality in [0, 1] is
-    the fraction of regions that are textured, in range and kept."""
+def region_flow(prev, cur, p: FlowParams):
+    """Each region's dominant vector and whether it is usable before the
+    Liang-Barsky filter: (d (n, 2) px/frame, valid (n,): finite, textured
+    (min eigenvalue above p.min_eig) and within p.max_flow_px)."""
     H, W = prev.shape
     centres = jnp.asarray(region_centres(H, W, p.region_px))
     if p.method == "lk":
@@ -216,6 +216,14 @@ def frame_flow(prev, cur, p: FlowParams):
     finite = jnp.all(jnp.isfinite(d), -1)
     d = jnp.where(finite[:, None], d, 0.0)
     valid = finite & (min_eig > p.min_eig) & (jnp.linalg.norm(d, axis=-1) <= p.max_flow_px)
+    return d, valid
+
+
+def frame_flow(prev, cur, p: FlowParams):
+    """The flow sensor's output for one frame pair: (flow_px (2,), quality (),
+    n_valid (), region vectors (n, 2), kept mask (n,)).  Quality in [0, 1] is
+    the fraction of regions that are textured, in range and kept."""
+    d, valid = region_flow(prev, cur, p)
     vec, kept = lb_filter(d, valid, p)
     n_kept = kept.sum().astype(d.dtype)
     mean = jnp.where(kept[:, None], vec, 0.0).sum(0) / jnp.maximum(n_kept, 1.0)

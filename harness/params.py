@@ -3,7 +3,10 @@
 first).  Degrees become radians here; nothing downstream sees degrees."""
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -64,15 +67,41 @@ def texture_key(sc: Scenario) -> tuple:
     return (fl.texture, fl.tile_m, fl.contrast, fl.checker_m, fl.feature_m, fl.texture_seed)
 
 
+TEXTURE_CACHE = Path(__file__).resolve().parent.parent / ".cache" / "textures"
+
+
+def _atlas_cached(k: tuple) -> np.ndarray:
+    """A texture's mip atlas, from TEXTURE_CACHE when it holds one made by the
+    same texture code from the same inputs (an image file by its bytes), so a
+    machine without OpenCV can fly atlases made elsewhere."""
+    h = hashlib.sha256(repr(k).encode() + Path(textures.__file__).read_bytes())
+    img = Path(k[0])
+    if k[0] not in textures.KINDS and img.is_file():
+        h.update(img.read_bytes())
+    path = TEXTURE_CACHE / f"{h.hexdigest()[:20]}.npy"
+    try:
+        return np.load(path)
+    except (OSError, ValueError):
+        pass
+    a = textures.atlas(textures.make(k[0], k[1], contrast=k[2], checker_m=k[3], feature_m=k[4], seed=k[5]))
+    try:
+        TEXTURE_CACHE.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, a)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only checkout: no cache, same atlas
+    return a
+
+
 def texture_bank(scs: list[Scenario]) -> tuple[jnp.ndarray, list[int]]:
     """The flat atlas bank of the distinct floor textures, and each scenario's index."""
     keys: dict[tuple, int] = {}
     ids = []
     for sc in scs:
         ids.append(keys.setdefault(texture_key(sc), len(keys)))
-    atlases = [textures.atlas(textures.make(k[0], k[1], contrast=k[2], checker_m=k[3], feature_m=k[4], seed=k[5]))
-               for k in keys]
-    return jnp.asarray(np.concatenate(atlases)), ids
+    return jnp.asarray(np.concatenate([_atlas_cached(k) for k in keys])), ids
 
 
 def _mag_ref(incl_deg: float) -> np.ndarray:

@@ -214,8 +214,8 @@ def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[
     """A frame pair of rollout i at its final pose, the second one camera
     period on at its final velocity, with the flow sensor's region vectors:
     frame_prev, frame_cur (H, W) DN; flow_centres (n, 2) px; flow_vec (n, 2)
-    px/frame; flow_kept (n,) bool (False: untextured, out of range or
-    rejected by the Liang-Barsky filter)."""
+    px/frame, the region vectors before the Liang-Barsky filter; flow_valid
+    (n,) textured and in range; flow_kept (n,) also kept by the filter."""
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]), state)
     pi = jax.tree_util.tree_map(lambda x: x[i], p)
     st = eng.static
@@ -223,10 +223,12 @@ def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[
     dt = st.every_cam * st.dt_s
     nxt = one.replace(data=one.data.replace(qpos=one.data.qpos.at[:3].add(one.data.qvel[:3] * dt)))
     prev, cur = eng.frame(one, kf, pi, bank), eng.frame(nxt, kf + 1, pi, bank)
-    _, _, _, vec, kept = est_flow.frame_flow(prev, cur, pi.flow)
+    d, valid = est_flow.region_flow(prev, cur, pi.flow)
+    vec, kept = est_flow.lb_filter(d, valid, pi.flow)
     h, w = st.cam_shape
-    return {"frame_prev": np.asarray(prev), "frame_cur": np.asarray(cur), "flow_vec": np.asarray(vec),
-            "flow_kept": np.asarray(kept), "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
+    return {"frame_prev": np.asarray(prev), "frame_cur": np.asarray(cur), "flow_vec": np.asarray(d),
+            "flow_valid": np.asarray(valid), "flow_kept": np.asarray(kept),
+            "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
 
 
 def _trace_slots(pl: Plan, group: int) -> int:

@@ -278,4 +278,8 @@ def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, sta
     rundir.write_json(out / "provenance.json", prov)
     rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))
     from reports import html, rundata
-    html.write([rundata.load(out)], out / "report.html")
+    try:
+        html.write([rundata.load(out)], out / "report.html")
+    except ImportError as e:  # plotly or OpenCV missing here (a bare GPU image): the rows are all kept
+        print(f"harness: report.html not written ({e}); run `harness report {out}` where they are installed",
+              file=sys.stderr)

@@ -267,15 +267,17 @@ def _trajectories(pg: Page, runs: list[RunData]) -> None:
 
 def frame_png(tr: dict[str, np.ndarray], scale: int = 3) -> bytes:
     """The second frame of the pair with the region flow vectors drawn on it
-    (OpenCV): green kept, red dropped (untextured, out of range or rejected by
-    the Liang-Barsky filter); vectors drawn 4x their length."""
+    (OpenCV), 4x their length: green kept, red rejected by the Liang-Barsky
+    filter, grey unusable (untextured or out of range)."""
     import cv2
     img = np.clip(tr["frame_cur"], 0, 255).astype(np.uint8)
     img = cv2.cvtColor(cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST), cv2.COLOR_GRAY2BGR)
-    for (cx, cy), (du, dv), keep in zip(tr["flow_centres"], tr["flow_vec"], tr["flow_kept"]):
+    valid = tr.get("flow_valid", tr["flow_kept"])
+    for (cx, cy), (du, dv), ok, keep in zip(tr["flow_centres"], tr["flow_vec"], valid, tr["flow_kept"]):
         p0 = (int(round(cx * scale)), int(round(cy * scale)))
         p1 = (int(round((cx + 4 * du) * scale)), int(round((cy + 4 * dv) * scale)))
-        cv2.arrowedLine(img, p0, p1, (60, 200, 60) if keep else (40, 40, 230), 2, tipLength=0.3)
+        colour = (60, 200, 60) if keep else ((40, 40, 230) if ok else (150, 150, 150))
+        cv2.arrowedLine(img, p0, p1, colour, 2, tipLength=0.3)
     ok, png = cv2.imencode(".png", img)
     return png.tobytes()
 
@@ -287,8 +289,10 @@ def _frames(pg: Page, runs: list[RunData]) -> None:
         for (c, r), tr in sorted(run.traces.items()):
             if "frame_cur" in tr:
                 kept = int(np.sum(tr["flow_kept"]))
+                lb = int(np.sum(tr.get("flow_valid", tr["flow_kept"]))) - kept
                 pg.img(frame_png(tr), f"{run.name}, {_cond_name(run.conditions[c])}, rollout {r}: "
-                                      f"{kept}/{len(tr['flow_kept'])} region vectors kept")
+                                      f"{kept}/{len(tr['flow_kept'])} region vectors kept, {lb} rejected by "
+                                      "Liang-Barsky (red), the rest unusable (grey)")
                 shown += 1
     if not shown:
         pg.p("No camera frames in these runs (oracle-only runs, or no traced rollouts).")

@@ -125,3 +125,27 @@ def test_unreadable_texture_file_is_a_clear_error(tmp_path):
     (tmp_path / "bad.png").write_text("not an image")
     with pytest.raises(textures.TextureError, match="bad.png"):
         textures.make(str(tmp_path / "bad.png"), 1.0)
+
+
+def test_texture_atlases_are_cached_by_content(tmp_path, monkeypatch):
+    """The atlas cache returns the atlas OpenCV made, without OpenCV (what a
+    GPU machine without it flies), and an image file is keyed by its bytes."""
+    from harness import params
+    monkeypatch.setattr(params, "TEXTURE_CACHE", tmp_path / "cache")
+    key = ("gravel", 1.0, 1.0, 0.125, 0.1, 0)
+    made = params._atlas_cached(key)
+    assert len(list((tmp_path / "cache").glob("*.npy"))) == 1
+
+    def no_opencv(*a, **k):
+        raise ImportError("no cv2 here")
+    monkeypatch.setattr(textures, "make", no_opencv)
+    np.testing.assert_array_equal(params._atlas_cached(key), made)
+    monkeypatch.undo()
+    monkeypatch.setattr(params, "TEXTURE_CACHE", tmp_path / "cache")
+    img = tmp_path / "floor.png"
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(img), rng.integers(0, 255, (64, 64), dtype=np.uint8))
+    a = params._atlas_cached((str(img), 1.0, 1.0, 0.125, 0.1, 0))
+    cv2.imwrite(str(img), rng.integers(0, 255, (64, 64), dtype=np.uint8))
+    b = params._atlas_cached((str(img), 1.0, 1.0, 0.125, 0.1, 0))
+    assert not np.array_equal(a, b)
