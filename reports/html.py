@@ -298,7 +298,7 @@ def _frames(pg: Page, runs: list[RunData]) -> None:
         pg.p("No camera frames in these runs (oracle-only runs, or no traced rollouts).")
 
 
-def _estimators(pg: Page, runs: list[RunData]) -> None:
+def _estimators(pg: Page, runs: list[RunData], per_run: dict[str, list]) -> None:
     pg.h(2, "Estimator comparison", "estimators")
     body = []
     for run in runs:
@@ -312,6 +312,20 @@ def _estimators(pg: Page, runs: list[RunData]) -> None:
         pg.table(["run", "variant", "condition", "avg pos err / paper's", "95% CI", "paired", "failed"], body)
     else:
         pg.p("No run in this report compares a variant with paper.")
+    pg.h(3, "Estimate errors per condition")
+    pg.p("Over each condition's rollouts (per-rollout rmse values), in the columns trajectory-evaluation tools "
+         "use; dead-reckoning drift is the final distance from the setpoint per minute flown, with its interval.")
+    for run in runs:
+        body = []
+        for c in per_run[run.name]:
+            for col, label in (("vel_est_rmse_mps", "velocity rmse m/s"), ("pos_est_rmse_m", "dead-reckoned position rmse m")):
+                e = c["estimate_errors"][col]
+                body.append([esc(_cond_name(c["values"])), esc(c["estimator"]), esc(label)]
+                            + [_fmt(e[k]) for k in ("rmse", "mean", "median", "std", "min", "max")]
+                            + [_cell(c["metrics"]["drift_m_per_min"]) if col == "pos_est_rmse_m" else ""])
+        if body:
+            pg.p(f"<b>{esc(run.name)}</b>", raw=True)
+            pg.table(["condition", "estimator", "error", "rmse", "mean", "median", "std", "min", "max", "drift m/min"], body)
 
 
 def _provenance(pg: Page, runs: list[RunData]) -> None:
@@ -350,7 +364,7 @@ def build(runs: list[RunData]) -> str:
     _variance_law(pg, runs)
     _trajectories(pg, runs)
     _frames(pg, runs)
-    _estimators(pg, runs)
+    _estimators(pg, runs, per_run)
     pg.h(2, "Gain fitting", "gains")
     pg.p("Not yet: `harness tune` is a later issue.")
     _provenance(pg, runs)
