@@ -151,6 +151,11 @@ CAUSES_TEXT = (
 BY_LABEL = {m.column: m.label for m in stats.METRICS}
 
 
+def eval_repr(x: str) -> str:
+    """A condition value's repr back as plain text (strings without quotes)."""
+    return x[1:-1] if len(x) >= 2 and x[0] == x[-1] == "'" else x
+
+
 def _numeric(vals: list) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
 
@@ -175,9 +180,16 @@ def _condition_sections(pg: Page, runs: list[RunData], per_run: dict[str, list])
         fig = {"data": [], "layout": {"title": {"text": f"{run.name}: avg position error"},
                                       "yaxis": {"title": {"text": "avg pos err [m]"}},
                                       "xaxis": {"title": {"text": x_key or "condition"}}, "height": 380}}
+        others = [k for k in keys if k != x_key] if x_key else []
+        series: list[tuple[str, dict]] = []   # (trace name, {other key: value}), one line per combination
         for v in t["columns"]:
+            combos = {tuple((k, repr(r["condition"].get(k))) for k in others) for r in t["rows"] if v in r["cells"]}
+            for combo in sorted(combos):
+                series.append((v + "".join(f", {k}={eval_repr(x)}" for k, x in combo), (v, dict(combo))))
+        for name, (v, combo) in series:
             pts = [(r["condition"].get(x_key) if x_key else _cond_name(r["condition"]), r["cells"][v])
-                   for r in t["rows"] if v in r["cells"] and r["cells"][v]["value"] is not None]
+                   for r in t["rows"] if v in r["cells"] and r["cells"][v]["value"] is not None
+                   and all(repr(r["condition"].get(k)) == x for k, x in combo.items())]
             if x_key:
                 pts.sort(key=lambda p: p[0])
             xs = [p[0] for p in pts]
@@ -186,11 +198,11 @@ def _condition_sections(pg: Page, runs: list[RunData], per_run: dict[str, list])
             hi = [(p[1]["ci95"] or [p[1]["value"]] * 2)[1] for p in pts]
             if x_key:
                 fig["data"].append({"type": "scatter", "x": xs + xs[::-1], "y": hi + lo[::-1], "fill": "toself",
-                                    "mode": "lines", "line": {"width": 0}, "opacity": 0.25, "name": f"{v} 95% CI",
+                                    "mode": "lines", "line": {"width": 0}, "opacity": 0.25, "name": f"{name} 95% CI",
                                     "hoverinfo": "skip"})
-                fig["data"].append({"type": "scatter", "x": xs, "y": ys, "mode": "lines+markers", "name": v})
+                fig["data"].append({"type": "scatter", "x": xs, "y": ys, "mode": "lines+markers", "name": name})
             else:
-                fig["data"].append({"type": "bar", "x": xs, "y": ys, "name": v,
+                fig["data"].append({"type": "bar", "x": xs, "y": ys, "name": name,
                                     "error_y": {"type": "data", "symmetric": False,
                                                 "array": [h - y for h, y in zip(hi, ys)],
                                                 "arrayminus": [y - l for l, y in zip(lo, ys)]}})
