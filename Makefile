@@ -24,7 +24,7 @@ sweep: $(STAMP)
 	@set -e; dirs=""; for s in $(SWEEPS); do \
 	  echo "== $$s"; $(VENV)/bin/harness sweep scenarios/$$s.toml $(SWEEP_ARGS); \
 	  dirs="$$dirs $$($(VENV)/bin/harness rundir scenarios/$$s.toml $(SWEEP_ARGS))"; done; \
-	$(VENV)/bin/harness report $$dirs --out runs/report.html
+	$(VENV)/bin/harness report $$dirs --out runs/default-set/report.html
 
 # The scenario reference page, generated from the schema (a test checks it is current).
 docs: $(STAMP)

@@ -232,12 +232,22 @@ def _variance_law(pg: Page, runs: list[RunData]) -> None:
     pg.table(["fit (log-log, per rollout)", "exponent b", "95% CI", "R^2", "points"], body)
     px, m, ma = law["pixel"], law["metric"], law["metric_attitude_only"]
     holds = px["b_ci95"] and px["b_ci95"][0] <= 1.0 <= px["b_ci95"][1]
-    pg.p(f"The paper's law predicts b = 1.  In pixel units the fitted exponent is {_fmt(px['b'])} "
-         f"({'consistent with' if holds else 'not consistent with'} 1).  In metric velocity the focal length "
-         f"cancels (v = u h / (f dt)): R^2 {_fmt(ma['r2'])} against sigma_dphi^2 alone versus {_fmt(m['r2'])} with "
-         f"(R/F)^2 in the regressor, so the data support the "
-         f"{'pixel-unit form, with R/F cancelling in metric units' if ma['r2'] >= m['r2'] else 'metric form with R/F'}."
-         "  Conditions far from the line (below: a quantisation or noise floor; above: saturation) are in the plot.")
+    width = px["b_ci95"][1] - px["b_ci95"][0] if px["b_ci95"] else float("inf")
+    if law["n_points"] < 30 or abs(ma["r2"] - m["r2"]) < 0.1:
+        verdict = (f"with {law['n_points']} rollouts the two metric fits cannot be told apart (R^2 {_fmt(ma['r2'])} "
+                   f"against sigma_dphi^2 alone, {_fmt(m['r2'])} with (R/F)^2): fly more rollouts")
+    elif ma["r2"] > m["r2"]:
+        verdict = (f"R^2 {_fmt(ma['r2'])} against sigma_dphi^2 alone versus {_fmt(m['r2'])} with (R/F)^2: the data "
+                   "support the law in pixel units, with R/F cancelling in metric velocity")
+    else:
+        verdict = (f"R^2 {_fmt(m['r2'])} with (R/F)^2 versus {_fmt(ma['r2'])} without: the data support the law "
+                   "with R/F in metric velocity too")
+    big = sum(1 for p_ in law["points"] if p_["var_u"] > 9.0)
+    pg.p(f"The paper's law predicts b = 1.  In pixel units the fitted exponent is {_fmt(px['b'])}, 95% interval "
+         f"{_fmt(px['b_ci95'][0])} to {_fmt(px['b_ci95'][1])} ({'consistent with' if holds else 'not consistent with'} "
+         f"1; interval width {_fmt(width, 2)}).  In metric velocity the focal length cancels (v = u h / (f dt)); "
+         f"{verdict}.  {big} rollout(s) have a flow error above 3 px rms per frame (the loop diverging or the flow "
+         "saturating at flow.max_flow_px); they are in the fit and above the line in the plot.")
     x = [p["x"] for p in law["points"]]
     y = [p["var_u"] for p in law["points"]]
     text = [_cond_name(run.conditions[p["condition"]]) for p in law["points"]]
@@ -277,7 +287,7 @@ def _trajectories(pg: Page, runs: list[RunData]) -> None:
         pg.p("No traced rollouts (output.trace_rollouts) in these runs.")
 
 
-def frame_png(tr: dict[str, np.ndarray], scale: int = 3) -> bytes:
+def frame_png(tr: dict[str, np.ndarray], scale: int = 2) -> bytes:
     """The second frame of the pair with the region flow vectors drawn on it
     (OpenCV), 4x their length: green kept, red rejected by the Liang-Barsky
     filter, grey unusable (untextured or out of range)."""
@@ -290,7 +300,7 @@ def frame_png(tr: dict[str, np.ndarray], scale: int = 3) -> bytes:
         p1 = (int(round((cx + 4 * du) * scale)), int(round((cy + 4 * dv) * scale)))
         colour = (60, 200, 60) if keep else ((40, 40, 230) if ok else (150, 150, 150))
         cv2.arrowedLine(img, p0, p1, colour, 2, tipLength=0.3)
-    ok, png = cv2.imencode(".png", img)
+    ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return png.tobytes()
 
 
