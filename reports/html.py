@@ -16,7 +16,7 @@ import numpy as np
 from reports import stats, summary
 from reports.rundata import RunData
 
-MAX_TRAJ_PER_RUN = 6         # top-view trajectories per run
+MAX_TRAJ_PER_RUN = 16        # top-view trajectories per run (the traced rollouts, by condition)
 TRAJ_POINTS = 400            # samples kept per trajectory
 
 
