@@ -31,7 +31,7 @@ docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=12
 
 # Regenerate the lock file from pyproject.toml (needs network; commit the result).
 lock:
