@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -65,7 +65,6 @@ class Batch:
 class Plan:
     conditions: list[tuple[dict, config.Scenario]]   # (condition values, scenario), by condition index
     noise: list[int]                                 # noise group of each condition
-    groups: list[tuple]                              # shape key of each group
     batches: list[Batch]
     rollouts: int                                    # per condition
     seed: int
@@ -106,8 +105,7 @@ def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollout
                     c0, r0 = ci, r
                 prev = (ci, r)
             batches.append(Batch(index=len(batches), group=g, size=size, slices=tuple(slices)))
-    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), groups=list(keys),
-                batches=batches, rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts))
+    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=batches, rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts))
 
 
 def _fit_batch(sc: config.Scenario, cap: int) -> int:
@@ -271,8 +269,7 @@ class RunResult:
     traces: dict[tuple[int, int], dict[str, np.ndarray]]  # (condition, rollout) -> time series
 
 
-def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
-        on_batch: Callable[[Batch, BatchResult], None] | None = None) -> RunResult:
+def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None) -> RunResult:
     """Fly every batch of the scenario's plan in this process."""
     pl = plan(sc, raw, source, batch_rollouts)
     rows, traces = [], {}
@@ -280,7 +277,5 @@ def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts
         res = run_batch(pl, b)
         rows += res.rows
         traces.update(res.traces)
-        if on_batch:
-            on_batch(b, res)
     rows.sort(key=lambda r: (r["condition"], r["rollout"]))
     return RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)

@@ -17,7 +17,6 @@ import datetime as dt
 import hashlib
 import json
 import sys
-import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -157,12 +156,11 @@ class SweepResult:
 
 
 def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, batch_rollouts: int | None = None,
-          backend: BatchRunner = local_backend, display: bool = True,
-          after_batch: Callable[[runner.Batch], None] | None = None) -> SweepResult:
+          backend: BatchRunner = local_backend, display: bool = True) -> SweepResult:
     """Fly the scenario's batches that `out` lacks, then gather every batch's rows.
     Scenario errors surface before anything is written."""
-    conds = config.conditions(sc, raw, source)   # validates every condition first
-    key = run_key(sc)
+    pl = runner.plan(sc, raw, source, batch_rollouts)   # expands and validates every condition first
+    key, version = run_key(sc), code_version()
     out = Path(out) if out is not None else default_dir(sc, key)
     manifest = out / "manifest.json"
     started = dt.datetime.now(dt.timezone.utc)
@@ -172,14 +170,12 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
             if m.get("run_key") != key:
                 raise RunDirError(f"{out}: holds another sweep (run key {m.get('run_key')}, this one {key}); "
                                   "pass another --out")
-            pl = runner.plan(sc, raw, source, m["batch_rollouts"])
-            pl.batches = [_batch_from_json(d) for d in m["batches"]]
+            pl.batches = [_batch_from_json(d) for d in m["batches"]]   # the plan it was started with
             started = dt.datetime.fromisoformat(m["started"])
         else:
-            pl = runner.plan(sc, raw, source, batch_rollouts)
             (out / "results").mkdir(parents=True, exist_ok=True)
             rundir.write_text(out / "scenario.resolved.toml", rundir.resolved_toml(sc))
-            rundir.write_json(manifest, {"run_key": key, "code_version": code_version(), "scenario": sc.name,
+            rundir.write_json(manifest, {"run_key": key, "code_version": version, "scenario": sc.name,
                                          "batch_rollouts": batch_rollouts or runner.default_batch_rollouts(),
                                          "started": started.isoformat(timespec="seconds"),
                                          "batches": [_batch_to_json(b) for b in pl.batches],
@@ -188,7 +184,6 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
         raise RunDirError(f"{manifest}: damaged manifest ({e.msg}); remove the run directory or pass another --out") from None
     except OSError as e:
         raise RunDirError(f"{out}: cannot write: {e.strerror or e}") from None
-    del conds
     (out / "results").mkdir(parents=True, exist_ok=True)
     reused, todo = [], []
     for b in pl.batches:
@@ -229,15 +224,13 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
             pr.compile_s += res.compile_s
             if disp:
                 disp.update(b.n_rollouts)
-            if after_batch:
-                after_batch(b)
     finally:
         if disp:
             disp.close()
     result = gather(out, pl)
     ended = dt.datetime.now(dt.timezone.utc)
     try:
-        _write_outputs(out, sc, pl, result, started, ended, pr, computed)
+        _write_outputs(out, sc, pl, result, started, ended, pr, computed, key, version)
     except OSError as e:
         raise RunDirError(f"{out}: cannot write the summary: {e.strerror or e}; every batch is kept") from None
     return SweepResult(out=out, result=result, computed=computed, reused=reused, progress=pr)
@@ -258,7 +251,7 @@ def gather(out: Path, pl: runner.Plan) -> runner.RunResult:
 
 
 def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, started, ended, pr: Progress,
-                   computed: list[int]) -> None:
+                   computed: list[int], key: str, version: str) -> None:
     import jax
     from reports import summary
     overall = summary.summarize(result.rows)
@@ -273,7 +266,7 @@ def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, sta
     this = {"ended": ended.isoformat(timespec="seconds"), "batches_flown": computed,
             "flight_s": pr.flight_s, "run_s": pr.run_s, "compile_s": pr.compile_s,
             "flight_s_per_s": pr.flight_s_per_s if computed else None}
-    prov.update(run_key=run_key(sc), code_version=code_version(), n_batches=len(pl.batches),
+    prov.update(run_key=key, code_version=version, n_batches=len(pl.batches),
                 invocations=before + [this])
     rundir.write_json(out / "provenance.json", prov)
     rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))

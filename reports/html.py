@@ -6,13 +6,17 @@ never runs the simulator."""
 from __future__ import annotations
 
 import base64
+import csv
 import html
+import io
 import json
 import math
+from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+from harness import rundir  # the run directory's file formats (no simulator)
 from reports import stats, summary
 from reports.rundata import RunData
 
@@ -433,32 +437,24 @@ def _csv_rows(name: str, table: Any) -> tuple[list[str], list[list]] | None:
     return None
 
 
-def write(runs: list[RunData], out) -> list:
+def write(runs: list[RunData], out: Path) -> list[Path]:
     """report.html at `out`, and every table as JSON and CSV in `out`'s
     folder under tables/.  Returns the paths written."""
-    import csv
-    import io
-    import os
-    from pathlib import Path
     out = Path(out)
     tables = out.parent / "tables"
     tables.mkdir(parents=True, exist_ok=True)
     written = []
-
-    def atomic(path: Path, text: str):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
-        written.append(path)
-
     for name, table in exports(runs).items():
-        atomic(tables / f"{name}.json", json.dumps(table, indent=1, default=float) + "\n")
+        written.append(tables / f"{name}.json")
+        rundir.write_text(written[-1], json.dumps(table, indent=1, default=float) + "\n")
         flat = _csv_rows(name, table)
         if flat:
             buf = io.StringIO()
             w = csv.writer(buf)
             w.writerow(flat[0])
             w.writerows(flat[1])
-            atomic(tables / f"{name}.csv", buf.getvalue())
-    atomic(out, build(runs))
+            written.append(tables / f"{name}.csv")
+            rundir.write_text(written[-1], buf.getvalue())
+    rundir.write_text(out, build(runs))
+    written.append(out)
     return written
