@@ -9,7 +9,7 @@ SWEEPS ?= paper_table altitude wind texture attitude_noise variance_law sonar_fa
 SWEEP_ARGS ?=
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
-.PHONY: venv sweep test docs lock clean
+.PHONY: venv sweep test regress regress-update docs lock clean
 
 venv: $(STAMP)
 
@@ -32,6 +32,15 @@ docs: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=12
+
+# The CI regression gate: scenarios/regression.toml against tests/baselines/regression.json.
+regress: $(STAMP)
+	$(VENV)/bin/harness regress
+
+# Rewrite the baselines; the reason is recorded in the baseline file with the commit.
+regress-update: $(STAMP)
+	@test -n "$(MSG)" || { echo 'make regress-update: MSG="why the baselines change" is required' >&2; exit 2; }
+	$(VENV)/bin/harness regress --update --reason "$(MSG)"
 
 # Regenerate the lock file from pyproject.toml (needs network; commit the result).
 lock:

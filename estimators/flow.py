@@ -37,8 +37,17 @@ class FlowParams:
     iters: int = static(8)
     levels: int = static(1)
     search_px: int = static(4)
-    lb_mode: str = static("reject")   # "reject", "clip" or "off"
-    lb_bounds: str = static("robust")  # "robust" or "fixed"
+    lb_mode: jnp.ndarray = np.int32(1)   # () int32 code, LB_MODES index (data, so the modes share one compile)
+    lb_bounds: jnp.ndarray = np.int32(0)  # () int32 code, LB_BOUNDS index
+
+
+LB_MODES = ("off", "reject", "clip")
+LB_BOUNDS = ("robust", "fixed")
+
+
+def lb_codes(mode: str, bounds: str = "robust") -> dict:
+    """FlowParams fields for a Liang-Barsky mode and bounds given by name."""
+    return {"lb_mode": np.int32(LB_MODES.index(mode)), "lb_bounds": np.int32(LB_BOUNDS.index(bounds))}
 
 
 def region_centres(height: int, width: int, region: int) -> np.ndarray:
@@ -183,24 +192,23 @@ def lb_filter(d, valid, p: FlowParams):
     valid vectors per axis (``robust``) or fixed.  Each vector is treated as
     the segment from the bounds' centre to its tip and clipped with
     Liang-Barsky: ``clip`` keeps the clipped tip, ``reject`` drops vectors
-    that leave the box, ``off`` keeps all.  Returns (vectors (n, 2), kept (n,))."""
-    if p.lb_mode == "off":
-        return d, valid
-    if p.lb_bounds == "robust":
-        w = valid.astype(d.dtype)
-        med = jnp.stack([_weighted_median(d[:, 0], w), _weighted_median(d[:, 1], w)])
-        mad = jnp.stack([_weighted_median(jnp.abs(d[:, 0] - med[0]), w), _weighted_median(jnp.abs(d[:, 1] - med[1]), w)])
-        half = jnp.maximum(p.lb_k * 1.4826 * mad, p.lb_min_halfwidth_px)
-        box = jnp.stack([med[0] - half[0], med[0] + half[0], med[1] - half[1], med[1] + half[1]])
-    else:
-        box = p.lb_fixed
+    that leave the box, ``off`` keeps all.  The mode and bounds are data
+    (p.lb_mode, p.lb_bounds codes): every mode is computed and one selected.
+    Returns (vectors (n, 2), kept (n,))."""
+    w = valid.astype(d.dtype)
+    med = jnp.stack([_weighted_median(d[:, 0], w), _weighted_median(d[:, 1], w)])
+    mad = jnp.stack([_weighted_median(jnp.abs(d[:, 0] - med[0]), w), _weighted_median(jnp.abs(d[:, 1] - med[1]), w)])
+    half = jnp.maximum(p.lb_k * 1.4826 * mad, p.lb_min_halfwidth_px)
+    robust = jnp.stack([med[0] - half[0], med[0] + half[0], med[1] - half[1], med[1] + half[1]])
+    box = jnp.where(p.lb_bounds == LB_BOUNDS.index("robust"), robust, p.lb_fixed)
     centre = jnp.stack([0.5 * (box[0] + box[1]), 0.5 * (box[2] + box[3])])
     p0 = jnp.broadcast_to(centre, d.shape)
     _, t1, vis = liang_barsky(p0, d, box)
     inside = vis & (t1 >= 1.0 - 1e-6)
-    if p.lb_mode == "clip":
-        return p0 + jnp.clip(t1, 0.0, 1.0)[:, None] * (d - p0), valid
-    return d, valid & inside
+    clip = p.lb_mode == LB_MODES.index("clip")
+    vec = jnp.where(clip, p0 + jnp.clip(t1, 0.0, 1.0)[:, None] * (d - p0), d)
+    kept = jnp.where(p.lb_mode == LB_MODES.index("reject"), valid & inside, valid)
+    return vec, kept
 
 
 def region_flow(prev, cur, p: FlowParams):
@@ -224,6 +232,13 @@ def frame_flow(prev, cur, p: FlowParams):
     n_valid (), region vectors (n, 2), kept mask (n,)).  Quality in [0, 1] is
     the fraction of regions that are textured, in range and kept."""
     d, valid = region_flow(prev, cur, p)
+    return sensor_output(d, valid, p)
+
+
+def sensor_output(d, valid, p: FlowParams):
+    """From region vectors d (n, 2) px/frame and their validity (n,) (from
+    :func:`region_flow`, or OpenCV's LK in the reference engine) to the flow
+    sensor's output, as :func:`frame_flow` returns it."""
     vec, kept = lb_filter(d, valid, p)
     n_kept = kept.sum().astype(d.dtype)
     mean = jnp.where(kept[:, None], vec, 0.0).sum(0) / jnp.maximum(n_kept, 1.0)

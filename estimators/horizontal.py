@@ -61,7 +61,10 @@ def flow_nav_init(rpy0, p: FlowNavParams) -> FlowNavState:
                         gyro_int=jnp.zeros(3, rpy0.dtype))
 
 
-def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams, compensation: str):
+COMPENSATIONS = ("seed", "corrected", "gyro", "none")
+
+
+def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams, compensation):
     """Image flow (u, v) px that an attitude change alone produces.
 
     Pitching nose-down by d_theta moves the floor under the camera toward
@@ -69,14 +72,16 @@ def rotation_flow_px(d_rpy, gyro_int, p: FlowNavParams, compensation: str):
     ``seed``: the paper's u_e = d_theta R_y / F_alpha, v_e = d_phi R_x / F_beta
     (note its axes are crossed); ``corrected``: each axis's own pixels per
     radian; ``gyro``: the integrated body rates times the focal length (PX4);
-    ``none``: no compensation (an ablation)."""
-    if compensation == "seed":
-        return jnp.stack([d_rpy[1] * p.ppr_seed[0], d_rpy[0] * p.ppr_seed[1]])
-    if compensation == "corrected":
-        return jnp.stack([d_rpy[1] * p.ppr_axis[0], d_rpy[0] * p.ppr_axis[1]])
-    if compensation == "gyro":
-        return p.f_px * jnp.stack([gyro_int[1], gyro_int[0]])
-    return jnp.zeros(2, d_rpy.dtype)
+    ``none``: no compensation (an ablation).  compensation: a name or its
+    COMPENSATIONS index (an int32 array: every mode is computed, one selected)."""
+    if isinstance(compensation, str):
+        compensation = COMPENSATIONS.index(compensation)
+    modes = jnp.stack([
+        jnp.stack([d_rpy[1] * p.ppr_seed[0], d_rpy[0] * p.ppr_seed[1]]),
+        jnp.stack([d_rpy[1] * p.ppr_axis[0], d_rpy[0] * p.ppr_axis[1]]),
+        p.f_px * jnp.stack([gyro_int[1], gyro_int[0]]),
+        jnp.zeros(2, d_rpy.dtype)])
+    return modes[compensation]
 
 
 def divergence_flow_px(rpy, vz_mps, h_cam_m, p: FlowNavParams):
@@ -100,29 +105,28 @@ def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
 
 
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
-               p: FlowNavParams, compensation: str = "seed", flow_kf: bool = True, vz_for_divergence=None):
+               p: FlowNavParams, compensation, flow_kf, vz_for_divergence, divergence_removed):
     """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
     h_m is the height that scales the flow (and gates it).  Outside the
     altitude gate, or on a poor frame, the velocity is taken as zero (the
-    seed's camera is off there) and the position is held.  flow_kf=False
-    takes the raw flow (an ablation); vz_for_divergence (m/s, up) removes the
-    divergence term of vertical motion under tilt (an ablation)."""
+    seed's camera is off there) and the position is held.  The ablations are
+    data: compensation (see rotation_flow_px); flow_kf () bool, False takes the
+    raw flow; divergence_removed () bool, True removes the divergence term of
+    vertical motion under tilt using vz_for_divergence (m/s, up)."""
     gyro_int = fs.gyro_int + rate_rps * dt_s
     use = quality >= p.quality_min
     P_pred = fs.flow_P + jnp.eye(2, dtype=fs.flow_P.dtype) * p.q_px ** 2
     K = P_pred @ jnp.linalg.inv(P_pred + jnp.eye(2, dtype=P_pred.dtype) * p.r_px ** 2)
     x_upd = fs.flow_x + K @ (flow_px - fs.flow_x)
     P_upd = (jnp.eye(2, dtype=K.dtype) - K) @ P_pred
-    x = jnp.where(use, x_upd, fs.flow_x)
+    x = jnp.where(use, jnp.where(flow_kf, x_upd, flow_px), fs.flow_x)
     P = jnp.where(use, P_upd, P_pred)
-    if not flow_kf:
-        x = jnp.where(use, flow_px, fs.flow_x)
     d = rpy - fs.rpy_prev
     d_rpy = jnp.arctan2(jnp.sin(d), jnp.cos(d))
     comp = rotation_flow_px(d_rpy, gyro_int, p, compensation)
     h_cam = h_m + p.cam_pos_b[2]
-    if vz_for_divergence is not None:
-        comp = comp + divergence_flow_px(rpy, vz_for_divergence, jnp.maximum(h_cam, 0.05), p)
+    div = divergence_flow_px(rpy, vz_for_divergence, jnp.maximum(h_cam, 0.05), p)
+    comp = comp + jnp.where(divergence_removed, div, 0.0)
     v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
     on = (h_m >= p.gate_h_min_m) & (h_m <= p.gate_h_max_m)
     good = on & use

@@ -10,10 +10,37 @@ which a new, in-range sample arrived).  Nothing here knows about the simulator.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from estimators import altitude, attitude, ekf, frames, horizontal
-from estimators.struct import pytree, static
+from estimators.struct import pytree, tree_where
 from estimators.variants import VARIANTS
+
+HORIZONTAL = ("oracle", "flow", "ekf")
+HEIGHT_SOURCES = ("sonar", "baro", "ekf")
+
+
+@pytree
+class VariantCode:
+    """A named variant (estimators/variants.py) as data: int32 codes, so every
+    variant runs the same compiled program and variants can share a batch."""
+    horizontal: jnp.ndarray     # () HORIZONTAL index
+    compensation: jnp.ndarray   # () horizontal.COMPENSATIONS index
+    flow_kf: jnp.ndarray        # () bool
+    hold_source: jnp.ndarray    # () HEIGHT_SOURCES index
+    scale_source: jnp.ndarray   # () HEIGHT_SOURCES index
+    divergence_removed: jnp.ndarray  # () bool (Variant.divergence == "oracle")
+
+
+def variant_code(name: str) -> VariantCode:
+    """The codes of a named variant (numpy leaves)."""
+    v = VARIANTS[name]
+    return VariantCode(
+        horizontal=np.int32(HORIZONTAL.index(v.horizontal)),
+        compensation=np.int32(horizontal.COMPENSATIONS.index(v.compensation)),
+        flow_kf=np.bool_(v.flow_kf), hold_source=np.int32(HEIGHT_SOURCES.index(v.hold_source)),
+        scale_source=np.int32(HEIGHT_SOURCES.index(v.scale_source)),
+        divergence_removed=np.bool_(v.divergence == "oracle"))
 
 
 
@@ -42,7 +69,7 @@ class EstimatorParams:
     flow: horizontal.FlowNavParams
     ekf: ekf.EkfParams
     dt_s: jnp.ndarray            # () IMU period
-    variant: str = static("oracle")
+    variant: VariantCode
 
 
 @pytree
@@ -88,26 +115,26 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     alt = altitude.update(alt, m.sonar_range_m, m.sonar_valid, p.altitude)
     baro = altitude.predict(s.baro, a_up, p.dt_s, p.baro)
     baro = altitude.update(baro, m.baro_alt_m, m.baro_valid, p.baro)
-    v = VARIANTS[p.variant]
-    kf = s.ekf
-    if v.horizontal == "ekf":
-        kf = ekf.predict(kf, att.quat_wxyz, m.accel_mps2, rate, p.dt_s, p.ekf, p.attitude.gravity_mps2)
-        kf = ekf.update_range(kf, m.sonar_range_m, m.sonar_valid, p.ekf)
-        kf = ekf.update_flow(kf, m.flow_px, m.flow_quality, m.flow_valid, att.quat_wxyz, rate, p.flow, p.ekf)
-    src = {"sonar": (alt.x[0], alt.x[1]), "baro": (baro.x[0], baro.x[1]), "ekf": (kf.x[2], kf.x[5])}
-    hold_h, hold_hdot = src[v.hold_source]
-    scale_h = src[v.scale_source][0]
+    # Every variant's parts are computed and the variant's codes select among
+    # them (cheap next to the camera; one compiled program for all variants).
+    v = p.variant
+    kf = ekf.predict(s.ekf, att.quat_wxyz, m.accel_mps2, rate, p.dt_s, p.ekf, p.attitude.gravity_mps2)
+    kf = ekf.update_range(kf, m.sonar_range_m, m.sonar_valid, p.ekf)
+    kf = ekf.update_flow(kf, m.flow_px, m.flow_quality, m.flow_valid, att.quat_wxyz, rate, p.flow, p.ekf)
+    use_ekf = v.horizontal == HORIZONTAL.index("ekf")
+    kf = tree_where(use_ekf, kf, s.ekf)
+    h = jnp.stack([alt.x[0], baro.x[0], kf.x[2]])        # by HEIGHT_SOURCES
+    h_dot = jnp.stack([alt.x[1], baro.x[1], kf.x[5]])
+    hold_h, hold_hdot = h[v.hold_source], h_dot[v.hold_source]
+    scale_h = h[v.scale_source]
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
-    fs = s.flow
-    if v.horizontal == "oracle":
-        hor = horizontal.oracle_step(s.horizontal, m.vel_mps[:2], m.vel_valid, p.dt_s)
-    elif v.horizontal == "ekf":
-        hor = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2])
-    else:
-        vz = m.vel_mps[2] if v.divergence == "oracle" else None
-        hor, fs = horizontal.paper_step(s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate,
-                                        scale_h, p.dt_s, p.flow, compensation=v.compensation, flow_kf=v.flow_kf,
-                                        vz_for_divergence=vz)
+    hor_oracle = horizontal.oracle_step(s.horizontal, m.vel_mps[:2], m.vel_valid, p.dt_s)
+    hor_ekf = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2])
+    hor_flow, fs = horizontal.paper_step(
+        s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate, scale_h, p.dt_s, p.flow,
+        compensation=v.compensation, flow_kf=v.flow_kf, vz_for_divergence=m.vel_mps[2],
+        divergence_removed=v.divergence_removed)
+    hor = tree_where(use_ekf, hor_ekf, tree_where(v.horizontal == HORIZONTAL.index("oracle"), hor_oracle, hor_flow))
     est = Estimate(
         quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
         h_m=hold_h, h_dot_mps=hold_hdot, vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,

@@ -36,6 +36,15 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", type=Path, default=None)
     rd.add_argument("--ray", default=None)
     rd.add_argument("--batch-rollouts", type=int, default=None)
+    g = sub.add_parser("regress", help="the regression gate: fly the regression scenario and compare with the baselines")
+    g.add_argument("scenario", nargs="?", default=None, help="default: scenarios/regression.toml")
+    g.add_argument("--baseline", type=Path, default=None, help="default: tests/baselines/regression.json")
+    g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario value (e.g. to check that a worse estimator fails)")
+    g.add_argument("--out", type=Path, default=None, metavar="RUN_DIR")
+    g.add_argument("--update", action="store_true", help="rewrite the baseline instead of comparing")
+    g.add_argument("--reason", default=None, help="why the baseline is rewritten (required with --update)")
+    g.add_argument("--all", action="store_true", help="print every check, not only those that moved")
     ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
     ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
@@ -131,6 +140,14 @@ def cmd_rundir(a) -> int:
     return 0
 
 
+def cmd_regress(a) -> int:
+    from harness import regress
+    if a.update and a.reason is None:
+        raise config.ScenarioError("regress --update: --reason is required (make regress-update MSG=\"why\")")
+    return regress.gate(a.scenario or regress.SCENARIO, a.set, a.baseline or regress.BASELINE, a.out,
+                        a.reason if a.update else None, a.all)
+
+
 def cmd_reference(a) -> int:
     text = config.reference_markdown() + "\n"
     if a.out:
@@ -144,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     try:
         return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
-                "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir}[a.cmd](a)
+                "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
+                "regress": cmd_regress}[a.cmd](a)
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2
@@ -154,8 +172,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a texture file that exists but is not an image
         from harness.sweep import RunDirError
         from harness.textures import TextureError
+        from harness.regress import BaselineError
         from reports.rundata import RunDataError
-        if isinstance(e, (RunDirError, RunDataError)):
+        if isinstance(e, (RunDirError, RunDataError, BaselineError)):
             print(f"harness: error: {e}", file=sys.stderr)
             return 2
         if not isinstance(e, TextureError):

@@ -52,9 +52,8 @@ def focal_px(sc: Scenario) -> float:
 def shape_key(sc: Scenario) -> tuple:
     """Conditions with equal keys share a compiled batch (and one Params treedef)."""
     f = sc.flow
-    return (static_of(sc), sc.estimator.variant, len(sc.world.boxes),
-            len(sc.disturbance.pulses), len(sc.camera.people),
-            (f.method, f.region_px, f.iters, f.levels, f.search_px, lb_mode(sc), f.lb_bounds))
+    return (static_of(sc), len(sc.world.boxes), len(sc.disturbance.pulses), len(sc.camera.people),
+            (f.method, f.region_px, f.iters, f.levels, f.search_px))
 
 
 def lb_mode(sc: Scenario) -> str:
@@ -184,8 +183,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
         flow=est_flow.FlowParams(
             min_eig=f32(fl.min_eig), max_flow_px=f32(fl.max_flow_px), lb_k=f32(fl.lb_k),
             lb_min_halfwidth_px=f32(fl.lb_min_halfwidth_px), lb_fixed=f32(fl.lb_fixed_px), region_px=fl.region_px,
-            method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px, lb_mode=lb_mode(sc),
-            lb_bounds=fl.lb_bounds),
+            method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px,
+            **est_flow.lb_codes(lb_mode(sc), fl.lb_bounds)),
         est=est_pipeline.EstimatorParams(
             attitude=attitude.AttitudeParams(
                 kp=f32(g.attitude_filter.kp), ki=f32(g.attitude_filter.ki), k_mag=f32(g.attitude_filter.k_mag),
@@ -201,7 +200,7 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
                 gate_sigma=f32(g.ekf.gate_sigma), gate_chi2_flow=f32(g.ekf.gate_chi2_flow),
                 range_offset_m=f32(sc.sonar.mount_offset_m)),
             baro=_altitude_params(g.baro_kf, z_rest),
-            dt_s=f32(dt), variant=sc.estimator.variant),
+            dt_s=f32(dt), variant=est_pipeline.variant_code(sc.estimator.variant)),
         ctrl=control.ControlParams(
             rate_kp=f32(g.rate_loop.kp), rate_ki=f32(g.rate_loop.ki), rate_kd=f32(g.rate_loop.kd),
             rate_ilim=f32(g.rate_loop.i_limit), att_kp=f32(g.attitude_loop.kp),

@@ -43,12 +43,15 @@ def resolved_toml(sc: config.Scenario) -> str:
     return tomli_w.dumps(_drop_none(sc.model_dump(mode="json")))
 
 
-def git_commit() -> str:
+def git_commit(ignore: tuple[str, ...] = ()) -> str:
+    """HEAD, with "-dirty" when tracked files (other than `ignore`, paths
+    from the repository root) have uncommitted changes; "unknown" outside git."""
     try:
         root = Path(__file__).resolve().parent.parent
         out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+        changed = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                 capture_output=True, text=True, timeout=5).stdout.splitlines()
+        dirty = [ln for ln in changed if ln[3:].strip() not in ignore]
         return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"

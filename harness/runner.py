@@ -16,7 +16,9 @@ import numpy as np
 from estimators import flow as est_flow
 from harness import config, metrics, params, sim
 
+ENGINES = ("mjx", "reference")   # the vectorised MJX engine; the per-rollout CPU reference (harness/reference.py)
 _ENGINES: dict[sim.Static, sim.Engine] = {}
+_REFERENCE: dict[sim.Static, Any] = {}
 _COMPILED: dict[tuple, Any] = {}
 CACHE_DIR = Path(__file__).resolve().parent.parent / ".cache" / "jax"
 CPU_BATCH_ROLLOUTS = 256      # on a CPU memory is not the limit: batches this size keep resume fine-grained
@@ -160,17 +162,13 @@ class BatchResult:
     run_s: float        # the jitted call itself
 
 
-def run_batch(pl: Plan, b: Batch) -> BatchResult:
+def run_batch(pl: Plan, b: Batch, engine: str = "mjx") -> BatchResult:
     """Fly one batch and turn its final state into rows."""
+    if engine == "reference":
+        return _run_batch_reference(pl, b)
     conds = pl.conditions
-    members = [conds[s.cond][1] for s in b.slices]
-    group_members = sorted({s.cond for bb in pl.batches if bb.group == b.group for s in bb.slices})
-    eng = engine(params.static_of(members[0]))
-    # The texture bank is built over the whole group, so every batch of it has one shape.
-    bank, tex_ids = _bank_for([conds[ci][1] for ci in group_members], eng.static.camera)
-    tex_of = dict(zip(group_members, tex_ids))
-    p = params.batch_params([(pl.noise[s.cond], conds[s.cond][1], s.r0, s.r1) for s in b.slices],
-                            pl.rollouts, pl.seed, eng.geo, [tex_of[s.cond] for s in b.slices])
+    eng = engine_of(pl, b)
+    p, bank = _batch_inputs(pl, b, eng.static.camera)
     p, bank = _shard(_pad(p, b.size), bank)
     where = [(s.cond, r) for s in b.slices for r in range(s.r0, s.r1)]
     traced = [(i, cr) for i, cr in enumerate(where) if cr[1] in pl.trace_rollouts]
@@ -186,14 +184,7 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
     state, tr = _COMPILED[ckey](p, bank, jnp.asarray(idx))
     state = jax.block_until_ready(jax.device_get(state))
     t2 = time.perf_counter()
-    cols = _columns(state, p, eng.static)
-    rows = []
-    for i, (ci, r) in enumerate(where):
-        row = {"condition": ci, "noise_group": pl.noise[ci], "rollout": r, "seed": pl.seed,
-               "estimator": conds[ci][1].estimator.variant}
-        row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
-        row.update({k: (v[i].item() if hasattr(v[i], "item") else v[i]) for k, v in cols.items()})
-        rows.append(row)
+    rows = _rows(pl, where, _columns(state, p, eng.static))
     traces = {}
     if tr is not None:
         tr = jax.device_get(tr)
@@ -206,6 +197,59 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
         for i, cr in first.values():
             traces[cr].update(example_frames(eng, state, p, bank, i))
     return BatchResult(rows=rows, traces=traces, compile_s=t1 - t0, run_s=t2 - t1)
+
+
+def engine_of(pl: Plan, b: Batch) -> sim.Engine:
+    return engine(params.static_of(pl.conditions[b.slices[0].cond][1]))
+
+
+def _batch_inputs(pl: Plan, b: Batch, camera_on: bool):
+    """A batch's Params (unpadded) and its group's texture bank."""
+    conds = pl.conditions
+    group_members = sorted({s.cond for bb in pl.batches if bb.group == b.group for s in bb.slices})
+    # The texture bank is built over the whole group, so every batch of it has one shape.
+    bank, tex_ids = _bank_for([conds[ci][1] for ci in group_members], camera_on)
+    tex_of = dict(zip(group_members, tex_ids))
+    p = params.batch_params([(pl.noise[s.cond], conds[s.cond][1], s.r0, s.r1) for s in b.slices],
+                            pl.rollouts, pl.seed, engine_of(pl, b).geo, [tex_of[s.cond] for s in b.slices])
+    return p, bank
+
+
+def _rows(pl: Plan, where: list[tuple[int, int]], cols: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    conds = pl.conditions
+    rows = []
+    for i, (ci, r) in enumerate(where):
+        row = {"condition": ci, "noise_group": pl.noise[ci], "rollout": r, "seed": pl.seed,
+               "estimator": conds[ci][1].estimator.variant}
+        row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
+        row.update({k: (v[i].item() if hasattr(v[i], "item") else v[i]) for k, v in cols.items()})
+        rows.append(row)
+    return rows
+
+
+def _run_batch_reference(pl: Plan, b: Batch) -> BatchResult:
+    """The batch's rollouts one at a time on the reference engine (no traces)."""
+    from harness import reference
+    for s in b.slices:
+        reference.check_supported(pl.conditions[s.cond][1])
+    static = params.static_of(pl.conditions[b.slices[0].cond][1])
+    if static not in _REFERENCE:
+        _REFERENCE[static] = reference.ReferenceEngine(static)
+    ref = _REFERENCE[static]
+    p, bank = _batch_inputs(pl, b, static.camera)
+    bank = np.asarray(bank)
+    where = [(s.cond, r) for s in b.slices for r in range(s.r0, s.r1)]
+    one = lambda i: jax.tree_util.tree_map(lambda x: x[i], p)
+    compile_s = ref.warm(one(0))
+    t1 = time.perf_counter()
+    finals = []
+    for i in range(len(where)):
+        pi = one(i)
+        levels = reference.mip_levels(bank, int(pi.camera.tex_id)) if static.camera else None
+        finals.append(ref.fly(pi, levels, reference.camera_seed(pi)).state)
+    state = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *finals)
+    t2 = time.perf_counter()
+    return BatchResult(rows=_rows(pl, where, _columns(state, p, static)), traces={}, compile_s=compile_s, run_s=t2 - t1)
 
 
 def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[str, np.ndarray]:
@@ -269,12 +313,13 @@ class RunResult:
     traces: dict[tuple[int, int], dict[str, np.ndarray]]  # (condition, rollout) -> time series
 
 
-def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None) -> RunResult:
+def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
+        engine: str = "mjx") -> RunResult:
     """Fly every batch of the scenario's plan in this process."""
     pl = plan(sc, raw, source, batch_rollouts)
     rows, traces = [], {}
     for b in pl.batches:
-        res = run_batch(pl, b)
+        res = run_batch(pl, b, engine)
         rows += res.rows
         traces.update(res.traces)
     rows.sort(key=lambda r: (r["condition"], r["rollout"]))

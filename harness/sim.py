@@ -197,6 +197,11 @@ class Engine:
         hand its output to the estimator.  Returns (state, frame)."""
         cur = self.frame(s, kf, p, bank)
         flow_px, quality, _, _, _ = est_flow.frame_flow(prev, cur, p.flow)
+        return self.take_flow(s, flow_px, quality, kf, p), cur
+
+    def take_flow(self, s: SimState, flow_px, quality, kf, p: Params) -> SimState:
+        """Hold frame kf's flow sensor output (flow_px (2,) px/frame, quality
+        ()) for the estimator's next tick, and count the frame."""
         held = s.held.replace(flow_px=flow_px, flow_quality=quality, flow_new=jnp.array(True))
         nav = p.est.flow
         on = (s.estimate.h_m >= nav.gate_h_min_m) & (s.estimate.h_m <= nav.gate_h_max_m)
@@ -207,10 +212,23 @@ class Engine:
         new = s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality, n_frames=s.n_frames + 1.0,
                         n_camera_on=s.n_camera_on + on.astype(jnp.float32), rp_last_frame_rad=rp,
                         dframe_rp=metrics.welford_add(s.dframe_rp, rp - s.rp_last_frame_rad, in_hold))
-        return tree_where(s.status.failed, s, new), cur
+        return tree_where(s.status.failed, s, new)
 
     def step(self, s: SimState, k, p: Params) -> SimState:
         """One physics tick of one rollout; k is the (unbatched) tick index."""
+        mid, motor_cmd_n, xfrc = self.before_physics(s, k, p)
+        d = s.data
+        model = vehicle.model_with(self.mx, p.vehicle, self.geo.body_id)
+        with jax.numpy_dtype_promotion("standard"):  # MJX itself is not strict-promotion clean
+            d_new = mjx.step(model, d.replace(ctrl=motor_cmd_n, xfrc_applied=xfrc))
+        return self.after_physics(s, mid, d_new, k, p)
+
+    def before_physics(self, s: SimState, k, p: Params):
+        """Sensors, estimation, control, wind and the external wrench of tick k.
+        Returns (state with everything but the body updated, motor commands
+        (4,) N, xfrc_applied (nbody, 6) world).  The MJX step and the
+        reference engine's mujoco.mj_step both run between this and
+        :meth:`after_physics`."""
         st, geo = self.static, self.geo
         dt = st.dt_s
         t = k.astype(jnp.float32) * dt
@@ -260,9 +278,21 @@ class Engine:
         wind_x, wind_w = wind.step(s.wind_x, ks["wind"], p.wind)
         force, torque, _ = vehicle.external_wrench(qpos, qvel, d.act, wind_w, t, p.vehicle, geo, p.boxes, p.pulses)
         xfrc = jnp.zeros_like(d.xfrc_applied).at[geo.body_id].set(jnp.concatenate([force, torque]))
-        model = vehicle.model_with(self.mx, p.vehicle, geo.body_id)
-        with jax.numpy_dtype_promotion("standard"):  # MJX itself is not strict-promotion clean
-            d_new = mjx.step(model, d.replace(ctrl=c.motor_cmd_n, xfrc_applied=xfrc))
+        mid = s.replace(wind_x=wind_x, wind_w=wind_w, imu=imu, est=est_state, estimate=e, ctrl=c, sp=sp,
+                        held=s.held.replace(mag=mag, sonar_range_m=rng, vel_mps=vel_meas, flow_new=jnp.array(False),
+                                            baro_alt_m=baro_alt, baro_drift_m=baro_drift),
+                        n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
+                        n_sonar=s.n_sonar + do_son.astype(jnp.int32))
+        return mid, c.motor_cmd_n, xfrc
+
+    def after_physics(self, s: SimState, mid: SimState, d_new, k, p: Params) -> SimState:
+        """Failure check and metrics after the body moved to d_new (qpos,
+        qvel, act); s is the state before tick k, mid what before_physics made."""
+        geo, dt = self.geo, self.static.dt_s
+        t = k.astype(jnp.float32) * dt
+        f = p.flight
+        e = mid.estimate
+        qvel = s.data.qvel
         accel_w = (d_new.qvel[:3] - qvel[:3]) / dt
 
         # ---- failure
@@ -294,13 +324,7 @@ class Engine:
             pos_est_err=jnp.linalg.norm(e.pos_xy_m - q_new[:2]),
             alt_est_err=e.h_m - h_true, att_err=jnp.sum((e.rpy_rad[:2] - rpy[:2]) ** 2), yaw_err=yaw_err)
 
-        new = s.replace(
-            data=d_new, wind_x=wind_x, wind_w=wind_w, imu=imu,
-            held=s.held.replace(mag=mag, sonar_range_m=rng, vel_mps=vel_meas, accel_w=accel_w, flow_new=jnp.array(False),
-                                baro_alt_m=baro_alt, baro_drift_m=baro_drift),
-            est=est_state, estimate=e, ctrl=c, sp=sp, status=status, metrics=mets,
-            n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
-            n_sonar=s.n_sonar + do_son.astype(jnp.int32))
+        new = mid.replace(data=d_new, held=mid.held.replace(accel_w=accel_w), status=status, metrics=mets)
         # A failed rollout is frozen where it failed (its metrics stop too);
         # a step that produced non-finite numbers is not taken at all, so the
         # frozen state stays finite.

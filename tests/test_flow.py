@@ -84,14 +84,14 @@ def test_lb_filter_rejects_or_clips_outliers():
     d[11] = [-1.5, 5.0]
     d = jnp.asarray(d, jnp.float32)
     valid = jnp.ones(18, bool)
-    vec, kept = flow.lb_filter(d, valid, FP.replace(lb_mode="reject"))
+    vec, kept = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("reject")))
     kept = np.asarray(kept)
     assert not kept[3] and not kept[11] and kept.sum() >= 15
-    vec_c, kept_c = flow.lb_filter(d, valid, FP.replace(lb_mode="clip"))
+    vec_c, kept_c = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("clip")))
     assert np.asarray(kept_c).all()
     clipped = np.asarray(vec_c)
     assert np.abs(clipped[3] - [-1.5, 0.8]).max() < 0.5   # pulled back to the box edge
-    vec_o, kept_o = flow.lb_filter(d, valid, FP.replace(lb_mode="off"))
+    vec_o, kept_o = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("off")))
     np.testing.assert_array_equal(np.asarray(vec_o), np.asarray(d))
     # the averaged flow: outliers move the unfiltered mean, not the filtered one
     mean = lambda v, k: (np.asarray(v) * np.asarray(k)[:, None]).sum(0) / np.asarray(k).sum()
@@ -110,7 +110,7 @@ def test_liang_barsky_rejects_a_person_walking_through_the_view():
     b = render(tile, qpos(0.0, 0.0, 1.0), cp, t=0.01)
     err = {}
     for mode in ("off", "reject", "clip"):
-        mean, *_ = _frame_flow(jnp.asarray(a), jnp.asarray(b), FP.replace(lb_mode=mode))
+        mean, *_ = _frame_flow(jnp.asarray(a), jnp.asarray(b), FP.replace(**flow.lb_codes(mode)))
         err[mode] = float(np.linalg.norm(np.asarray(mean)))
     assert err["off"] > 0.1
     assert err["reject"] < 0.5 * err["off"]

@@ -37,7 +37,7 @@ def stream(rng):
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_no_nan_without_flow_and_without_sonar(variant):
-    p = P.est.replace(variant=variant)
+    p = P.est.replace(variant=pipeline.variant_code(variant))
     m = stream(np.random.default_rng(0))
     m0 = jax.tree_util.tree_map(lambda x: x[0], m)
     s0 = pipeline.init(m0, jnp.float32(1.0), jnp.zeros(2, jnp.float32), p)
