@@ -9,7 +9,7 @@ SWEEPS ?= paper_table altitude wind texture attitude_noise variance_law sonar_fa
 SWEEP_ARGS ?=
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
-.PHONY: venv sweep test regress regress-update docs lock clean
+.PHONY: venv sweep test regress regress-update bench docs lock clean
 
 venv: $(STAMP)
 
@@ -32,6 +32,10 @@ docs: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=12
+
+# Throughput of the closed loop, MJX against the per-rollout reference engine; writes BENCHMARKS.md.
+bench: $(STAMP)
+	$(PY) benchmarks/bench.py
 
 # The CI regression gate: scenarios/regression.toml against tests/baselines/regression.json.
 regress: $(STAMP)

@@ -16,6 +16,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("scenario")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value")
     r.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    r.add_argument("--engine", default="mjx", choices=("mjx", "reference"),
+                   help="mjx: the vectorised engine; reference: one rollout at a time, MuJoCo C + OpenCV")
     s = sub.add_parser("sweep", help="fly a scenario into a run directory (rows, summary, report)")
     s.add_argument("scenario")
     s.add_argument("--out", type=Path, default=None, metavar="RUN_DIR")
@@ -23,6 +25,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--ray", default=None, metavar="ADDRESS", help="send batches to a Ray cluster ('local' starts one here)")
     s.add_argument("--batch-rollouts", type=int, default=None, metavar="N",
                    help="rollouts per batch (default: 256 on a CPU, sized to memory on an accelerator)")
+    s.add_argument("--engine", default="mjx", choices=("mjx", "reference"),
+                   help="mjx: the vectorised engine; reference: one rollout at a time, MuJoCo C + OpenCV")
     v = sub.add_parser("validate", help="check a scenario file without running it")
     v.add_argument("scenario")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -36,6 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", type=Path, default=None)
     rd.add_argument("--ray", default=None)
     rd.add_argument("--batch-rollouts", type=int, default=None)
+    rd.add_argument("--engine", default="mjx", choices=("mjx", "reference"))
     g = sub.add_parser("regress", help="the regression gate: fly the regression scenario and compare with the baselines")
     g.add_argument("scenario", nargs="?", default=None, help="default: scenarios/regression.toml")
     g.add_argument("--baseline", type=Path, default=None, help="default: tests/baselines/regression.json")
@@ -60,7 +65,7 @@ def _summaries(result):
 def cmd_run(a) -> int:
     from harness import runner
     sc, raw = config.load(a.scenario, a.set)
-    result = runner.run(sc, raw, a.scenario)
+    result = runner.run(sc, raw, a.scenario, engine=a.engine)
     overall, per = _summaries(result)
     from reports import summary
     factors = summary.variant_factors(result.rows, result.conditions)
@@ -93,7 +98,7 @@ def cmd_sweep(a) -> int:
     if a.ray:
         from harness import ray_backend
         backend = ray_backend.backend(a.ray)
-    res = sweep.sweep(sc, raw, a.scenario, a.out, a.batch_rollouts, backend)
+    res = sweep.sweep(sc, raw, a.scenario, a.out, a.batch_rollouts, backend, engine=a.engine)
     overall = summary.summarize(res.result.rows)
     per = summary.by_condition(res.result.rows, res.result.conditions)
     print(summary.text_table(overall, per))
@@ -136,7 +141,7 @@ def cmd_report(a) -> int:
 def cmd_rundir(a) -> int:
     from harness import sweep
     sc, _ = config.load(a.scenario, a.set)
-    print(a.out or sweep.default_dir(sc, sweep.run_key(sc)))
+    print(a.out or sweep.default_dir(sc, sweep.run_key(sc, a.engine)))
     return 0
 
 

@@ -76,6 +76,47 @@ class Rollout:
     stage_s: dict[str, float]   # physics, render, flow, loop (sensors+estimation+control, jitted)
 
 
+class Packer:
+    """A pytree as one 1-D array per dtype, and back inside jit: the per-tick
+    jitted call then passes a handful of arrays instead of a few hundred
+    leaves (JAX's dispatch cost grows with the leaf count).  PRNG key leaves
+    travel as their uint32 key data."""
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree_util.tree_flatten(tree)
+        self.groups: list[str] = []
+        self.meta = []   # (group, offset, shape, key_impl or None)
+        sizes: dict[str, int] = {}
+        for x in leaves:
+            impl = None
+            if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+                impl = jax.random.key_impl(x)
+                x = jax.random.key_data(x)
+            g = str(x.dtype)
+            if g not in sizes:
+                sizes[g] = 0
+                self.groups.append(g)
+            self.meta.append((g, sizes[g], tuple(x.shape), impl))
+            sizes[g] += int(np.prod(x.shape, dtype=np.int64))
+
+    def pack(self, tree) -> tuple:
+        parts: dict[str, list] = {g: [] for g in self.groups}
+        for x, (g, _, _, impl) in zip(jax.tree_util.tree_leaves(tree), self.meta):
+            if impl is not None:
+                x = jax.random.key_data(x)
+            parts[g].append(jnp.ravel(x))
+        return tuple(jnp.concatenate(parts[g]) if parts[g] else jnp.zeros(0) for g in self.groups)
+
+    def unpack(self, arrays: tuple):
+        flat = dict(zip(self.groups, arrays))
+        leaves = []
+        for g, off, shape, impl in self.meta:
+            n = int(np.prod(shape, dtype=np.int64))
+            x = flat[g][off:off + n].reshape(shape)
+            leaves.append(jax.random.wrap_key_data(x, impl=impl) if impl is not None else x)
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
 class ReferenceEngine:
     """The reference closed loop for one static configuration."""
 
@@ -84,18 +125,65 @@ class ReferenceEngine:
         self.eng = sim.Engine(static)
         self.mj0 = vehicle.load_mjmodel(static.physics_hz)
         self.geo = self.eng.geo
-        self._init = jax.jit(self._init_fn)
-        self._pre = jax.jit(self.eng.before_physics)
-        self._post = jax.jit(self.eng.after_physics)
-        self._take = jax.jit(self.eng.take_flow)
-        self._sensor = jax.jit(est_flow.sensor_output)
+        self.n_regions = 0
+        self._packers: tuple[Packer, Packer] | None = None
+        self._start = self._tick = None
 
     def _init_fn(self, p: sim.Params) -> sim.SimState:
         s = self.eng.init(p)
         d = s.data
         return s.replace(data=Body(qpos=d.qpos, qvel=d.qvel, act=d.act, ctrl=d.ctrl, xfrc_applied=d.xfrc_applied))
 
-    # ------------------------------------------------------------ pieces
+    def _compile(self, p: sim.Params) -> None:
+        """Build the two jitted calls for this Params structure:
+        start(P) -> (C, cmd, xfrc): init and tick 0's sensors/estimation/control;
+        tick(C, P, qpos, qvel, act, cmd, xfrc, k, d, valid, frame) -> (C, cmd, xfrc, failed):
+        tick k's failure check and metrics on the C engine's body, frame
+        k // every_cam's flow when `frame`, then tick k+1's
+        sensors/estimation/control.  C packs (state, mid-tick state), P the Params."""
+        eng, st = self.eng, self.static
+        pp = Packer(p)
+        # The packed state's layout, from one concrete (state, mid-tick state).
+        s0, mid0 = jax.jit(lambda p: (lambda s: (s, eng.before_physics(s, jnp.int32(0), p)[0]))(self._init_fn(p)))(p)
+        ps = Packer((s0, mid0))
+
+        def start(P):
+            p = pp.unpack(P)
+            s = self._init_fn(p)
+            mid, cmd, xfrc = eng.before_physics(s, jnp.int32(0), p)
+            return ps.pack((s, mid)), cmd, xfrc
+
+        def tick(C, P, qpos, qvel, act, cmd, xfrc, k, d, valid, frame):
+            p = pp.unpack(P)
+            s, mid = ps.unpack(C)
+            body = Body(qpos=qpos, qvel=qvel, act=act, ctrl=cmd, xfrc_applied=xfrc)
+            s = eng.after_physics(s, mid, body, k, p)
+            kf = (k + 1) // st.every_cam - 1
+            s = jax.lax.cond(frame, lambda s: eng.take_flow(s, *est_flow.sensor_output(d, valid, p.flow)[:2], kf, p),
+                             lambda s: s, s)
+            mid, cmd, xfrc = eng.before_physics(s, k + 1, p)
+            return ps.pack((s, mid)), cmd, xfrc, s.status.failed
+
+        self._packers = (pp, ps)
+        self._start = jax.jit(start)
+        self._tick = jax.jit(tick)
+        if st.camera:
+            self.n_regions = len(est_flow.region_centres(*st.cam_shape, p.flow.region_px))
+
+    def warm(self, p: sim.Params) -> float:
+        """Compile for this Params structure (one call of each piece); returns
+        the seconds it took."""
+        t0 = time.perf_counter()
+        self._compile(p)
+        P = self._packers[0].pack(p)
+        C, cmd, xfrc = self._start(P)
+        n = max(self.n_regions, 1)
+        out = self._tick(C, P, np.zeros(7, np.float32), np.zeros(6, np.float32), np.zeros(4, np.float32), cmd, xfrc,
+                         np.int32(0), np.zeros((n, 2), np.float32), np.zeros(n, bool), np.bool_(False))
+        jax.block_until_ready(out)
+        return time.perf_counter() - t0
+
+        # ------------------------------------------------------------ pieces
     def model(self, p: sim.Params):
         """This rollout's MjModel (as vehicle.model_with does for MJX)."""
         m = copy.deepcopy(self.mj0)
@@ -159,73 +247,55 @@ class ReferenceEngine:
             & (np.linalg.norm(d, axis=-1) <= float(fp.max_flow_px))
         return d, valid
 
-    def warm(self, p: sim.Params) -> float:
-        """Compile the jitted pieces for this Params structure (one call of
-        each); returns the seconds it took."""
-        t0 = time.perf_counter()
-        s = self._init(p)
-        mid, _, _ = self._pre(s, jnp.int32(0), p)
-        s = self._post(s, mid, s.data, jnp.int32(0), p)
-        if self.static.camera:
-            n = len(est_flow.region_centres(*self.static.cam_shape, p.flow.region_px))
-            fp, q, _, _, _ = self._sensor(jnp.zeros((n, 2), jnp.float32), jnp.zeros(n, bool), p.flow)
-            s = self._take(s, fp, q, jnp.int32(0), p)
-        jax.block_until_ready(s)
-        return time.perf_counter() - t0
-
     # ------------------------------------------------------------ one rollout
     def fly(self, p: sim.Params, levels: list[np.ndarray] | None, camera_seed: int) -> Rollout:
-        """Fly one rollout (p: unbatched Params; levels: the floor's mip
-        levels, float32 (n, n) each, or None without a camera)."""
+        """Fly one rollout (p: unbatched Params, after :meth:`warm` on one of
+        the same structure; levels: the floor's mip levels, float32 (n, n)
+        each, or None without a camera)."""
         import mujoco
         st = self.static
         t_start = time.perf_counter()
         stage = {"physics": 0.0, "render": 0.0, "flow": 0.0, "loop": 0.0}
         m = self.model(p)
         d = mujoco.MjData(m)
-        s = self._init(p)
-        d.qpos[:] = np.asarray(s.data.qpos, np.float64)
-        d.qvel[:] = 0.0
-        d.act[:] = 0.0
+        P = self._packers[0].pack(p)
+        C, cmd, xfrc = self._start(P)
+        s0, _ = self._packers[1].unpack(C)
+        d.qpos[:] = np.asarray(s0.data.qpos, np.float64)
         rng = np.random.default_rng(camera_seed)
-        prev = None
-        if st.camera:
-            prev = self.render(np.asarray(d.qpos), 0.0, rng, p, levels)
+        n = max(self.n_regions, 1)
+        no_d, no_valid = np.zeros((n, 2), np.float32), np.zeros(n, bool)
+        prev = self.render(np.asarray(d.qpos), 0.0, rng, p, levels) if st.camera else None
         n_frames = st.n_steps // st.every_cam
         for k in range(st.n_steps):
             t0 = time.perf_counter()
-            kk = jnp.int32(k)
-            mid, cmd, xfrc = self._pre(s, kk, p)
-            cmd, xfrc = np.asarray(cmd, np.float64), np.asarray(xfrc, np.float64)
-            t1 = time.perf_counter()
+            cmd, xfrc = np.asarray(cmd), np.asarray(xfrc)
             d.ctrl[:] = cmd
             d.xfrc_applied[:] = xfrc
             mujoco.mj_step(m, d)
-            body = Body(qpos=jnp.asarray(d.qpos, jnp.float32), qvel=jnp.asarray(d.qvel, jnp.float32),
-                        act=jnp.asarray(d.act, jnp.float32), ctrl=jnp.asarray(cmd, jnp.float32),
-                        xfrc_applied=jnp.asarray(xfrc, jnp.float32))
-            t2 = time.perf_counter()
-            s = self._post(s, mid, body, kk, p)
-            failed = bool(s.status.failed)
-            t3 = time.perf_counter()
-            stage["loop"] += (t1 - t0) + (t3 - t2)
-            stage["physics"] += t2 - t1
+            t1 = time.perf_counter()
+            stage["physics"] += t1 - t0
+            frame = st.camera and (k + 1) % st.every_cam == 0 and (k + 1) // st.every_cam <= n_frames
+            dvec, valid = no_d, no_valid
+            if frame:
+                kf = (k + 1) // st.every_cam - 1
+                cur = self.render(np.asarray(d.qpos), (kf + 1) * st.every_cam * st.dt_s, rng, p, levels)
+                t2 = time.perf_counter()
+                dvec, valid = self.region_flow(prev, cur, p)
+                prev = cur
+                t3 = time.perf_counter()
+                stage["render"] += t2 - t1
+                stage["flow"] += t3 - t2
+                t1 = t3
+            C, cmd, xfrc, failed = self._tick(C, P, d.qpos.astype(np.float32), d.qvel.astype(np.float32),
+                                              d.act.astype(np.float32), cmd, xfrc, np.int32(k), dvec, valid,
+                                              np.bool_(frame))
+            failed = bool(failed)
+            t4 = time.perf_counter()
+            stage["loop"] += t4 - t1
             if failed:
                 break      # frozen where it failed, as in the MJX engine
-            if st.camera and (k + 1) % st.every_cam == 0 and (k + 1) // st.every_cam <= n_frames:
-                kf = (k + 1) // st.every_cam - 1
-                t4 = time.perf_counter()
-                cur = self.render(np.asarray(d.qpos), (kf + 1) * st.every_cam * st.dt_s, rng, p, levels)
-                t5 = time.perf_counter()
-                dvec, valid = self.region_flow(prev, cur, p)
-                flow_px, quality, _, _, _ = self._sensor(jnp.asarray(dvec), jnp.asarray(valid), p.flow)
-                t6 = time.perf_counter()
-                s = self._take(s, flow_px, quality, jnp.int32(kf), p)
-                t7 = time.perf_counter()
-                stage["render"] += t5 - t4
-                stage["flow"] += t6 - t5
-                stage["loop"] += t7 - t6
-                prev = cur
+        s, _ = self._packers[1].unpack(C)
         s = jax.block_until_ready(s)
         return Rollout(state=s, wall_s=time.perf_counter() - t_start, stage_s=stage)
 

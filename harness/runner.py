@@ -71,6 +71,7 @@ class Plan:
     rollouts: int                                    # per condition
     seed: int
     trace_rollouts: tuple[int, ...]
+    engine: str = "mjx"                              # one of ENGINES
 
     def flight_s(self, b: Batch) -> float:
         """Simulated flight seconds in a batch (padding excluded)."""
@@ -83,10 +84,17 @@ def default_batch_rollouts() -> int:
     return CPU_BATCH_ROLLOUTS if jax.default_backend() == "cpu" else MAX_BATCH_ROLLOUTS
 
 
-def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None) -> Plan:
+def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
+         engine: str = "mjx") -> Plan:
     """Group conditions by compiled shape (first-appearance order) and cut each
     group's (condition, rollout) list into batches of at most batch_rollouts."""
     conds = config.conditions(sc, raw, source)
+    if engine not in ENGINES:
+        raise config.ScenarioError(f"--engine: {engine!r} is not one of {', '.join(ENGINES)}")
+    if engine == "reference":
+        from harness import reference
+        for _, csc in conds:
+            reference.check_supported(csc)
     cap = batch_rollouts or default_batch_rollouts()
     keys: dict[tuple, list[int]] = {}
     for ci, (_, csc) in enumerate(conds):
@@ -95,7 +103,7 @@ def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollout
     n = sc.rollouts
     for g, members in enumerate(keys.values()):
         units = [(ci, r) for ci in members for r in range(n)]
-        size = _fit_batch(conds[members[0]][1], min(cap, len(units)))
+        size = _fit_batch(conds[members[0]][1], min(cap, len(units))) if engine == "mjx" else min(cap, len(units))
         ndev = jax.local_device_count()
         size = -(-size // ndev) * ndev       # the rollout axis is sharded over the local devices
         for start in range(0, len(units), size):
@@ -107,7 +115,7 @@ def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollout
                     c0, r0 = ci, r
                 prev = (ci, r)
             batches.append(Batch(index=len(batches), group=g, size=size, slices=tuple(slices)))
-    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=batches, rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts))
+    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=batches, rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine)
 
 
 def _fit_batch(sc: config.Scenario, cap: int) -> int:
@@ -162,9 +170,9 @@ class BatchResult:
     run_s: float        # the jitted call itself
 
 
-def run_batch(pl: Plan, b: Batch, engine: str = "mjx") -> BatchResult:
-    """Fly one batch and turn its final state into rows."""
-    if engine == "reference":
+def run_batch(pl: Plan, b: Batch) -> BatchResult:
+    """Fly one batch on the plan's engine and turn its final state into rows."""
+    if pl.engine == "reference":
         return _run_batch_reference(pl, b)
     conds = pl.conditions
     eng = engine_of(pl, b)
@@ -316,10 +324,10 @@ class RunResult:
 def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
         engine: str = "mjx") -> RunResult:
     """Fly every batch of the scenario's plan in this process."""
-    pl = plan(sc, raw, source, batch_rollouts)
+    pl = plan(sc, raw, source, batch_rollouts, engine)
     rows, traces = [], {}
     for b in pl.batches:
-        res = run_batch(pl, b, engine)
+        res = run_batch(pl, b)
         rows += res.rows
         traces.update(res.traces)
     rows.sort(key=lambda r: (r["condition"], r["rollout"]))

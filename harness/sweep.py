@@ -50,8 +50,9 @@ def code_version() -> str:
     return h.hexdigest()[:16]
 
 
-def run_key(sc: config.Scenario) -> str:
-    h = hashlib.sha256(rundir.resolved_toml(sc).encode() + b"\0" + code_version().encode())
+def run_key(sc: config.Scenario, engine: str = "mjx") -> str:
+    h = hashlib.sha256(rundir.resolved_toml(sc).encode() + b"\0" + code_version().encode()
+                       + (b"" if engine == "mjx" else b"\0engine=" + engine.encode()))
     return h.hexdigest()[:16]
 
 
@@ -156,11 +157,11 @@ class SweepResult:
 
 
 def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, batch_rollouts: int | None = None,
-          backend: BatchRunner = local_backend, display: bool = True) -> SweepResult:
+          backend: BatchRunner = local_backend, display: bool = True, engine: str = "mjx") -> SweepResult:
     """Fly the scenario's batches that `out` lacks, then gather every batch's rows.
     Scenario errors surface before anything is written."""
-    pl = runner.plan(sc, raw, source, batch_rollouts)   # expands and validates every condition first
-    key, version = run_key(sc), code_version()
+    pl = runner.plan(sc, raw, source, batch_rollouts, engine)   # expands and validates every condition first
+    key, version = run_key(sc, engine), code_version()
     out = Path(out) if out is not None else default_dir(sc, key)
     manifest = out / "manifest.json"
     started = dt.datetime.now(dt.timezone.utc)
@@ -175,7 +176,7 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
         else:
             (out / "results").mkdir(parents=True, exist_ok=True)
             rundir.write_text(out / "scenario.resolved.toml", rundir.resolved_toml(sc))
-            rundir.write_json(manifest, {"run_key": key, "code_version": version, "scenario": sc.name,
+            rundir.write_json(manifest, {"run_key": key, "code_version": version, "scenario": sc.name, "engine": engine,
                                          "batch_rollouts": batch_rollouts or runner.default_batch_rollouts(),
                                          "started": started.isoformat(timespec="seconds"),
                                          "batches": [_batch_to_json(b) for b in pl.batches],

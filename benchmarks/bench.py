@@ -1,0 +1,395 @@
+"""`make bench`: throughput of the full closed loop on the MJX engine and on
+the per-rollout reference engine, in one run, with a stage breakdown,
+compile time, memory, scaling and a roofline note.  Writes
+benchmarks/results/bench-<backend>-<host>.json and regenerates the measured
+part of BENCHMARKS.md from every such file.
+
+    python benchmarks/bench.py [--quick]
+
+The scenario is the paper table's indoor row (scenarios/paper_table.toml,
+case "indoor": paper estimator, gravel, 1 m): physics 500 Hz, camera and
+flow 100 Hz at 188x120, sonar 50 Hz, estimators and control.  Throughput is
+simulated flight-seconds per wall-second, compile excluded (timed apart).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+MD = ROOT / "BENCHMARKS.md"
+BEGIN, END = "<!-- make bench: begin -->", "<!-- make bench: end -->"
+SCENARIO = ROOT / "scenarios" / "paper_table.toml"
+# Per backend: flight length for the batch sweep, batch sizes, lengths for the
+# length sweep (at the first batch size), reference rollouts, breakdown batch.
+SIZES = {
+    "cpu": dict(duration_s=4.0, batches=[8, 32], lengths=[2.0, 4.0], ref_rollouts=2, stage_batch=32),
+    "gpu": dict(duration_s=10.0, batches=[1024, 4096, 16384], lengths=[5.0, 10.0, 20.0], ref_rollouts=3,
+                stage_batch=4096),
+}
+
+
+def _load(sets):
+    from harness import config
+    return config.load(SCENARIO, ["design.cases=[]", "estimator.variant=paper", "output.trace_rollouts=[]"] + sets)
+
+
+def _inputs(sc, batch):
+    """Params (batch) of the indoor condition and its texture bank."""
+    from harness import params, runner
+    eng = runner.engine(params.static_of(sc))
+    p = params.batch_params([(0, sc, 0, batch)], batch, sc.seed, eng.geo)
+    bank, _ = params.texture_bank([sc])
+    return eng, p, bank
+
+
+def closed_loop(batch: int, duration_s: float) -> dict:
+    """One full closed-loop batch: compile (AOT, timed), then run, twice (the
+    second run is the figure)."""
+    import jax
+    import jax.numpy as jnp
+    from harness import sim
+    sc, _ = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", "flight.hold_start_s=1.0"])
+    eng, p, bank = _inputs(sc, batch)
+    idx = jnp.zeros(0, jnp.int32)
+    t0 = time.perf_counter()
+    lowered = sim.Engine.run.lower(eng, p, bank, idx)
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    per_rollout = None
+    if mem is not None:
+        per_rollout = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / batch
+    runs = []
+    for _ in range(2):
+        t1 = time.perf_counter()
+        st, _ = compiled(p, bank, idx)
+        jax.block_until_ready(st)
+        runs.append(time.perf_counter() - t1)
+    failed = int(jax.device_get(st.status.failed).sum())
+    return {"batch": batch, "duration_s": duration_s, "compile_s": compile_s, "run_s": runs[-1],
+            "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / runs[-1],
+            "bytes_per_rollout": per_rollout, "failed": failed}
+
+
+def stages(batch: int) -> dict:
+    """Each stage alone, vmapped over the batch and scanned over one simulated
+    second: physics (mjx.step, 500 ticks), render (100 frames), flow (100
+    frame pairs), loop (sensors, estimators, control, wind, wrench, failure,
+    metrics: before_physics + after_physics, 500 ticks).  Every iteration's
+    input depends on the scan carry, so XLA cannot hoist the work out of the
+    loop.  Returns wall seconds per simulated second of the whole batch, and
+    XLA's cost analysis of one iteration (flops, bytes accessed) times the
+    stage's rate, per rollout and flight-second."""
+    import jax
+    import jax.numpy as jnp
+    from estimators import flow as est_flow
+    from harness import vehicle
+    from harness.vehicle import mjx
+    sc, _ = _load([f"rollouts={batch}", "sim.duration_s=2.0", "flight.hold_start_s=1.0"])
+    eng, p, bank = _inputs(sc, batch)
+    s = jax.jit(jax.vmap(eng.init))(p)
+    st = eng.static
+    s = s.replace(data=s.data.replace(qpos=s.data.qpos.at[:, 2].set(1.0)))   # hovering at 1 m
+    n_frames = st.physics_hz // st.every_cam
+    frames = jax.jit(jax.vmap(eng.frame, in_axes=(0, None, 0, None)))(s, jnp.int32(0), p, bank)
+
+    def phys1(d, vp):
+        model = vehicle.model_with(eng.mx, vp, eng.geo.body_id)
+        with jax.numpy_dtype_promotion("standard"):
+            return mjx.step(model, d.replace(ctrl=jnp.full(4, 3.0)))
+
+    def render1(s, kf):
+        return jax.vmap(eng.frame, in_axes=(0, None, 0, None))(s, kf, p, bank)
+
+    def flow1(a, b):
+        return jax.vmap(est_flow.frame_flow, in_axes=(0, 0, 0))(a, b, p.flow)[0]
+
+    def loop1(s, k):
+        def one(s, pp):
+            mid, _, _ = eng.before_physics(s, k, pp)
+            return eng.after_physics(s, mid, s.data, k, pp)
+        return jax.vmap(one)(s, p)
+
+    def physics(s):
+        body = lambda d, _: (jax.vmap(phys1)(d, p.vehicle), None)
+        return jax.lax.scan(body, s.data, None, length=st.physics_hz)[0]
+
+    def render(s):
+        def body(s, kf):   # the pose moves with the last frame (a carry XLA cannot hoist)
+            fr = render1(s, kf)
+            q = s.data.qpos.at[:, 0].add(1e-6 * fr[:, 0, 0])
+            return s.replace(data=s.data.replace(qpos=q)), None
+        return jax.lax.scan(body, s, jnp.arange(n_frames))[0]
+
+    def flow(a):
+        def body(b, _):    # each pair's second frame depends on the last flow
+            v = flow1(a, b)
+            return b + 1e-6 * v[:, :1, None], None
+        return jax.lax.scan(body, a + 1.0, None, length=n_frames)[0]
+
+    def loop(s):
+        return jax.lax.scan(lambda s, k: (loop1(s, k), None), s, jnp.arange(st.physics_hz))[0]
+
+    def cost(f, *args):
+        c = jax.jit(f).lower(*args).compile().cost_analysis()
+        c = c[0] if isinstance(c, (list, tuple)) else (c or {})
+        return float(c.get("flops", float("nan"))), float(c.get("bytes accessed", float("nan")))
+
+    one_iter = {"physics": (cost(jax.vmap(phys1), s.data, p.vehicle), st.physics_hz),
+                "render": (cost(render1, s, jnp.int32(0)), n_frames),
+                "flow": (cost(flow1, frames, frames), n_frames),
+                "loop": (cost(loop1, s, jnp.int32(0)), st.physics_hz)}
+    out = {}
+    for name, f, arg in (("physics", physics, s), ("render", render, s), ("flow", flow, frames), ("loop", loop, s)):
+        c = jax.jit(f).lower(arg).compile()
+        jax.block_until_ready(c(arg))
+        t0 = time.perf_counter()
+        jax.block_until_ready(c(arg))
+        sec = time.perf_counter() - t0
+        (fl, by), rate = one_iter[name]
+        out[name] = {"s_per_flight_s_batch": sec, "flight_s_per_s": batch / sec,
+                     "flops_per_flight_s": fl * rate / batch, "bytes_per_flight_s": by * rate / batch}
+    return {"batch": batch, "stages": out}
+
+
+def peaks() -> dict:
+    """The device's measured peak: float32 matmul FLOP/s and copy bandwidth."""
+    import jax
+    import jax.numpy as jnp
+    cpu = jax.default_backend() == "cpu"
+    n = 2048 if cpu else 8192
+    a = jnp.ones((n, n), jnp.float32)
+    mm = jax.jit(lambda a: a @ a)
+    jax.block_until_ready(mm(a))
+    reps = 3 if cpu else 20
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        r = mm(a)
+    jax.block_until_ready(r)
+    flops = 2 * n ** 3 * reps / (time.perf_counter() - t0)
+    m = (64 if cpu else 1024) * 2 ** 20 // 4
+    x = jnp.ones(m, jnp.float32)
+    add = jax.jit(lambda x: x * 1.0001 + 1.0)
+    jax.block_until_ready(add(x))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        x = add(x)
+    jax.block_until_ready(x)
+    bw = 2 * 4 * m * reps / (time.perf_counter() - t0)
+    return {"f32_flops_per_s": flops, "bytes_per_s": bw}
+
+
+def reference(rollouts: int, duration_s: float) -> dict:
+    """The reference engine in a child process pinned to one CPU core (JAX on
+    the CPU, OpenCV single-threaded)."""
+    code = f"""
+import json, os, sys, time
+os.sched_setaffinity(0, {{sorted(os.sched_getaffinity(0))[0]}})
+import cv2; cv2.setNumThreads(1)
+sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
+import bench
+from harness import reference, runner
+sc, _ = bench._load(["rollouts={rollouts}", "sim.duration_s={duration_s}", "flight.hold_start_s=1.0"])
+eng, p, bank = bench._inputs(sc, {rollouts})
+import jax, numpy as np
+ref = reference.ReferenceEngine(eng.static)
+one = lambda i: jax.tree_util.tree_map(lambda x: x[i], p)
+comp = ref.warm(one(0))
+bank = np.asarray(bank)
+stage, wall = {{}}, 0.0
+for i in range({rollouts}):
+    pi = one(i)
+    r = ref.fly(pi, reference.mip_levels(bank, int(pi.camera.tex_id)), reference.camera_seed(pi))
+    wall += r.wall_s
+    for k, v in r.stage_s.items(): stage[k] = stage.get(k, 0.0) + v
+print(json.dumps({{"rollouts": {rollouts}, "duration_s": {duration_s}, "compile_s": comp, "run_s": wall,
+                  "flight_s_per_s": {rollouts} * {duration_s} / wall,
+                  "stages_s_per_flight_s": {{k: v / ({rollouts} * {duration_s}) for k, v in stage.items()}}}}))
+"""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+    if out.returncode:
+        raise RuntimeError(out.stderr[-2000:])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def machine() -> dict:
+    import jax
+    model = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    vers = {}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "opencv-python-headless", "numpy"):
+        try:
+            vers[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            vers[pkg] = None
+    commit = os.environ.get("BENCH_COMMIT")   # for a copy of the tree without .git (the GPU machine)
+    if not commit:
+        try:
+            commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                    text=True).stdout.strip() or "unknown"
+        except OSError:
+            commit = "unknown"
+    return {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind, "n_devices": jax.device_count(),
+            "cpu": model, "cpu_cores": len(os.sched_getaffinity(0)), "python": platform.python_version(),
+            "packages": vers, "commit": commit, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--render-only", action="store_true", help="only regenerate BENCHMARKS.md from the results")
+    a = ap.parse_args(argv)
+    if not a.render_only:
+        import jax
+        # A cold compile is what is timed: a fresh persistent cache directory.
+        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="bench-jax-cache-"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        kind = "cpu" if jax.default_backend() == "cpu" else "gpu"
+        z = SIZES[kind]
+        res = {"machine": machine(), "command": "make bench" if kind == "cpu" else "python benchmarks/bench.py",
+               "scenario": "paper_table.toml, case indoor (estimator paper, gravel, 1 m)"}
+        t_all = time.perf_counter()
+        print("reference engine ...", flush=True)
+        res["reference"] = reference(z["ref_rollouts"], z["duration_s"])
+        print(f"  {res['reference']['flight_s_per_s']:.2f} flight-s/s", flush=True)
+        res["batches"] = []
+        for b in z["batches"]:
+            print(f"closed loop batch {b} x {z['duration_s']} s ...", flush=True)
+            res["batches"].append(closed_loop(b, z["duration_s"]))
+            print(f"  {res['batches'][-1]['flight_s_per_s']:.1f} flight-s/s", flush=True)
+        res["lengths"] = []
+        for L in z["lengths"]:
+            if L == z["duration_s"]:
+                res["lengths"].append(res["batches"][0])
+                continue
+            print(f"closed loop batch {z['batches'][0]} x {L} s ...", flush=True)
+            res["lengths"].append(closed_loop(z["batches"][0], L))
+        print("stages ...", flush=True)
+        res["stages"] = stages(z["stage_batch"])
+        res["peaks"] = peaks()
+        if kind == "gpu":
+            dev = jax.devices()[0]
+            stats = dev.memory_stats() or {}
+            res["memory"] = {"bytes_limit": stats.get("bytes_limit"), "peak_bytes_in_use": stats.get("peak_bytes_in_use")}
+        res["bench_wall_s"] = time.perf_counter() - t_all
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        name = f"bench-{kind}-{res['machine']['device'].replace(' ', '_')}.json"
+        (RESULTS / name).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"results: {RESULTS / name} ({res['bench_wall_s']:.0f} s)")
+    render_markdown()
+    print(f"written: {MD}")
+    return 0
+
+
+def _fmt(x, nd=3):
+    if x is None:
+        return "-"
+    if abs(x) >= 1e4:
+        return f"{x:,.0f}"
+    return f"{x:.{nd}g}"
+
+
+def _linear(xs, ys) -> str:
+    """How close ys is to proportional to xs: the ratios (y/x) relative to the first."""
+    r = [y / x for x, y in zip(xs, ys)]
+    return ", ".join(f"{v / r[0]:.2f}" for v in r)
+
+
+def section(res: dict) -> str:
+    m = res["machine"]
+    ref = res["reference"]
+    L = []
+    L.append(f"### {m['device']} ({m['backend']}), {m['date'][:10]}\n")
+    L.append(f"Machine: {m['cpu']}, {m['cpu_cores']} cores usable; device {m['device']} x{m['n_devices']}. "
+             f"Software: python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["packages"].items())
+             + f". Commit {m['commit']}. Command: `{res['command']}` ({res['bench_wall_s']:.0f} s). "
+             f"Scenario: {res['scenario']}. XLA_FLAGS: `{m['xla_flags'] or '(none)'}`.\n")
+    L.append("**Throughput** (simulated flight-s per wall-s, full closed loop, compile excluded; "
+             "the reference engine in the same run, one rollout at a time on one CPU core):\n")
+    L.append("| engine | batch | flight s | run s | flight-s/s | x reference | compile s | device bytes / rollout | failed |")
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    L.append(f"| reference (MuJoCo C + OpenCV, 1 core) | 1 | {ref['duration_s']:g} x {ref['rollouts']} | "
+             f"{ref['run_s']:.1f} | {_fmt(ref['flight_s_per_s'])} | 1 | {ref['compile_s']:.1f} | - | - |")
+    for b in res["batches"]:
+        L.append(f"| MJX | {b['batch']} | {b['duration_s']:g} | {b['run_s']:.2f} | {_fmt(b['flight_s_per_s'])} | "
+                 f"{b['flight_s_per_s'] / ref['flight_s_per_s']:.2f} | {b['compile_s']:.1f} | "
+                 f"{_fmt(b['bytes_per_rollout'])} | {b['failed']} |")
+    L.append("")
+    rs = ref["stages_s_per_flight_s"]
+    L.append("Reference engine, wall seconds per flight-second by stage: " +
+             ", ".join(f"{k} {v:.3f}" for k, v in rs.items()) + ".\n")
+    bs = res["batches"]
+    lengths = ", ".join(f"{x['duration_s']:g} s" for x in res["lengths"])
+    L.append("**Scaling.** Run time per rollout-second relative to the first row (1.00 = linear): "
+             f"against batch size ({', '.join(str(b['batch']) for b in bs)}): "
+             f"{_linear([b['batch'] * b['duration_s'] for b in bs], [b['run_s'] for b in bs])}; "
+             f"against flight length ({lengths} at batch "
+             f"{res['lengths'][0]['batch']}): "
+             f"{_linear([x['duration_s'] for x in res['lengths']], [x['run_s'] for x in res['lengths']])}.\n")
+    st = res["stages"]
+    pk = res["peaks"]
+    L.append(f"**Breakdown** at batch {st['batch']}, each stage alone over one simulated second "
+             f"(XLA cost analysis per rollout and flight-second; floor = max(flops / peak, bytes / bandwidth) "
+             f"with the measured peaks {pk['f32_flops_per_s'] / 1e9:,.0f} GFLOP/s f32 matmul and "
+             f"{pk['bytes_per_s'] / 1e9:,.0f} GB/s streaming):\n")
+    L.append("| stage | wall s per flight-s of the batch | flight-s/s alone | GFLOP per flight-s | MB per flight-s | floor flight-s/s | measured / floor |")
+    L.append("|---|---|---|---|---|---|---|")
+    total = 0.0
+    for k, v in st["stages"].items():
+        total += v["s_per_flight_s_batch"]
+        floor_s = max(v["flops_per_flight_s"] / pk["f32_flops_per_s"], v["bytes_per_flight_s"] / pk["bytes_per_s"])
+        floor = 1.0 / floor_s if floor_s > 0 else float("nan")
+        L.append(f"| {k} | {v['s_per_flight_s_batch']:.4g} | {_fmt(v['flight_s_per_s'])} | "
+                 f"{v['flops_per_flight_s'] / 1e9:.3g} | {v['bytes_per_flight_s'] / 1e6:.3g} | {_fmt(floor)} | "
+                 f"{v['flight_s_per_s'] / floor:.3f} |")
+    full = [b for b in bs if b["batch"] == st["batch"]]
+    if full:
+        L.append(f"\nSum of the stages: {st['batch'] / total:.4g} flight-s/s; the full loop at that batch: "
+                 f"{full[0]['flight_s_per_s']:.4g} flight-s/s.\n")
+    if "memory" in res:
+        mem = res["memory"]
+        per = max(b["bytes_per_rollout"] or 0 for b in bs)
+        fit = int(0.6 * mem["bytes_limit"] / per) if per and mem.get("bytes_limit") else None
+        L.append(f"**Memory.** Device limit {_fmt(mem['bytes_limit'] / 2**30)} GiB, peak in use "
+                 f"{_fmt((mem['peak_bytes_in_use'] or 0) / 2**30)} GiB; XLA's memory analysis gives up to "
+                 f"{_fmt(per / 2**20)} MiB per rollout, so the sweep's 60% budget fits about {_fmt(fit)} rollouts "
+                 "in one batch (harness/runner.py _fit_batch).\n")
+    return "\n".join(L)
+
+
+def render_markdown() -> None:
+    files = sorted(RESULTS.glob("bench-*.json"))
+    body = ["## `make bench` results (generated: do not edit between the markers)\n",
+            "Each section is one `benchmarks/bench.py` run, rendered from its JSON in benchmarks/results/. "
+            "Ratios are within one run; no ratio crosses machines.\n"]
+    for f in files:
+        body.append(section(json.loads(f.read_text())))
+    text = MD.read_text() if MD.exists() else "# Benchmarks\n"
+    gen = BEGIN + "\n" + "\n".join(body) + "\n" + END
+    if BEGIN in text and END in text:
+        text = text[:text.index(BEGIN)] + gen + text[text.index(END) + len(END):]
+    else:
+        text = text.rstrip() + "\n\n" + gen + "\n"
+    MD.write_text(text)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""The per-rollout reference engine (MuJoCo's C engine, OpenCV's renderer and
+LK) against the MJX engine over the paper table's three conditions: every
+metric's mean agrees within the MJX engine's Monte Carlo interval, and the
+renderer agrees with the JAX one on a frame."""
+import numpy as np
+import pytest
+from scipy import stats
+
+from harness import config, reference, runner
+
+METRICS = ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "vel_est_rmse_mps",
+           "pos_est_rmse_m", "alt_est_rmse_m", "att_est_rmse_deg", "flow_quality_mean", "camera_on_frac")
+N = 3
+SETS = [f"rollouts={N}", "sim.duration_s=7", "flight.hold_start_s=3.5", "output.trace_rollouts=[]"]
+
+
+@pytest.fixture(scope="module")
+def both():
+    src = config.SCENARIO_DIR / "paper_table.toml"
+    sc, raw = config.load(src, SETS)
+    return {e: runner.run(sc, raw, str(src), engine=e) for e in runner.ENGINES}
+
+
+def test_reference_agrees_with_mjx_within_the_monte_carlo_interval(both):
+    mjx, ref = both["mjx"], both["reference"]
+    assert [r["condition"] for r in mjx.rows] == [r["condition"] for r in ref.rows]
+    assert not any(r["failed"] for r in mjx.rows + ref.rows)
+    for ci, values in enumerate(mjx.conditions):
+        for m in METRICS:
+            a = np.array([r[m] for r in mjx.rows if r["condition"] == ci])
+            b = np.array([r[m] for r in ref.rows if r["condition"] == ci])
+            half = stats.t.ppf(0.975, N - 1) * a.std(ddof=1) / np.sqrt(N)
+            print(f"{values.get('case')}: {m}: mjx {a.mean():.4g}, reference {b.mean():.4g}, interval +-{half:.2g}")
+            assert abs(b.mean() - a.mean()) <= half, (values, m, a, b)
+
+
+def test_reference_rollouts_fly_the_same_flights(both):
+    """Same sensor noise streams and the same code: in still air (the indoor
+    case) the per-rollout height errors match to 2%.  (In turbulence the
+    small physics and flow differences grow, and only the means agree.)"""
+    mjx, ref = both["mjx"], both["reference"]
+    for a, b in zip(mjx.rows, ref.rows):
+        if a["cond.case"] == "indoor":
+            assert b["alt_est_rmse_m"] == pytest.approx(a["alt_est_rmse_m"], rel=0.02)
+            assert b["alt_std_m"] == pytest.approx(a["alt_std_m"], rel=0.02)
+
+
+def test_opencv_frame_matches_the_jax_frame():
+    """The reference renderer (cv2.warpPerspective of the mip level of the
+    nadir footprint) against camera.render at a tilted hover pose: equal to
+    within the sensor noise (both add shot and read noise)."""
+    import jax
+    import jax.numpy as jnp
+    from harness import params
+    sc, raw = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=paper"])
+    st = params.static_of(sc)
+    ref = reference.ReferenceEngine(st)
+    bank, _ = params.texture_bank([sc])
+    p = params.batch_params([(0, sc, 0, 1)], 1, 0, ref.geo)
+    p1 = jax.tree_util.tree_map(lambda x: x[0], p)
+    qpos = np.array([0.3, -0.2, 1.1, *np.asarray(_quat(0.05, -0.03, 0.4))])
+    levels = reference.mip_levels(np.asarray(bank), 0)
+    a = ref.render(qpos, 0.0, np.random.default_rng(0), p1, levels)
+    s = jax.jit(ref.eng.init)(p1)
+    s = s.replace(data=s.data.replace(qpos=jnp.asarray(qpos, jnp.float32)))
+    b = np.asarray(jax.jit(ref.eng.frame)(s, jnp.int32(-1), p1, bank))
+    diff = np.abs(a - b).mean()
+    shifted = np.abs(a[:, 2:] - b[:, :-2]).mean()     # the same picture two pixels off
+    print(f"|cv2 - jax|: mean {diff:.2f} DN (2 px shift: {shifted:.2f}); image std {a.std():.1f} DN")
+    assert abs((a - b).mean()) < 1.0                 # no brightness or exposure error
+    assert diff < 0.5 * shifted                      # registered to well under a pixel
+    assert diff < 0.5 * np.abs(a[:, ::-1] - b).mean()  # and not mirrored
+
+
+def _quat(roll, pitch, yaw):
+    from estimators import frames
+    import jax.numpy as jnp
+    return frames.euler_to_quat_wxyz(jnp.asarray([roll, pitch, yaw], jnp.float32))
+
+
+def test_unsupported_scenarios_are_refused_in_one_line(tmp_path):
+    src = config.SCENARIO_DIR / "texture.toml"
+    sc, raw = config.load(src)
+    with pytest.raises(config.ScenarioError, match="camera.people"):
+        runner.plan(sc, raw, str(src), engine="reference")
