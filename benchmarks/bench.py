@@ -71,14 +71,15 @@ def closed_loop(batch: int, duration_s: float) -> dict:
     if mem is not None:
         per_rollout = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / batch
     runs = []
-    for _ in range(2):
+    for _ in range(3):
         t1 = time.perf_counter()
         st, _ = compiled(p, bank, idx)
         jax.block_until_ready(st)
         runs.append(time.perf_counter() - t1)
     failed = int(jax.device_get(st.status.failed).sum())
-    return {"batch": batch, "duration_s": duration_s, "compile_s": compile_s, "run_s": runs[-1],
-            "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / runs[-1],
+    best = min(runs[1:])     # the first call may still pay one-time costs; the best of two after it
+    return {"batch": batch, "duration_s": duration_s, "compile_s": compile_s, "run_s": best, "runs_s": runs,
+            "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / best,
             "bytes_per_rollout": per_rollout, "failed": failed}
 
 
@@ -154,9 +155,12 @@ def stages(batch: int) -> dict:
     for name, f, arg in (("physics", physics, s), ("render", render, s), ("flow", flow, frames), ("loop", loop, s)):
         c = jax.jit(f).lower(arg).compile()
         jax.block_until_ready(c(arg))
-        t0 = time.perf_counter()
-        jax.block_until_ready(c(arg))
-        sec = time.perf_counter() - t0
+        secs = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(arg))
+            secs.append(time.perf_counter() - t0)
+        sec = min(secs)
         (fl, by), rate = one_iter[name]
         out[name] = {"s_per_flight_s_batch": sec, "flight_s_per_s": batch / sec,
                      "flops_per_flight_s": fl * rate / batch, "bytes_per_flight_s": by * rate / batch}
@@ -346,11 +350,15 @@ def section(res: dict) -> str:
              f"{_linear([x['duration_s'] for x in res['lengths']], [x['run_s'] for x in res['lengths']])}.\n")
     st = res["stages"]
     pk = res["peaks"]
-    L.append(f"**Breakdown** at batch {st['batch']}, each stage alone over one simulated second "
-             f"(XLA cost analysis per rollout and flight-second; floor = max(flops / peak, bytes / bandwidth) "
-             f"with the measured peaks {pk['f32_flops_per_s'] / 1e9:,.0f} GFLOP/s f32 matmul and "
-             f"{pk['bytes_per_s'] / 1e9:,.0f} GB/s streaming):\n")
-    L.append("| stage | wall s per flight-s of the batch | flight-s/s alone | GFLOP per flight-s | MB per flight-s | floor flight-s/s | measured / floor |")
+    L.append(f"**Breakdown** at batch {st['batch']}, each stage alone over one simulated second, its inputs "
+             f"chained through the scan carry so XLA cannot hoist it.  Flops and bytes are XLA's cost analysis of "
+             f"one iteration times the stage's rate, per rollout and flight-second.  Roofline floor = "
+             f"max(flops / peak, bytes / bandwidth) at the measured peaks, {pk['f32_flops_per_s'] / 1e9:,.0f} "
+             f"GFLOP/s (f32 matmul) and {pk['bytes_per_s'] / 1e9:,.0f} GB/s (streaming add).  XLA counts the "
+             f"bytes every fusion reads and writes, cache hits included, so where the working set sits in cache "
+             f"(a frame is 90 kB, the texture atlas 1.4 MB) the bytes floor is pessimistic: measured/floor above 1 "
+             f"means the stage beats the streaming model, not the hardware.\n")
+    L.append("| stage | wall s per flight-s of the batch | flight-s/s alone | GFLOP per flight-s | MB per flight-s | roofline flight-s/s | measured / roofline |")
     L.append("|---|---|---|---|---|---|---|")
     total = 0.0
     for k, v in st["stages"].items():

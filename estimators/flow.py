@@ -79,20 +79,42 @@ def _patch_offsets(region: int):
     return ox.ravel(), oy.ravel()
 
 
+def _region_windows(img_padded, pad: int, centres, region: int, d):
+    """Bilinear samples (n, region * region) of each region's pixels shifted
+    by that region's own d (n, 2) px: one contiguous (region + 1)^2 window per
+    region (a block read, not per-pixel gathers) and four shifted slices of it
+    blended with the region's fractional offset.  img_padded: the image with
+    `pad` px of edge replication around it, so shifts up to `pad` px sample
+    as the border-clamped bilinear of :func:`_bilinear` does."""
+    Hp, Wp = img_padded.shape
+    base = centres - (region - 1) / 2.0 + d                    # (n, 2) first pixel (x, y)
+    i0 = jnp.floor(base)
+    f = base - i0
+    lim = jnp.asarray([Wp - region - 1, Hp - region - 1], jnp.int32)
+    start = jnp.clip(i0.astype(jnp.int32) + pad, 0, lim)
+    win = jax.vmap(lambda st: jax.lax.dynamic_slice(img_padded, (st[1], st[0]), (region + 1, region + 1)))(start)
+    fx, fy = f[:, 0, None, None], f[:, 1, None, None]
+    J = ((1 - fx) * (1 - fy) * win[:, :-1, :-1] + fx * (1 - fy) * win[:, :-1, 1:]
+         + (1 - fx) * fy * win[:, 1:, :-1] + fx * fy * win[:, 1:, 1:])
+    return J.reshape(J.shape[0], region * region)              # row-major (y, x), as _patch_offsets
+
+
 def _lk_level(prev, cur, centres, d0, region, iters):
-    """One pyramid level of iterative LK. centres (n, 2), d0 (n, 2) initial flow."""
-    ox, oy = _patch_offsets(region)
-    X = centres[:, 0:1] + ox[None]      # (n, m)
-    Y = centres[:, 1:2] + oy[None]
-    T = _bilinear(prev, X, Y)
-    Ix = 0.5 * (_bilinear(prev, X + 1, Y) - _bilinear(prev, X - 1, Y))
-    Iy = 0.5 * (_bilinear(prev, X, Y + 1) - _bilinear(prev, X, Y - 1))
+    """One pyramid level of iterative LK. centres (n, 2), d0 (n, 2) initial flow.
+    Each region's patch moves as a whole, so every sample is read through
+    :func:`_region_windows` (block reads; shifts of more than `pad` px clamp)."""
+    pad = region
+    P, C = jnp.pad(prev, pad, mode="edge"), jnp.pad(cur, pad, mode="edge")
+    at = lambda img, dx, dy: _region_windows(img, pad, centres, region, d0 * 0 + jnp.asarray([dx, dy], d0.dtype))
+    T = at(P, 0.0, 0.0)
+    Ix = 0.5 * (at(P, 1.0, 0.0) - at(P, -1.0, 0.0))
+    Iy = 0.5 * (at(P, 0.0, 1.0) - at(P, 0.0, -1.0))
     gxx, gxy, gyy = (Ix * Ix).sum(1), (Ix * Iy).sum(1), (Iy * Iy).sum(1)
     det = gxx * gyy - gxy * gxy
     safe = jnp.where(jnp.abs(det) > 1e-9, det, 1.0)
 
     def body(d, _):
-        J = _bilinear(cur, X + d[:, 0:1], Y + d[:, 1:2])
+        J = _region_windows(C, pad, centres, region, d)
         It = J - T
         bx, by = -(Ix * It).sum(1), -(Iy * It).sum(1)
         step = jnp.stack([(gyy * bx - gxy * by) / safe, (gxx * by - gxy * bx) / safe], -1)
@@ -100,7 +122,7 @@ def _lk_level(prev, cur, centres, d0, region, iters):
 
     d, _ = jax.lax.scan(body, d0, None, length=iters)
     tr = gxx + gyy
-    min_eig = 0.5 * (tr - jnp.sqrt(jnp.maximum((gxx - gyy) ** 2 + 4 * gxy * gxy, 0.0))) / ox.shape[0]
+    min_eig = 0.5 * (tr - jnp.sqrt(jnp.maximum((gxx - gyy) ** 2 + 4 * gxy * gxy, 0.0))) / (region * region)
     return d, min_eig
 
 

@@ -74,8 +74,10 @@ def _sample(bank_flat, base, p_xy, lod, texel_m):
         f = s - i0
         i0 = i0.astype(jnp.int32)
         def at(dx, dy):
-            ix = jnp.mod(i0[..., 0] + dx, size)
-            iy = jnp.mod(i0[..., 1] + dy, size)
+            # sizes are powers of two: & (size - 1) is the mod (also for
+            # negative indices, two's complement), without a division
+            ix = jnp.bitwise_and(i0[..., 0] + dx, size - 1)
+            iy = jnp.bitwise_and(i0[..., 1] + dy, size - 1)
             return bank_flat[base + offsets[l] + iy * size + ix]
         fx, fy = f[..., 0], f[..., 1]
         return ((1 - fx) * (1 - fy) * at(0, 0) + fx * (1 - fy) * at(1, 0)
