@@ -34,7 +34,7 @@ SCENARIO = ROOT / "scenarios" / "paper_table.toml"
 # length sweep (at the first batch size), reference rollouts, breakdown batch.
 SIZES = {
     "cpu": dict(duration_s=4.0, batches=[8, 32], lengths=[2.0, 4.0], ref_rollouts=2, stage_batch=32),
-    "gpu": dict(duration_s=10.0, batches=[1024, 4096, 16384], lengths=[5.0, 10.0, 20.0], ref_rollouts=3,
+    "gpu": dict(duration_s=5.0, batches=[1024, 4096, 16384], lengths=[2.5, 5.0, 10.0], ref_rollouts=3,
                 stage_batch=4096),
 }
 
@@ -53,13 +53,13 @@ def _inputs(sc, batch):
     return eng, p, bank
 
 
-def closed_loop(batch: int, duration_s: float) -> dict:
+def closed_loop(batch: int, duration_s: float, n_runs: int = 3) -> dict:
     """One full closed-loop batch: compile (AOT, timed), then run, twice (the
     second run is the figure)."""
     import jax
     import jax.numpy as jnp
     from harness import sim
-    sc, _ = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", "flight.hold_start_s=1.0"])
+    sc, _ = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"])
     eng, p, bank = _inputs(sc, batch)
     idx = jnp.zeros(0, jnp.int32)
     t0 = time.perf_counter()
@@ -71,16 +71,32 @@ def closed_loop(batch: int, duration_s: float) -> dict:
     if mem is not None:
         per_rollout = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / batch
     runs = []
-    for _ in range(3):
+    for _ in range(n_runs):
         t1 = time.perf_counter()
         st, _ = compiled(p, bank, idx)
         jax.block_until_ready(st)
         runs.append(time.perf_counter() - t1)
     failed = int(jax.device_get(st.status.failed).sum())
-    best = min(runs[1:])     # the first call may still pay one-time costs; the best of two after it
+    best = min(runs[1:])     # the first call may still pay one-time costs; the best of the runs after it
     return {"batch": batch, "duration_s": duration_s, "compile_s": compile_s, "run_s": best, "runs_s": runs,
             "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / best,
             "bytes_per_rollout": per_rollout, "failed": failed}
+
+
+def sweep_progress(batch: int, duration_s: float, n_runs: int = 2) -> dict:
+    """The same loop through `harness sweep` (one batch, into fresh run
+    directories, n_runs times; the compile is reused after the first): the
+    throughput its progress display shows (flight-s over the batch's run
+    time, compile excluded), each run and the best."""
+    from harness import sweep
+    sets = [f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
+    sc, raw = _load(sets)
+    figs = []
+    for _ in range(n_runs):
+        with tempfile.TemporaryDirectory() as d:
+            res = sweep.sweep(sc, raw, str(SCENARIO), Path(d) / "run", batch_rollouts=batch, display=False)
+        figs.append(res.progress.flight_s_per_s)
+    return {"batch": batch, "duration_s": duration_s, "flight_s_per_s": max(figs), "runs_flight_s_per_s": figs}
 
 
 def stages(batch: int) -> dict:
@@ -204,7 +220,7 @@ import cv2; cv2.setNumThreads(1)
 sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
 import bench
 from harness import reference, runner
-sc, _ = bench._load(["rollouts={rollouts}", "sim.duration_s={duration_s}", "flight.hold_start_s=1.0"])
+sc, _ = bench._load(["rollouts={rollouts}", "sim.duration_s={duration_s}", "flight.hold_start_s={min(1.0, duration_s / 2)}"])
 eng, p, bank = bench._inputs(sc, {rollouts})
 import jax, numpy as np
 ref = reference.ReferenceEngine(eng.static)
@@ -268,24 +284,28 @@ def main(argv=None) -> int:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         kind = "cpu" if jax.default_backend() == "cpu" else "gpu"
         z = SIZES[kind]
+        if os.environ.get("BENCH_SMOKE"):   # every code path at toy sizes (checking the script, not measuring)
+            z = dict(duration_s=1.0, batches=[2], lengths=[0.5, 1.0], ref_rollouts=1, stage_batch=2)
         res = {"machine": machine(), "command": "make bench" if kind == "cpu" else "python benchmarks/bench.py",
                "scenario": "paper_table.toml, case indoor (estimator paper, gravel, 1 m)"}
         t_all = time.perf_counter()
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        name = f"bench-{kind}-{res['machine']['device'].replace(' ', '_')}.json"
+        runs = 3 if kind == "cpu" else 2
+
+        def save():   # after every step, so a run cut short keeps what it measured
+            res["bench_wall_s"] = time.perf_counter() - t_all
+            (RESULTS / name).write_text(json.dumps(res, indent=1) + "\n")
+
         print("reference engine ...", flush=True)
         res["reference"] = reference(z["ref_rollouts"], z["duration_s"])
         print(f"  {res['reference']['flight_s_per_s']:.2f} flight-s/s", flush=True)
         res["batches"] = []
         for b in z["batches"]:
             print(f"closed loop batch {b} x {z['duration_s']} s ...", flush=True)
-            res["batches"].append(closed_loop(b, z["duration_s"]))
+            res["batches"].append(closed_loop(b, z["duration_s"], runs))
             print(f"  {res['batches'][-1]['flight_s_per_s']:.1f} flight-s/s", flush=True)
-        res["lengths"] = []
-        for L in z["lengths"]:
-            if L == z["duration_s"]:
-                res["lengths"].append(res["batches"][0])
-                continue
-            print(f"closed loop batch {z['batches'][0]} x {L} s ...", flush=True)
-            res["lengths"].append(closed_loop(z["batches"][0], L))
+            save()
         print("stages ...", flush=True)
         res["stages"] = stages(z["stage_batch"])
         res["peaks"] = peaks()
@@ -293,10 +313,18 @@ def main(argv=None) -> int:
             dev = jax.devices()[0]
             stats = dev.memory_stats() or {}
             res["memory"] = {"bytes_limit": stats.get("bytes_limit"), "peak_bytes_in_use": stats.get("peak_bytes_in_use")}
-        res["bench_wall_s"] = time.perf_counter() - t_all
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        name = f"bench-{kind}-{res['machine']['device'].replace(' ', '_')}.json"
-        (RESULTS / name).write_text(json.dumps(res, indent=1) + "\n")
+        save()
+        res["lengths"] = []
+        for L in z["lengths"]:
+            if L == z["duration_s"]:
+                res["lengths"].append(res["batches"][0])
+                continue
+            print(f"closed loop batch {z['batches'][0]} x {L} s ...", flush=True)
+            res["lengths"].append(closed_loop(z["batches"][0], L, runs))
+            save()
+        print("the same batch through harness sweep ...", flush=True)
+        res["sweep_progress"] = sweep_progress(z["batches"][0], z["duration_s"])
+        save()
         print(f"results: {RESULTS / name} ({res['bench_wall_s']:.0f} s)")
     render_markdown()
     print(f"written: {MD}")
@@ -306,7 +334,7 @@ def main(argv=None) -> int:
 def _fmt(x, nd=3):
     if x is None:
         return "-"
-    if abs(x) >= 1e4:
+    if abs(x) >= 1e3:
         return f"{x:,.0f}"
     return f"{x:.{nd}g}"
 
@@ -337,17 +365,31 @@ def section(res: dict) -> str:
                  f"{b['flight_s_per_s'] / ref['flight_s_per_s']:.2f} | {b['compile_s']:.1f} | "
                  f"{_fmt(b['bytes_per_rollout'])} | {b['failed']} |")
     L.append("")
+    if "sweep_progress" in res:
+        sp = res["sweep_progress"]
+        same = [b for b in res["batches"] if b["batch"] == sp["batch"] and b["duration_s"] == sp["duration_s"]]
+        if same:
+            b0 = same[0]
+            first = b0["batch"] * b0["duration_s"] / b0["first_run_s"]
+            L.append(f"**The sweep's progress figure.** The batch of {sp['batch']} x {sp['duration_s']:g} s through "
+                     f"`harness sweep` (its progress display: flight-s over the batch's run time, compile excluded), "
+                     f"each sweep a fresh call: " + ", ".join(_fmt(x) for x in sp.get("runs_flight_s_per_s", [sp["flight_s_per_s"]]))
+                     + f" flight-s/s.  Here, the first call after the compile: {_fmt(first)} (ratio "
+                     f"{sp['flight_s_per_s'] / first:.2f}); the best later call: {_fmt(b0['flight_s_per_s'])} (ratio "
+                     f"{sp['flight_s_per_s'] / b0['flight_s_per_s']:.2f}).\n")
     rs = ref["stages_s_per_flight_s"]
     L.append("Reference engine, wall seconds per flight-second by stage: " +
              ", ".join(f"{k} {v:.3f}" for k, v in rs.items()) + ".\n")
     bs = res["batches"]
-    lengths = ", ".join(f"{x['duration_s']:g} s" for x in res["lengths"])
-    L.append("**Scaling.** Run time per rollout-second relative to the first row (1.00 = linear): "
-             f"against batch size ({', '.join(str(b['batch']) for b in bs)}): "
-             f"{_linear([b['batch'] * b['duration_s'] for b in bs], [b['run_s'] for b in bs])}; "
-             f"against flight length ({lengths} at batch "
-             f"{res['lengths'][0]['batch']}): "
-             f"{_linear([x['duration_s'] for x in res['lengths']], [x['run_s'] for x in res['lengths']])}.\n")
+    scal = (f"against batch size ({', '.join(str(b['batch']) for b in bs)}): "
+            f"{_linear([b['batch'] * b['duration_s'] for b in bs], [b['run_s'] for b in bs])}")
+    if len(res.get("lengths", [])) > 1:
+        lengths = ", ".join(f"{x['duration_s']:g} s" for x in res["lengths"])
+        scal += (f"; against flight length ({lengths} at batch {res['lengths'][0]['batch']}): "
+                 f"{_linear([x['duration_s'] for x in res['lengths']], [x['run_s'] for x in res['lengths']])}")
+    L.append(f"**Scaling.** Run time per rollout-second relative to the first row (1.00 = linear): {scal}.\n")
+    if "stages" not in res:
+        return "\n".join(L)
     st = res["stages"]
     pk = res["peaks"]
     L.append(f"**Breakdown** at batch {st['batch']}, each stage alone over one simulated second, its inputs "
