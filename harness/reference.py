@@ -20,8 +20,8 @@ a time on the CPU, as a Python loop around MuJoCo's C engine and OpenCV.
 
 It is the cross-check of the vectorised engine (tests/test_reference.py) and
 the baseline of every throughput figure (benchmarks/bench.py).  Not
-supported (a one-line error): box obstacles, people walking, flow.method
-"sad" and flow.levels > 1 with regions that do not halve evenly.
+supported (a one-line error): box obstacles, people walking and
+flow.method "sad".
 """
 from __future__ import annotations
 
