@@ -246,14 +246,8 @@ print(json.dumps({{"rollouts": {rollouts}, "duration_s": {duration_s}, "compile_
 
 def machine() -> dict:
     import jax
-    model = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from harness import regress
+    model = regress.fingerprint()["cpu"]
     vers = {}
     for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "opencv-python-headless", "numpy"):
         try:

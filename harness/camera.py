@@ -127,15 +127,20 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
     return jnp.where(cp.adc_levels > 0, jnp.round(dn * (cp.adc_levels / 255.0)) * (255.0 / jnp.maximum(cp.adc_levels, 1.0)), dn)
 
 
+def camera_pose_world(qpos: np.ndarray, cam_pos_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R body -> world (3, 3), camera centre (3,) m world), numpy float64 (the
+    OpenCV reference renderer's side of the camera model)."""
+    import mujoco
+    Rm = np.zeros(9)
+    mujoco.mju_quat2Mat(Rm, np.asarray(qpos[3:7], np.float64))
+    R = Rm.reshape(3, 3)
+    return R, np.asarray(qpos[:3], np.float64) + R @ np.asarray(cam_pos_b, np.float64)
+
+
 def homography_floor_to_image(qpos: np.ndarray, cam_pos_b: np.ndarray, f_px: float, width: int, height: int) -> np.ndarray:
     """3x3 map from floor coordinates (x, y, 1) in m to pixel (col, row, 1), numpy,
     float64 (for the OpenCV reference renderer: cv2.warpPerspective)."""
-    import mujoco
-    q = np.asarray(qpos[3:7], np.float64)
-    Rm = np.zeros(9)
-    mujoco.mju_quat2Mat(Rm, q)
-    R = Rm.reshape(3, 3)                          # body -> world
-    c = np.asarray(qpos[:3], np.float64) + R @ np.asarray(cam_pos_b, np.float64)
+    R, c = camera_pose_world(qpos, cam_pos_b)     # body -> world, camera centre
     B = np.diag([1.0, -1.0, -1.0])                # camera -> body (its own inverse)
     R_cw = (R @ B).T                              # world -> camera
     t = -R_cw @ c

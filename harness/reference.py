@@ -35,7 +35,7 @@ import numpy as np
 
 from estimators import flow as est_flow
 from estimators.struct import pytree
-from harness import config, sim, textures, vehicle
+from harness import camera, config, sim, textures, vehicle
 
 
 class ReferenceError(config.ScenarioError):
@@ -128,6 +128,7 @@ class ReferenceEngine:
         self.n_regions = 0
         self._packers: tuple[Packer, Packer] | None = None
         self._start = self._tick = None
+        self._compiled_for = None   # the Params structure (treedef, leaf shapes) _compile was built for
 
     def _init_fn(self, p: sim.Params) -> sim.SimState:
         s = self.eng.init(p)
@@ -171,10 +172,15 @@ class ReferenceEngine:
             self.n_regions = len(est_flow.region_centres(*st.cam_shape, p.flow.region_px))
 
     def warm(self, p: sim.Params) -> float:
-        """Compile for this Params structure (one call of each piece); returns
-        the seconds it took."""
+        """Compile for this Params structure (one call of each piece; nothing
+        to do when the last warm was for the same structure); returns the
+        seconds it took."""
         t0 = time.perf_counter()
+        key = (jax.tree_util.tree_structure(p), tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)))
+        if key == self._compiled_for:
+            return 0.0
         self._compile(p)
+        self._compiled_for = key
         P = self._packers[0].pack(p)
         C, cmd, xfrc = self._start(P)
         n = max(self.n_regions, 1)
@@ -183,7 +189,7 @@ class ReferenceEngine:
         jax.block_until_ready(out)
         return time.perf_counter() - t0
 
-        # ------------------------------------------------------------ pieces
+    # ------------------------------------------------------------ pieces
     def model(self, p: sim.Params):
         """This rollout's MjModel (as vehicle.model_with does for MJX)."""
         m = copy.deepcopy(self.mj0)
@@ -201,10 +207,9 @@ class ReferenceEngine:
         H, W = self.static.cam_shape
         cp = p.camera
         f_px, texel = float(cp.f_px), float(cp.texel_m)
-        Hm = _homography(qpos, np.asarray(cp.pos_b_m, np.float64), f_px, W, H)
+        Hm = camera.homography_floor_to_image(qpos, cp.pos_b_m, f_px, W, H)
         # Nadir footprint (m per pixel) -> level of detail, as camera.render does per pixel.
-        R = _rotmat(qpos[3:7])
-        cam_z = qpos[2] + (R @ np.asarray(cp.pos_b_m, np.float64))[2]
+        cam_z = camera.camera_pose_world(qpos, cp.pos_b_m)[1][2]
         lod = np.log2(max(cam_z / f_px / texel, 1.0))
         l0 = int(min(np.floor(lod), textures.N_LEVELS - 1))
         l1 = min(l0 + 1, textures.N_LEVELS - 1)
@@ -298,18 +303,6 @@ class ReferenceEngine:
         s, _ = self._packers[1].unpack(C)
         s = jax.block_until_ready(s)
         return Rollout(state=s, wall_s=time.perf_counter() - t_start, stage_s=stage)
-
-
-def _rotmat(quat_wxyz) -> np.ndarray:
-    import mujoco
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(quat_wxyz, np.float64))
-    return R.reshape(3, 3)
-
-
-def _homography(qpos, cam_pos_b, f_px, width, height):
-    from harness import camera
-    return camera.homography_floor_to_image(np.asarray(qpos, np.float64), cam_pos_b, f_px, width, height)
 
 
 def _min_eig(img: np.ndarray, centres: np.ndarray, region: int) -> np.ndarray:

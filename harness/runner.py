@@ -115,7 +115,8 @@ def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollout
                     c0, r0 = ci, r
                 prev = (ci, r)
             batches.append(Batch(index=len(batches), group=g, size=size, slices=tuple(slices)))
-    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=batches, rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine)
+    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=batches, rollouts=n,
+                seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine)
 
 
 def _fit_batch(sc: config.Scenario, cap: int) -> int:
@@ -174,7 +175,6 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
     """Fly one batch on the plan's engine and turn its final state into rows."""
     if pl.engine == "reference":
         return _run_batch_reference(pl, b)
-    conds = pl.conditions
     eng = engine_of(pl, b)
     p, bank = _batch_inputs(pl, b, eng.static.camera)
     p, bank = _shard(_pad(p, b.size), bank)
@@ -240,7 +240,7 @@ def _run_batch_reference(pl: Plan, b: Batch) -> BatchResult:
     from harness import reference
     for s in b.slices:
         reference.check_supported(pl.conditions[s.cond][1])
-    static = params.static_of(pl.conditions[b.slices[0].cond][1])
+    static = engine_of(pl, b).static
     if static not in _REFERENCE:
         _REFERENCE[static] = reference.ReferenceEngine(static)
     ref = _REFERENCE[static]
