@@ -246,8 +246,8 @@ print(json.dumps({{"rollouts": {rollouts}, "duration_s": {duration_s}, "compile_
 
 def machine() -> dict:
     import jax
-    from harness import regress
-    model = regress.fingerprint()["cpu"]
+    from harness import rundir
+    model = rundir.fingerprint()["cpu"]
     vers = {}
     for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "opencv-python-headless", "numpy"):
         try:

@@ -3,6 +3,7 @@ report, traces.  Every file is written to a temporary name and renamed."""
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import json
 import os
 import platform
@@ -19,6 +20,12 @@ import tomli_w
 from harness import config
 
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "scipy", "pydantic", "pyarrow")
+# The numeric packages whose versions decide a rollout's numbers (in the run key and the platform fingerprint).
+CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
+LOCK = Path(__file__).resolve().parent.parent / "requirements.lock"
+# Instruction-set extensions that change XLA's CPU code (and so float results).
+ISA = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_bf16",
+       "avx512_fp16", "avx512_vnni", "amx_tile")
 
 
 def _atomic(path: Path, write) -> None:
@@ -69,6 +76,36 @@ def provenance(sc: config.Scenario, started: dt.datetime, ended: dt.datetime, de
         "machine": platform.platform(), "devices": devices, "seed": sc.seed, "rollouts_per_condition": sc.rollouts,
         "started": started.isoformat(timespec="seconds"), "ended": ended.isoformat(timespec="seconds"),
     }
+
+
+def fingerprint() -> dict[str, str]:
+    """What must match for the exact check to apply: lock file, numeric
+    packages, Python, CPU (model, ISA extensions, core count) and backend."""
+    import jax
+    model, flags = "unknown", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = line.partition(":")
+            if k.strip() == "model name" and model == "unknown":
+                model = v.strip()
+            elif k.strip() == "flags" and not flags:
+                flags = set(v.split())
+    except OSError:
+        pass
+    pkgs = []
+    for p in CODE_PACKAGES:
+        try:
+            pkgs.append(f"{p}={metadata.version(p)}")
+        except metadata.PackageNotFoundError:
+            pkgs.append(f"{p}=-")
+    try:
+        lock = hashlib.sha256(LOCK.read_bytes()).hexdigest()[:16]
+    except OSError:
+        lock = "none"
+    return {"lock_sha256": lock, "packages": " ".join(pkgs), "python": platform.python_version(),
+            "machine": platform.machine(), "cpu": model, "isa": "+".join(f for f in ISA if f in flags),
+            "cpu_count": str(os.cpu_count()), "backend": jax.default_backend(),
+            "devices": " ".join(sorted({d.device_kind for d in jax.devices()}))}
 
 
 def write_rows(path: Path, rows: list[dict[str, Any]], meta: dict[str, str] | None = None) -> None:

@@ -26,7 +26,6 @@ import numpy as np
 from harness import config, rundir, runner
 
 CODE_DIRS = ("harness", "estimators")
-CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -42,7 +41,7 @@ def code_version() -> str:
         for p in sorted((ROOT / d).rglob("*")):
             if p.suffix in (".py", ".xml") and "__pycache__" not in p.parts:
                 h.update(str(p.relative_to(ROOT)).encode() + b"\0" + p.read_bytes() + b"\0")
-    for pkg in CODE_PACKAGES:
+    for pkg in rundir.CODE_PACKAGES:
         try:
             h.update(f"{pkg}={metadata.version(pkg)}\0".encode())
         except metadata.PackageNotFoundError:
@@ -231,9 +230,9 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
     result = gather(out, pl)
     ended = dt.datetime.now(dt.timezone.utc)
     try:
-        _write_outputs(out, sc, pl, result, started, ended, pr, computed, key, version)
+        _write_provenance(out, sc, pl, started, ended, pr, computed, key, version)
     except OSError as e:
-        raise RunDirError(f"{out}: cannot write the summary: {e.strerror or e}; every batch is kept") from None
+        raise RunDirError(f"{out}: cannot write the provenance: {e.strerror or e}; every batch is kept") from None
     return SweepResult(out=out, result=result, computed=computed, reused=reused, progress=pr)
 
 
@@ -251,14 +250,9 @@ def gather(out: Path, pl: runner.Plan) -> runner.RunResult:
     return runner.RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)
 
 
-def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, started, ended, pr: Progress,
-                   computed: list[int], key: str, version: str) -> None:
+def _write_provenance(out: Path, sc, pl: runner.Plan, started, ended, pr: Progress, computed: list[int],
+                      key: str, version: str) -> None:
     import jax
-    from reports import summary
-    overall = summary.summarize(result.rows)
-    per = summary.by_condition(result.rows, result.conditions)
-    factors = summary.variant_factors(result.rows, result.conditions)
-    rundir.write_json(out / "summary.json", {"overall": overall, "conditions": per, "variant_factors": factors})
     prov = rundir.provenance(sc, started, ended, [str(d) for d in jax.devices()])
     try:
         before = json.loads((out / "provenance.json").read_text()).get("invocations", [])
@@ -270,10 +264,3 @@ def _write_outputs(out: Path, sc, pl: runner.Plan, result: runner.RunResult, sta
     prov.update(run_key=key, code_version=version, n_batches=len(pl.batches),
                 invocations=before + [this])
     rundir.write_json(out / "provenance.json", prov)
-    rundir.write_text(out / "report.md", summary.markdown_report(sc.name, sc.description, overall, per))
-    from reports import html, rundata
-    try:
-        html.write([rundata.load(out)], out / "report.html")
-    except ImportError as e:  # plotly or OpenCV missing here (a bare GPU image): the rows are all kept
-        print(f"harness: report.html not written ({e}); run `harness report {out}` where they are installed",
-              file=sys.stderr)

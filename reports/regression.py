@@ -1,6 +1,6 @@
 """The regression gate's statistics: a baseline from a run's rows, and a
 comparison of new rows with it.  Rows and dicts only; never runs the
-simulator (harness/regress.py does, and does the file I/O).
+simulator (harness_cli/gate.py does, and does the file I/O).
 
 Two checks:
 
@@ -75,7 +75,7 @@ def build(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], *, reaso
 
     reason: why it was (re)generated (required, non-empty); commit: the
     commit it was made at; platform: what the exact check needs to match
-    (harness.regress.fingerprint); scenario: name, sha256 of the resolved
+    (harness.rundir.fingerprint); scenario: name, sha256 of the resolved
     scenario, seed, rollouts."""
     if not reason.strip():
         raise ValueError("a baseline needs a reason")

@@ -138,7 +138,8 @@ def test_a_baseline_needs_a_reason_and_three_rollouts():
 def test_the_committed_baseline_records_commit_reason_and_matches_the_scenario(root):
     """tests/baselines/regression.json: made by `make regress-update`, for the
     shipped regression scenario, with every one of its conditions."""
-    from harness import config, regress
+    from harness import config
+    from harness_cli import gate as regress
     doc = json.loads((root / "tests" / "baselines" / "regression.json").read_text())
     assert doc["format"] == regression.FORMAT
     assert len(doc["commit"]) >= 40 and doc["reason"].strip()

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from harness import config, sweep
+from harness import config
+from harness_cli import outputs
 from reports import html, rundata
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -26,7 +27,7 @@ def runs(tmp_path_factory):
     for name, extra in (("paper_table", [f"description={json.dumps(EVIL)}"]),
                         ("variance_law", ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
         sc, raw = config.load(config.SCENARIO_DIR / f"{name}.toml", TINY + extra)
-        res = sweep.sweep(sc, raw, name, base / name, display=False)
+        res, _ = outputs.sweep_and_report(sc, raw, name, base / name, display=False)
         out.append(res.out)
     return out
 

@@ -90,6 +90,7 @@ def cmd_run(a) -> int:
 
 def cmd_sweep(a) -> int:
     from harness import sweep
+    from harness_cli import outputs
     from reports import summary
     sc, raw = config.load(a.scenario, a.set)
     if a.batch_rollouts is not None and a.batch_rollouts < 1:
@@ -98,7 +99,8 @@ def cmd_sweep(a) -> int:
     if a.ray:
         from harness import ray_backend
         backend = ray_backend.backend(a.ray)
-    res = sweep.sweep(sc, raw, a.scenario, a.out, a.batch_rollouts, backend, engine=a.engine)
+    res, written = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
+                                            backend=backend, engine=a.engine)
     overall = summary.summarize(res.result.rows)
     per = summary.by_condition(res.result.rows, res.result.conditions)
     print(summary.text_table(overall, per))
@@ -106,7 +108,8 @@ def cmd_sweep(a) -> int:
         print(line)
     print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
     print(f"results: {res.out / 'results'}")
-    print(f"report:  {res.out / 'report.html'}")
+    if res.out / "report.html" in written:
+        print(f"report:  {res.out / 'report.html'}")
     return 0
 
 
@@ -146,10 +149,10 @@ def cmd_rundir(a) -> int:
 
 
 def cmd_regress(a) -> int:
-    from harness import regress
+    from harness_cli import gate
     if a.update and a.reason is None:
         raise config.ScenarioError("regress --update: --reason is required (make regress-update MSG=\"why\")")
-    return regress.gate(a.scenario or regress.SCENARIO, a.set, a.baseline or regress.BASELINE, a.out,
+    return gate.gate(a.scenario or gate.SCENARIO, a.set, a.baseline or gate.BASELINE, a.out,
                         a.reason if a.update else None, a.all)
 
 
@@ -177,9 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a texture file that exists but is not an image
         from harness.sweep import RunDirError
         from harness.textures import TextureError
-        from harness.regress import BaselineError
+        from harness_cli.gate import BaselineError
+        from harness_cli.outputs import ReportError
         from reports.rundata import RunDataError
-        if isinstance(e, (RunDirError, RunDataError, BaselineError)):
+        if isinstance(e, (RunDirError, RunDataError, BaselineError, ReportError)):
             print(f"harness: error: {e}", file=sys.stderr)
             return 2
         if not isinstance(e, TextureError):

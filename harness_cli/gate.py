@@ -1,60 +1,25 @@
 """The CI regression gate: fly scenarios/regression.toml into its run
 directory (a sweep, so it resumes and reuses finished batches) and compare
 each condition's metrics with tests/baselines/regression.json
-(reports/regression.py holds the statistics), or rewrite that baseline."""
+(reports/regression.py holds the statistics), or rewrite that baseline.
+It joins the simulator and the statistics, so it lives above both."""
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import platform
 import sys
-from importlib import metadata
 from pathlib import Path
 
 from harness import config, rundir, sweep
+from reports import regression
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "regression.toml"
 BASELINE = ROOT / "tests" / "baselines" / "regression.json"
-LOCK = ROOT / "requirements.lock"
-# Instruction-set extensions that change XLA's CPU code (and so float results).
-ISA = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_bf16",
-       "avx512_fp16", "avx512_vnni", "amx_tile")
 
 
 class BaselineError(Exception):
     """A missing or unreadable baseline file (one line, for the CLI)."""
-
-
-def fingerprint() -> dict[str, str]:
-    """What must match for the exact check to apply: lock file, numeric
-    packages, Python, CPU (model, ISA extensions, core count) and backend."""
-    import jax
-    model, flags = "unknown", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            k, _, v = line.partition(":")
-            if k.strip() == "model name" and model == "unknown":
-                model = v.strip()
-            elif k.strip() == "flags" and not flags:
-                flags = set(v.split())
-    except OSError:
-        pass
-    pkgs = []
-    for p in sweep.CODE_PACKAGES:
-        try:
-            pkgs.append(f"{p}={metadata.version(p)}")
-        except metadata.PackageNotFoundError:
-            pkgs.append(f"{p}=-")
-    try:
-        lock = hashlib.sha256(LOCK.read_bytes()).hexdigest()[:16]
-    except OSError:
-        lock = "none"
-    return {"lock_sha256": lock, "packages": " ".join(pkgs), "python": platform.python_version(),
-            "machine": platform.machine(), "cpu": model, "isa": "+".join(f for f in ISA if f in flags),
-            "cpu_count": str(os.cpu_count()), "backend": jax.default_backend(),
-            "devices": " ".join(sorted({d.device_kind for d in jax.devices()}))}
 
 
 def scenario_info(sc: config.Scenario, sets: list[str]) -> dict:
@@ -75,16 +40,15 @@ def gate(scenario: Path = SCENARIO, sets: list[str] = (), baseline: Path = BASEL
          update_reason: str | None = None, verbose: bool = False) -> int:
     """Fly the scenario and compare (0 pass, 1 fail) or, with update_reason,
     rewrite the baseline (0).  Prints the table and the verdict."""
-    from reports import regression
     sc, raw = config.load(scenario, list(sets))
     if update_reason is not None and not update_reason.strip():
         raise config.ScenarioError("regress --update: a reason is required (make regress-update MSG=\"why\")")
     if sc.rollouts < 3:
         raise config.ScenarioError(f"{scenario}: rollouts: the gate needs >= 3 per condition (got {sc.rollouts})")
     base = None if update_reason is not None else read_baseline(baseline)
-    res = sweep.sweep(sc, raw, str(scenario), out, display=sys.stderr.isatty())
+    res = sweep.sweep(sc, raw, str(scenario), out, display=sys.stderr.isatty())   # rows only: the gate writes no report
     rows, conds = res.result.rows, res.result.conditions
-    info, plat = scenario_info(sc, list(sets)), fingerprint()
+    info, plat = scenario_info(sc, list(sets)), rundir.fingerprint()
     if update_reason is not None:
         try:
             rel = str(Path(baseline).resolve().relative_to(ROOT))
