@@ -30,7 +30,9 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy import stats as sps
+
+from reports import stats
 
 FORMAT = 1
 FAMILY_ALPHA = 0.05
@@ -49,15 +51,6 @@ def condition_id(values: dict[str, Any]) -> str:
 
 def condition_name(values: dict[str, Any]) -> str:
     return str(values.get("case") or ", ".join(f"{k}={v}" for k, v in values.items()) or "base")
-
-
-def _per_condition(rows: list[dict[str, Any]], n_conditions: int) -> list[list[dict[str, Any]]]:
-    out: list[list[dict[str, Any]]] = [[] for _ in range(n_conditions)]
-    for r in rows:
-        out[r["condition"]].append(r)
-    for rs in out:
-        rs.sort(key=lambda r: r["rollout"])
-    return out
 
 
 def _finite(rs: list[dict[str, Any]], col: str) -> np.ndarray:
@@ -82,7 +75,7 @@ def build(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], *, reaso
     m = n_checks(len(conditions))
     a = FAMILY_ALPHA / m
     conds = []
-    for ci, rs in enumerate(_per_condition(rows, len(conditions))):
+    for ci, rs in enumerate(stats.rows_by_condition(rows, len(conditions))):
         n = len(rs)
         if n < 3:
             raise ValueError(f"condition {condition_name(conditions[ci])}: {n} rollouts; the gate needs >= 3")
@@ -93,13 +86,13 @@ def build(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], *, reaso
                 mets[col] = {"n": int(x.size), "mean": float(x.mean()) if x.size else None, "sd": None, "allowed": None}
                 continue
             sd = float(x.std(ddof=1))
-            t = float(stats.t.ppf(1.0 - a, x.size - 1))
+            t = float(sps.t.ppf(1.0 - a, x.size - 1))
             half = t * math.sqrt(2.0) * sd / math.sqrt(x.size)
             mean = float(x.mean())
             mets[col] = {"n": int(x.size), "mean": mean, "sd": sd,
                          "allowed": mean + max(half, EXACT_RTOL * abs(mean) + EXACT_ATOL)}
         k = sum(bool(r["failed"]) for r in rs)
-        p_up = 1.0 if k == n else float(stats.beta.ppf(1.0 - a, k + 1, n - k))
+        p_up = 1.0 if k == n else float(sps.beta.ppf(1.0 - a, k + 1, n - k))
         mets[FAILED] = {"n": n, "mean": float(k), "sd": None, "allowed": float(math.floor(p_up * n + 1e-9))}
         conds.append({"id": condition_id(conditions[ci]), "name": condition_name(conditions[ci]),
                       "values": conditions[ci], "metrics": mets,
@@ -151,7 +144,7 @@ def compare(base: dict[str, Any], rows: list[dict[str, Any]], conditions: list[d
     problems = []
     if base.get("format") != FORMAT:
         return Comparison([], "not checked", "", [f"baseline format {base.get('format')}, this code reads {FORMAT}"])
-    per = _per_condition(rows, len(conditions))
+    per = stats.rows_by_condition(rows, len(conditions))
     now_by_id = {condition_id(v): (v, rs) for v, rs in zip(conditions, per)}
     base_ids = {c["id"] for c in base["conditions"]}
     for cid, (v, _) in now_by_id.items():

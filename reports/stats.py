@@ -89,6 +89,17 @@ def aggregate(rows: Iterable[dict[str, Any]], metric: Metric, n_resamples: int =
     return out
 
 
+def rows_by_condition(rows: Iterable[dict[str, Any]], n_conditions: int) -> list[list[dict[str, Any]]]:
+    """The rows of each condition index 0..n_conditions-1, each list sorted by
+    rollout: the one grouping every aggregate, table and the gate use."""
+    out: list[list[dict[str, Any]]] = [[] for _ in range(n_conditions)]
+    for r in rows:
+        out[r["condition"]].append(r)
+    for rs in out:
+        rs.sort(key=lambda r: r["rollout"])
+    return out
+
+
 def error_stats(x: np.ndarray) -> dict[str, float | None]:
     """The columns trajectory-evaluation tools print (evo's APE): rmse, mean,
     median, std, min, max of a set of errors."""
@@ -106,8 +117,7 @@ def condition_stats(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]
     and the rollouts' estimate errors as error_stats."""
     metrics = list(metrics)
     out = []
-    for ci, values in enumerate(conditions):
-        rs = [r for r in rows if r["condition"] == ci]
+    for (ci, values), rs in zip(enumerate(conditions), rows_by_condition(rows, len(conditions))):
         causes: dict[str, int] = {}
         for r in rs:
             if r["failed"]:
