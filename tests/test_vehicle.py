@@ -80,14 +80,35 @@ def test_pulse_is_on_only_in_its_window():
     np.testing.assert_allclose(tau, [0.0, 0.1, 0.0], atol=1e-6)
 
 
-def test_mixer_inverts_the_allocation():
+def mujoco_wrench(f_rotor, rpy=(0.0, 0.0, 0.0)):
+    """MuJoCo's C engine's own generalised actuator force on the free joint
+    for rotor thrusts f_rotor (4,) N (the activations): (force world (3,),
+    torque body (3,)), from the MJCF's sites and gears alone."""
+    import mujoco
+    m = vehicle.load_mjmodel(500)
+    d = mujoco.MjData(m)
+    d.qpos[3:7] = np.asarray(frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32)), np.float64)
+    d.act[:] = f_rotor
+    mujoco.mj_forward(m, d)
+    return d.qfrc_actuator[:3].copy(), d.qfrc_actuator[3:6].copy()
+
+
+@pytest.mark.parametrize("u", [[14.0, 0.1, -0.2, 0.03], [12.0, -0.3, 0.25, -0.05]])
+def test_mixer_inverts_the_allocation(u):
+    """mixer_inverse turns [T, tau] into four thrusts; MuJoCo, given those
+    thrusts, applies exactly that collective thrust along body z and that
+    body torque (roll, pitch from the rotor positions, yaw from the MJCF's
+    reaction-torque gears): an independent route, not the matrix restated."""
     from harness import control
     M = control.mixer_inverse(np.asarray(GEO.rotor_pos_b), np.asarray(GEO.rotor_spin), float(GEO.torque_per_thrust_m))
-    u = np.array([14.0, 0.1, -0.2, 0.03])
-    f = M @ u
-    r = np.asarray(GEO.rotor_pos_b)
-    assert f.sum() == pytest.approx(14.0)
-    assert (r[:, 1] * f).sum() == pytest.approx(0.1)            # roll torque = sum y_i f_i
-    assert (-r[:, 0] * f).sum() == pytest.approx(-0.2)          # pitch torque = -sum x_i f_i
-    # yaw: each rotor's reaction torque, from the MJCF gear
-    assert (-np.asarray(GEO.rotor_spin) * float(GEO.torque_per_thrust_m) * f).sum() == pytest.approx(0.03)
+    f = M @ np.asarray(u)
+    assert np.all(f > 0)
+    force, tau = mujoco_wrench(f)
+    np.testing.assert_allclose(force, [0.0, 0.0, u[0]], atol=1e-9)
+    np.testing.assert_allclose(tau, u[1:], rtol=1e-6, atol=1e-9)
+    # tilted: the thrust follows body z, the torque stays in the body frame
+    rpy = (0.2, -0.1, 0.7)
+    force, tau = mujoco_wrench(f, rpy)
+    z_b = np.asarray(frames.quat_wxyz_to_rotmat(frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32))))[:, 2]
+    np.testing.assert_allclose(force, u[0] * z_b, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(tau, u[1:], rtol=1e-5, atol=1e-6)
