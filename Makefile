@@ -9,7 +9,7 @@ SWEEPS ?= paper_table altitude wind texture attitude_noise variance_law sonar_fa
 SWEEP_ARGS ?=
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
-.PHONY: venv sweep test regress regress-update bench docs lock clean
+.PHONY: venv browser sweep test regress regress-update bench docs lock clean
 
 venv: $(STAMP)
 
@@ -30,8 +30,17 @@ sweep: $(STAMP)
 docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m pytest -q --durations=12
+
+# The report's browser test drives Debian's Chromium (tests/test_report.py): installed here when
+# this is root on Debian (as CI is), otherwise one line says how to get it.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "make: installing Debian's chromium for the report's browser test" >&2; \
+	    apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null; }; \
+	  else echo "make test: the report's browser test needs Chromium on PATH: sudo apt-get install chromium" >&2; exit 2; fi; }
 
 # Throughput of the closed loop, MJX against the per-rollout reference engine; writes BENCHMARKS.md.
 bench: $(STAMP)
