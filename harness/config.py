@@ -10,21 +10,55 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import os
 import tomllib
+import types
+import typing
 import warnings
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import annotated_types as at
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from estimators.variants import VARIANTS
+from harness import textures
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+MJCF_PATH = Path(__file__).resolve().parent / "assets" / "quadrotor.xml"   # = harness.vehicle.MJCF_PATH
 
 
 class ScenarioError(Exception):
     """Bad scenario input; ``str(e)`` is a one-line message."""
+
+
+class CrossFieldError(ValueError):
+    """A check across fields, raised by a model validator: ``key`` is the
+    field it reports (relative to the model), ``involves`` the other fields
+    the check reads, so an error caused by a ``--set`` of any of them names
+    that override."""
+
+    def __init__(self, key: str, msg: str, involves: tuple[str, ...] = ()):
+        super().__init__(f"{key}: {msg}")
+        self.key, self.involves = key, tuple(involves)
+
+
+def _mjcf_site_pos(name: str) -> list[float]:
+    """A site's position in its body (body FLU, m), read from the MJCF without
+    MuJoCo (and without an XML parser: MuJoCo accepts "--" in comments)."""
+    import re
+    text = re.sub(r"<!--.*?-->", "", MJCF_PATH.read_text(), flags=re.S)
+    for tag in re.findall(r"<site\b[^>]*>", text):
+        attrs = dict(re.findall(r'(\w+)\s*=\s*"([^"]*)"', tag))
+        if attrs.get("name") == name:
+            return [float(x) for x in attrs.get("pos", "0 0 0").split()]
+    raise KeyError(f"{MJCF_PATH}: no site {name!r}")
+
+
+# The sonar's mount has one home, the MJCF's "sonar" site (where the simulated
+# sensor ranges from); the schema's default offset is read from it.
+SONAR_MOUNT_OFFSET_M = -_mjcf_site_pos("sonar")[2]
 
 
 def F(default, lo=None, hi=None, *, gt=None, lt=None, unit="", doc=""):
@@ -45,8 +79,48 @@ Vec3 = Annotated[list[float], at.Len(3, 3)]
 Vec2 = Annotated[list[float], at.Len(2, 2)]
 
 
+def _int_shape(ann) -> str:
+    """"int" for an int (or optional int) field, "list" for a list of ints, else ""."""
+    def is_int(a):
+        if typing.get_origin(a) is Annotated:
+            a = typing.get_args(a)[0]
+        return a is int
+    if is_int(ann):
+        return "int"
+    origin, args = typing.get_origin(ann), typing.get_args(ann)
+    if origin in (typing.Union, types.UnionType) and any(is_int(a) for a in args) and type(None) in args:
+        return "int"
+    if origin is list and args and is_int(args[0]):
+        return "list"
+    return ""
+
+
+def _whole(v):
+    """A float with an integral value as an int (500.0 -> 500); anything else unchanged."""
+    return int(v) if type(v) is float and v.is_integer() else v
+
+
 class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _integral_floats(cls, data):
+        """An int field takes an integral float (``physics_hz = 500.0``, as a
+        float field takes an int); 500.5 stays a float and is refused."""
+        if not isinstance(data, dict):
+            return data
+        out = data
+        for name, value in data.items():
+            info = cls.model_fields.get(name)
+            shape = _int_shape(info.annotation) if info is not None else ""
+            if shape == "int" and type(value) is float and value.is_integer():
+                out = dict(out) if out is data else out
+                out[name] = int(value)
+            elif shape == "list" and isinstance(value, list) and any(type(v) is float for v in value):
+                out = dict(out) if out is data else out
+                out[name] = [_whole(v) for v in value]
+        return out
 
 
 class Sim(Section):
@@ -78,7 +152,7 @@ class Vehicle(Section):
     @model_validator(mode="after")
     def _positive_inertia(self):
         if self.inertia_kgm2 is not None and any(not (0 < v <= 10) or not math.isfinite(v) for v in self.inertia_kgm2):
-            raise ValueError("inertia_kgm2: each value must be in (0, 10] kg m^2")
+            raise CrossFieldError("inertia_kgm2", "each value must be in (0, 10] kg m^2")
         return self
 
 
@@ -148,14 +222,16 @@ class Sonar(Section):
     timing_jitter_s: float = F(1.75e-5, 0, 1e-3, unit="s", doc="echo-time jitter, 1 sigma")
     spike_prob: float = F(0.005, 0, 1, doc="probability per sample of an interference echo")
     dropout_prob: float = F(0.01, 0, 1, doc="probability per sample of no echo")
-    mount_offset_m: float = F(0.04, 0, 0.5, unit="m", doc="sensor below the CG, along body -z")
+    mount_offset_m: float = F(SONAR_MOUNT_OFFSET_M, 0, 0.5, unit="m",
+                              doc="sensor below the CG along body -z, as the estimators take it "
+                                  "(default: the MJCF's sonar site, where the simulated sensor is)")
     outage_start_s: float = F(0.0, 0, 600, unit="s", doc="start of a window with no echo at all")
     outage_duration_s: float = F(0.0, 0, 600, unit="s", doc="its length (0: none)")
 
     @model_validator(mode="after")
     def _range_order(self):
         if self.min_range_m >= self.max_range_m:
-            raise ValueError("min_range_m: must be below max_range_m")
+            raise CrossFieldError("min_range_m", f"must be below max_range_m={self.max_range_m}", ("max_range_m",))
         return self
 
 
@@ -180,26 +256,24 @@ class Baro(Section):
 
 
 class Floor(Section):
-    texture: str = Field("gravel", min_length=1, description="checker, noise, white, grass, gravel, brick, or an image path")
+    texture: str = Field("gravel", min_length=1,
+                         description=f"{', '.join(textures.KINDS)}, or an image file (a relative path is taken from the "
+                                     "directory of the file that names it; from --set, from the working directory)")
     tile_m: float = F(1.0, gt=0.01, hi=100, unit="m", doc="size of one texture tile on the floor")
     contrast: float = F(1.0, 0, 10, doc="grey-level contrast about the mean")
     checker_m: float = F(0.125, gt=0.001, hi=10, unit="m", doc="checker square size")
     feature_m: float = F(0.1, gt=0.001, hi=10, unit="m", doc="noise base wavelength")
     texture_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of the procedural noise texture")
 
-    @model_validator(mode="after")
-    def _texture_exists(self):
-        _check_texture(self.texture)
-        return self
-
-
-TEXTURE_KINDS = ("checker", "noise", "white", "grass", "gravel", "brick")
-
-
-def _check_texture(texture: str) -> None:
-    if texture not in TEXTURE_KINDS and not Path(texture).is_file():
-        raise ValueError(f"floor.texture: {texture!r} is neither a kind ({', '.join(TEXTURE_KINDS)}) "
-                         "nor an image file (paths are relative to the working directory)")
+    @field_validator("texture")
+    @classmethod
+    def _texture_can_be_made(cls, texture: str) -> str:
+        # What the run needs before it flies (the texture bank), checked here so
+        # that validate, run and sweep refuse the same inputs.
+        why = textures.check(texture)
+        if why is not None:
+            raise PydanticCustomError("texture", "{why}", {"why": why, "allowed": ", ".join(textures.KINDS) + " or an image file"})
+        return texture
 
 
 class Blob(Section):
@@ -230,7 +304,8 @@ class Camera(Section):
     @model_validator(mode="after")
     def _binning_divides(self):
         if self.sensor_width_px % self.binning or self.sensor_height_px % self.binning:
-            raise ValueError("binning: must divide sensor_width_px and sensor_height_px")
+            raise CrossFieldError("binning", "must divide sensor_width_px and sensor_height_px",
+                                  ("sensor_width_px", "sensor_height_px"))
         return self
 
 
@@ -345,7 +420,7 @@ class RandomDesign(Section):
     def _ordered(self):
         for k, (lo, hi) in self.ranges.items():
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f"ranges.{k}: must be [low, high] with low < high (got [{lo}, {hi}])")
+                raise CrossFieldError(f"ranges.{k}", f"must be [low, high] with low < high (got [{lo}, {hi}])")
         return self
 
     def points(self) -> list[dict[str, float]]:
@@ -365,6 +440,13 @@ class Design(Section):
     grid: dict[str, list[Any]] = Field(default_factory=dict, description="dotted key -> values (full factorial)")
     cases: list[Case] = Field(default_factory=list, description="named conditions, crossed with the grid")
     random: RandomDesign | None = Field(None, description="space-filling points, crossed with the cases and the grid")
+
+    @model_validator(mode="after")
+    def _no_empty_axis(self):
+        for k, values in self.grid.items():
+            if not values:
+                raise CrossFieldError(f"grid.{k}", "needs at least one value (an empty axis leaves no condition; got [])")
+        return self
 
 
 class Output(Section):
@@ -404,16 +486,20 @@ class Scenario(Section):
                           ("oracle.rate_hz", self.oracle.rate_hz), ("control.attitude_hz", self.control.attitude_hz),
                           ("control.position_hz", self.control.position_hz), ("output.trace_hz", self.output.trace_hz)):
             if rate > hz or hz % rate:
-                raise ValueError(f"{key}: must divide sim.physics_hz={hz} (got {rate})")
+                raise CrossFieldError(key, f"must divide sim.physics_hz={hz} (got {rate})", ("sim.physics_hz",))
         if self.camera.rate_hz % self.output.trace_hz:
-            raise ValueError(f"output.trace_hz: must divide camera.rate_hz={self.camera.rate_hz} (got {self.output.trace_hz})")
+            raise CrossFieldError("output.trace_hz", f"must divide camera.rate_hz={self.camera.rate_hz} "
+                                  f"(got {self.output.trace_hz})", ("camera.rate_hz",))
         if self.gains.flow.gate_h_min_m >= self.gains.flow.gate_h_max_m:
-            raise ValueError("gains.flow.gate_h_min_m: must be below gate_h_max_m")
+            raise CrossFieldError("gains.flow.gate_h_min_m", f"must be below gate_h_max_m={self.gains.flow.gate_h_max_m}",
+                                  ("gains.flow.gate_h_max_m",))
         if self.flight.hold_start_s >= self.sim.duration_s:
-            raise ValueError(f"flight.hold_start_s: must be below sim.duration_s={self.sim.duration_s}")
+            raise CrossFieldError("flight.hold_start_s", f"must be below sim.duration_s={self.sim.duration_s}",
+                                  ("sim.duration_s",))
         bad = [i for i in self.output.trace_rollouts if i >= self.rollouts]
         if bad:
-            raise ValueError(f"output.trace_rollouts: indices must be below rollouts={self.rollouts} (got {bad})")
+            raise CrossFieldError("output.trace_rollouts", f"indices must be below rollouts={self.rollouts} (got {bad})",
+                                  ("rollouts",))
         return self
 
 
@@ -429,6 +515,50 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+# Keys whose values are file paths: a relative one is taken from the directory
+# of the file that names it (a --set one from the working directory).
+PATH_KEYS = ("floor.texture",)
+
+
+def _is_relative_path(key: str, v) -> bool:
+    return (key == "floor.texture" and isinstance(v, str) and v != "" and v not in textures.KINDS
+            and not Path(v).is_absolute())
+
+
+def _resolve_paths(tree: dict, base: Path) -> dict:
+    """The path values in one file's table (its own keys, its design's grid
+    and cases), made absolute against ``base``; the tree is not modified."""
+    def fix(key: str, v):
+        return os.path.normpath(base / v) if _is_relative_path(key, v) else v
+
+    def in_table(t: dict) -> dict:
+        """A table of dotted or nested keys (the file's own, or a case's ``set``)."""
+        out = dict(t)
+        for k, v in t.items():
+            if k in PATH_KEYS:
+                out[k] = fix(k, v)
+            elif isinstance(v, dict):
+                for pk in PATH_KEYS:
+                    head, _, tail = pk.partition(".")
+                    if k == head and tail in v:
+                        out[k] = {**v, tail: fix(pk, v[tail])}
+        return out
+
+    out = in_table(tree)
+    design = tree.get("design")
+    if isinstance(design, dict):
+        design = dict(design)
+        grid = design.get("grid")
+        if isinstance(grid, dict):
+            design["grid"] = {k: [fix(k, x) for x in vs] if isinstance(vs, list) else vs for k, vs in grid.items()}
+        cases = design.get("cases")
+        if isinstance(cases, list):
+            design["cases"] = [{**c, "set": in_table(c["set"])} if isinstance(c, dict) and isinstance(c.get("set"), dict)
+                               else c for c in cases]
+        out["design"] = design
+    return out
+
+
 def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     path = path.resolve()
     if path in seen:
@@ -438,8 +568,14 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
             raw = tomllib.load(f)
     except FileNotFoundError:
         raise ScenarioError(f"{path}: file not found") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{path}: not a UTF-8 text file (byte {e.start} is {e.object[e.start:e.start + 1]!r}; "
+                            "a scenario is TOML)") from None
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    except OSError as e:
+        raise ScenarioError(f"{path}: cannot be read ({e.strerror or e})") from None
+    raw = _resolve_paths(raw, path.parent)
     includes = raw.pop("include", [])
     if isinstance(includes, str):
         includes = [includes]
@@ -557,6 +693,29 @@ def reference_markdown() -> str:
     return "\n".join(lines)
 
 
+def _error_keys(err: ValidationError) -> tuple[str, ...]:
+    """The dotted keys behind the first error: its field, or for a check
+    across fields every field that check reads."""
+    e = err.errors()[0]
+    loc = ".".join(str(p) for p in e["loc"])
+    exc = e.get("ctx", {}).get("error")
+    if isinstance(exc, CrossFieldError):
+        pre = loc + "." if loc else ""
+        return tuple(pre + k for k in (exc.key, *exc.involves))
+    return (loc,)
+
+
+def _override_behind(err: ValidationError, overrides: list[str]) -> str | None:
+    """The key of the first ``--set`` that set a key behind the error (or a
+    table holding one), else None."""
+    keys = _error_keys(err)
+    for item in overrides:
+        k = item.split("=", 1)[0].strip()
+        if any(x == k or x.startswith(k + ".") for x in keys):
+            return k
+    return None
+
+
 def _one_line(source: str, err: ValidationError) -> str:
     e = err.errors()[0]
     loc = tuple(e["loc"])
@@ -575,6 +734,11 @@ def _one_line(source: str, err: ValidationError) -> str:
         msg = str(e.get("ctx", {}).get("error", e["msg"]))
         # model-level checks name their own key
         return f"{source}: {(key + '.') if key else ''}{msg}"
+    allowed = e.get("ctx", {}).get("allowed")
+    if allowed:
+        return f"{source}: {key}: {e['msg']} (allowed {allowed}; got {got_s})"
+    if e["type"] == "int_type" and isinstance(got, float):
+        e = dict(e, msg="input should be a whole number")
     if rng:
         return f"{source}: {key}: {e['msg'].lower()} (allowed {rng}{unit}; got {got_s})"
     return f"{source}: {key}: {e['msg'].lower()} (got {got_s})"
@@ -594,13 +758,6 @@ def _allowed_keys(loc: tuple) -> list[str]:
     return sorted(model.model_fields)
 
 
-def validate(data: dict, source: str) -> Scenario:
-    try:
-        return Scenario.model_validate(data)
-    except ValidationError as err:
-        raise ScenarioError(_one_line(source, err)) from None
-
-
 def load(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, dict]:
     """Read, include, override and validate. Returns (scenario, merged raw dict)."""
     p = Path(path)
@@ -612,14 +769,18 @@ def load(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, dict]:
         if "=" not in item:
             raise ScenarioError(f"--set {item}: expected key.path=value")
         k, v = item.split("=", 1)
-        raw = set_dotted(raw, k.strip(), parse_value(v.strip()), source=f"--set {k.strip()}")
+        k = k.strip()
+        value = parse_value(v.strip())
+        # a path given on the command line is relative to the working directory
+        value = _resolve_paths(set_dotted({}, k, value, source=f"--set {k}"), Path.cwd())
+        for part in k.split("."):
+            value = value[part]
+        raw = set_dotted(raw, k, value, source=f"--set {k}")
     try:
         return Scenario.model_validate(raw), raw
     except ValidationError as err:
-        src = source
-        loc = ".".join(str(x) for x in err.errors()[0]["loc"])
-        if any(o.split("=", 1)[0].strip() == loc for o in overrides):
-            src = f"--set {loc} (on {source})"
+        over = _override_behind(err, list(overrides))
+        src = f"--set {over} (on {source})" if over else source
         raise ScenarioError(_one_line(src, err)) from None
 
 
@@ -654,4 +815,6 @@ def conditions(sc: Scenario, raw: dict, source: str = "scenario") -> list[tuple[
                 out.append((values, Scenario.model_validate(tree)))
             except ValidationError as err:
                 raise ScenarioError(_one_line(f"{source} (condition {values})", err)) from None
+    if not out:
+        raise ScenarioError(f"{source}: design: expands to no condition")
     return out

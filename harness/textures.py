@@ -16,13 +16,15 @@ packed, level after level, into one flat atlas per texture (``atlas_layout``).
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
 
 TILE_PX = 512
 N_LEVELS = 10  # 512 .. 1 texel
-KINDS = ("checker", "noise", "white", "grass", "gravel", "brick")  # = harness.config.TEXTURE_KINDS
+PHOTOS = ("grass", "gravel", "brick")  # scikit-image's photographs (skimage.data)
+KINDS = ("checker", "noise", "white") + PHOTOS  # the schema (harness.config) reads them from here
 
 
 class TextureError(Exception):
@@ -53,8 +55,9 @@ def _perlin_tileable(n: int, period: int, rng: np.random.Generator) -> np.ndarra
 
 
 def make(kind: str, tile_m: float, contrast: float = 1.0, checker_m: float = 0.125,
-         feature_m: float = 0.1, seed: int = 0, base_dir: Path | None = None) -> np.ndarray:
-    """One tile, float32 (TILE_PX, TILE_PX) in [0, 1]."""
+         feature_m: float = 0.1, seed: int = 0) -> np.ndarray:
+    """One tile, float32 (TILE_PX, TILE_PX) in [0, 1].  An image path is used
+    as given (the scenario loader has resolved it against the file naming it)."""
     import cv2
     n = TILE_PX
     if kind == "checker":
@@ -68,19 +71,50 @@ def make(kind: str, tile_m: float, contrast: float = 1.0, checker_m: float = 0.1
         tex = 0.5 + 0.5 * tex / max(np.abs(tex).max(), 1e-9)
     elif kind == "white":
         tex = np.full((n, n), 0.8)
-    elif kind in ("grass", "gravel", "brick"):
+    elif kind in PHOTOS:
         import skimage.data
         tex = cv2.resize(getattr(skimage.data, kind)(), (n, n), interpolation=cv2.INTER_AREA) / 255.0
     else:
-        path = Path(kind)
-        if not path.is_absolute() and base_dir is not None:
-            path = base_dir / path
-        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
-        if img is None:
-            raise TextureError(f"{path}: texture image missing or unreadable")
+        img = _read_image(kind)
         tex = cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA) / 255.0
     mean = tex.mean()
     return np.clip(mean + contrast * (tex - mean), 0.0, 1.0).astype(np.float32)
+
+
+def _read_image(path: str) -> np.ndarray:
+    """The grey image of a texture file (uint8), or TextureError."""
+    import cv2
+    p = Path(path)
+    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if p.is_file() else None
+    if img is None or img.size == 0:
+        raise TextureError(f"{p}: texture image missing or unreadable")
+    return img
+
+
+def check(texture: str) -> str | None:
+    """Why ``texture`` cannot be made (a one-line reason), or None when it can:
+    a kind, or a file that OpenCV reads as an image.  Without OpenCV (a machine
+    that flies atlases cached elsewhere) a file is only checked to exist."""
+    if texture in KINDS:
+        return None
+    p = Path(texture)
+    if not p.is_file():
+        return "neither a texture kind nor an existing image file"
+    st = p.stat()
+    return _check_file(str(p), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=256)
+def _check_file(path: str, mtime_ns: int, size: int) -> str | None:
+    try:
+        import cv2  # noqa: F401
+    except ImportError:
+        return None
+    try:
+        _read_image(path)
+    except TextureError:
+        return "unreadable as an image"
+    return None
 
 
 def pyramid(tile: np.ndarray) -> list[np.ndarray]:

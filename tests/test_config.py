@@ -2,14 +2,18 @@
 ends in one clear line and exit code 2 (never a traceback)."""
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from harness import config
 
 
+HARNESS = Path(sys.executable).parent / "harness"   # the console script (the CLI's module may move)
+
+
 def harness(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "harness", *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+    return subprocess.run([str(HARNESS), *args], capture_output=True, text=True, cwd=cwd, timeout=120)
 
 
 def write(tmp_path, text, name="s.toml"):
