@@ -44,6 +44,71 @@ def test_jax_lk_agrees_with_opencv_on_photographs(kind):
     assert diff.max() < 0.02
 
 
+def test_lk_pyramid_tracks_a_shift_one_level_cannot():
+    """12 mm of forward motion at 0.96 m: 8.33 px along -u, beyond one-level
+    LK's capture range on gravel.  One level converges to a wrong answer;
+    the coarse-to-fine pyramid (2x2 box levels, flow doubled on the way down)
+    finds the exact motion, as OpenCV's pyramidal LK does.  Measured:
+    levels=1 median -6.93 px; levels=2 17 of 18 regions within 0.17 px (one
+    region, on a repeated gravel pattern, locks onto a wrong minimum);
+    levels=3 every region within 0.15 px of the truth and 0.21 px of OpenCV
+    (maxLevel=2)."""
+    h, dx = 0.96, 0.012
+    tile = textures.make("gravel", 1.0)
+    a = render(tile, qpos(0.1, 0.2, 1.0))
+    b = render(tile, qpos(0.1 + dx, 0.2, 1.0))
+    expect = -F * dx / h
+    lk = jax.jit(flow.lucas_kanade, static_argnums=(3, 4, 5))
+    got = {lv: np.asarray(lk(jnp.asarray(a), jnp.asarray(b), jnp.asarray(CENTRES), 30, 8, lv)[0]) for lv in (1, 2, 3)}
+    err = {lv: np.hypot(v[:, 0] - expect, v[:, 1]) for lv, v in got.items()}
+    assert abs(np.median(got[1][:, 0]) - expect) > 1.0                # one level cannot
+    assert (err[2] < 0.2).sum() >= 17 and abs(np.median(got[2][:, 0]) - expect) < 0.02
+    assert err[3].max() < 0.2
+    # Each level starts from the coarser level's flow, doubled: with only two
+    # Gauss-Newton steps per level three levels still land on the motion
+    # (measured: all 18 regions within 0.2 px, median 0.013 px; without the
+    # doubling none do).
+    few = np.asarray(lk(jnp.asarray(a), jnp.asarray(b), jnp.asarray(CENTRES), 30, 2, 3)[0])
+    assert (np.hypot(few[:, 0] - expect, few[:, 1]) < 0.2).all()
+    a8, b8 = np.round(a).astype(np.uint8), np.round(b).astype(np.uint8)
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(a8, b8, CENTRES.reshape(-1, 1, 2), None, winSize=(30, 30), maxLevel=2,
+                                          criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
+    assert st.all()
+    assert np.abs(got[3] - (nxt.reshape(-1, 2) - CENTRES)).max() < 0.3
+
+
+def test_liang_barsky_segments_entering_the_box():
+    """Segments that start outside and enter (the t0 > 0 branch), leave
+    again, or run parallel to an edge outside it; worked by hand."""
+    box = jnp.asarray([-1.0, 1.0, -1.0, 1.0])
+    p0 = jnp.asarray([[-3.0, 0.0], [-2.0, -2.0], [0.0, 3.0], [-2.0, 0.5], [2.0, -3.0]])
+    p1 = jnp.asarray([[0.0, 0.0], [2.0, 2.0], [0.0, -3.0], [2.0, 0.5], [2.0, 3.0]])
+    t0, t1, vis = flow.liang_barsky(p0, p1, box)
+    np.testing.assert_allclose(np.asarray(t0)[:4], [2 / 3, 0.25, 1 / 3, 0.25], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(t1)[:4], [1.0, 0.75, 2 / 3, 0.75], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(vis), [True, True, True, True, False])  # the last is parallel, outside
+
+
+def test_lb_filter_with_fixed_bounds():
+    """lb_bounds = fixed: the box is FlowParams.lb_fixed whatever the vectors'
+    spread (the robust box would sit around the cluster at (3.0, -0.5)):
+    reject drops exactly the vectors outside [-2, 4] x [-1, 1]; clip pulls
+    them back along the segment from the box centre (1, 0) to its edge."""
+    d = np.array([[3.0, -0.5], [3.1, -0.4], [2.9, -0.6], [3.0, -0.5], [6.0, 0.0], [1.0, 3.0], [-4.0, -2.0]], np.float32)
+    valid = jnp.ones(len(d), bool)
+    fp = FP.replace(lb_fixed=jnp.asarray([-2.0, 4.0, -1.0, 1.0], jnp.float32))
+    _, kept = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("reject", "fixed")))
+    np.testing.assert_array_equal(np.asarray(kept), [True, True, True, True, False, False, False])
+    vec, kept = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("clip", "fixed")))
+    assert np.asarray(kept).all()
+    np.testing.assert_allclose(np.asarray(vec), [[3.0, -0.5], [3.1, -0.4], [2.9, -0.6], [3.0, -0.5], [4.0, 0.0],
+                                                  [1.0, 1.0], [-1.5, -1.0]], atol=1e-6)
+    # the robust box of the same vectors (median +- k MAD, here [2.56, 3.45] x
+    # [-0.95, -0.06]) clips the outlier (6, 0) elsewhere: the code selects the bounds
+    vec_r, _ = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("clip", "robust")))
+    assert np.abs(np.asarray(vec_r)[4] - [4.0, 0.0]).max() > 0.3
+
+
 @pytest.mark.parametrize("method,tol", [("lk", 0.02), ("sad", 0.06)])
 @pytest.mark.parametrize("kind", ["gravel", "noise"])
 def test_frame_flow_is_the_exact_image_motion(kind, method, tol):
