@@ -9,22 +9,12 @@ import os
 from harness import runner
 
 MAX_RETRIES = 3
-# Fault injection for the tests: the first task to see this path absent
-# creates it and kills its own worker process, as a crashed node would.
-KILL_ONCE_ENV = "HARNESS_TEST_KILL_WORKER_ONCE"
+# Passed on to the workers, so they share this machine's compilation cache and platform choice.
+WORKER_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PLATFORMS")
 
 
 def _task(pl: runner.Plan, b: runner.Batch) -> runner.BatchResult:
-    marker = os.environ.get(KILL_ONCE_ENV)
-    if marker:
-        try:
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            pass
-        else:
-            os.write(fd, str(b.index).encode())
-            os.close(fd)
-            os._exit(1)
+    """What a Ray task runs (looked up when the backend starts its tasks)."""
     return runner.run_batch(pl, b)
 
 
@@ -36,7 +26,7 @@ def backend(address: str):
         if not todo:
             return
         if not ray.is_initialized():
-            env = {k: v for k, v in os.environ.items() if k in (KILL_ONCE_ENV, "JAX_COMPILATION_CACHE_DIR", "JAX_PLATFORMS")}
+            env = {k: v for k, v in os.environ.items() if k in WORKER_ENV}
             env.setdefault("JAX_COMPILATION_CACHE_DIR", str(runner.CACHE_DIR))
             ray.init(address=None if address == "local" else address, include_dashboard=False,
                      log_to_driver=False, runtime_env={"env_vars": env}, logging_level="ERROR")

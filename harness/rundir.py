@@ -1,13 +1,20 @@
 """Run directories: rows as Parquet, the resolved scenario, provenance, summary,
-report, traces.  Every file is written to a temporary name and renamed."""
+report, traces.  Every file is written to a temporary name and renamed.
+
+The one home of the run directory's format: where a batch's rows and traces
+live (:func:`batch_path`, :func:`trace_path`), how every batch is gathered
+(:func:`read_batches`), and how a finished run is read back (:func:`read_run`),
+for the sweep's resume and for the reports alike.  Files only: no simulator."""
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import hashlib
 import json
 import os
 import platform
 import subprocess
+import tomllib
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -19,9 +26,10 @@ import tomli_w
 
 from harness import config
 
-PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "scipy", "pydantic", "pyarrow")
 # The numeric packages whose versions decide a rollout's numbers (in the run key and the platform fingerprint).
 CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
+# What provenance.json records: those, and the packages that read, check and store the rows.
+PACKAGES = CODE_PACKAGES + ("scipy", "pydantic", "pyarrow")
 LOCK = Path(__file__).resolve().parent.parent / "requirements.lock"
 # Instruction-set extensions that change XLA's CPU code (and so float results).
 ISA = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_bf16",
@@ -154,3 +162,70 @@ def read_traces(path: Path) -> dict[tuple[int, int], dict[str, np.ndarray]]:
 
 def write_json(path: Path, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, default=float) + "\n")
+
+
+# ---- the run directory's layout, and reading it back -----------------------
+
+class RunDirError(Exception):
+    """A run directory that cannot be used, read or written (one line, for the CLI)."""
+
+
+def batch_path(out: Path, i: int) -> Path:
+    """Batch i's rows (its commit marker)."""
+    return Path(out) / "results" / f"batch-{i:05d}.parquet"
+
+
+def trace_path(out: Path, i: int) -> Path:
+    """Batch i's traced time series, if it traced any rollout."""
+    return Path(out) / "traces" / f"batch-{i:05d}.npz"
+
+
+def read_batches(out: Path, indices) -> tuple[list[dict[str, Any]], dict[tuple[int, int], dict[str, np.ndarray]]]:
+    """The rows of the batches `indices`, sorted by (condition, rollout), and
+    their traces.  A missing batch file raises RunDirError."""
+    rows: list[dict[str, Any]] = []
+    traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+    for i in indices:
+        f = batch_path(out, i)
+        if not f.exists():
+            raise RunDirError(f"{f}: missing (the sweep has not finished; run it again to resume)")
+        rows += read_rows(f)
+        t = trace_path(out, i)
+        if t.exists():
+            traces.update(read_traces(t))
+    rows.sort(key=lambda r: (r["condition"], r["rollout"]))
+    return rows, traces
+
+
+@dataclasses.dataclass
+class Run:
+    """A finished run directory, read back."""
+    path: Path
+    name: str                                   # the scenario's name
+    description: str
+    key: str | None                             # the run key (manifest.json)
+    rows: list[dict[str, Any]]                  # one per rollout, by (condition, rollout)
+    conditions: list[dict[str, Any]]            # condition values, by condition index
+    traces: dict[tuple[int, int], dict[str, np.ndarray]]
+    provenance: dict[str, Any]
+
+
+def read_run(path: str | Path) -> Run:
+    """Read a finished run directory (what `harness sweep` wrote); RunDirError
+    when it is not one."""
+    path = Path(path)
+    try:
+        manifest = json.loads((path / "manifest.json").read_text())
+        scen = tomllib.loads((path / "scenario.resolved.toml").read_text())
+        prov = json.loads((path / "provenance.json").read_text())
+    except (OSError, ValueError) as e:
+        raise RunDirError(f"{path}: not a finished run directory ({type(e).__name__}: {e})") from None
+    rows, traces = read_batches(path, [b["index"] for b in manifest["batches"]])
+    conds = manifest.get("conditions")
+    if conds is None:  # run directories written before the manifest listed them
+        try:
+            conds = [c["values"] for c in json.loads((path / "summary.json").read_text())["conditions"]]
+        except (OSError, ValueError, KeyError) as e:
+            raise RunDirError(f"{path}: no condition list ({type(e).__name__})") from None
+    return Run(path=path, name=scen.get("name", path.name), description=scen.get("description", ""),
+               key=manifest.get("run_key"), rows=rows, conditions=conds, traces=traces, provenance=prov)

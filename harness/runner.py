@@ -72,42 +72,69 @@ class Plan:
     seed: int
     trace_rollouts: tuple[int, ...]
     engine: str = "mjx"                              # one of ENGINES
+    # Each group's texture bank, made on first use (not pickled: a Ray worker makes its own).
+    _banks: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def flight_s(self, b: Batch) -> float:
         """Simulated flight seconds in a batch (padding excluded)."""
         return sum((s.r1 - s.r0) * self.conditions[s.cond][1].sim.duration_s for s in b.slices)
 
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_banks"}
+
+    def __setstate__(self, d):
+        self.__dict__.update(d, _banks={})
+
 
 def default_batch_rollouts() -> int:
     """CPU: CPU_BATCH_ROLLOUTS.  Accelerators: sized per group from the compiled
-    executable's memory (see :func:`_fit_batch`); this is only the upper bound."""
+    executable's memory (see :func:`_fit_batches`); this is only the upper bound."""
     return CPU_BATCH_ROLLOUTS if jax.default_backend() == "cpu" else MAX_BATCH_ROLLOUTS
 
 
-def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
-         engine: str = "mjx") -> Plan:
-    """Group conditions by compiled shape (first-appearance order) and cut each
-    group's (condition, rollout) list into batches of at most batch_rollouts."""
-    conds = config.conditions(sc, raw, source)
+def check_engine(conds: list[tuple[dict, config.Scenario]], engine: str) -> None:
+    """ScenarioError (one line) for an unknown engine, or for a condition the
+    reference engine does not model: what `run`, `sweep` and `rundir` refuse."""
     if engine not in ENGINES:
         raise config.ScenarioError(f"--engine: {engine!r} is not one of {', '.join(ENGINES)}")
     if engine == "reference":
         from harness import reference
         for _, csc in conds:
             reference.check_supported(csc)
+
+
+def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
+         engine: str = "mjx") -> Plan:
+    """Group conditions by compiled shape (first-appearance order) and cut each
+    group's (condition, rollout) list into batches of at most batch_rollouts
+    (on an accelerator, of what fits its memory: :func:`_fit_batches`)."""
+    conds = config.conditions(sc, raw, source)
+    check_engine(conds, engine)
     cap = batch_rollouts or default_batch_rollouts()
     keys: dict[tuple, list[int]] = {}
     for ci, (_, csc) in enumerate(conds):
         keys.setdefault(params.shape_key(csc), []).append(ci)
-    batches: list[Batch] = []
     n = sc.rollouts
-    for g, members in enumerate(keys.values()):
-        units = [(ci, r) for ci in members for r in range(n)]
-        size = _fit_batch(conds[members[0]][1], min(cap, len(units))) if engine == "mjx" else min(cap, len(units))
-        ndev = jax.local_device_count()
-        size = -(-size // ndev) * ndev       # the rollout axis is sharded over the local devices
-        for start in range(0, len(units), size):
-            chunk = units[start:start + size]
+    units = [[(ci, r) for ci in members for r in range(n)] for members in keys.values()]
+    sizes = [_round_to_devices(min(cap, len(u))) for u in units]
+    pl = Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=_cut(units, sizes),
+              rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine)
+    if engine == "mjx":
+        _fit_batches(pl, units, sizes)
+    return pl
+
+
+def _round_to_devices(size: int) -> int:
+    ndev = jax.local_device_count()
+    return -(-size // ndev) * ndev       # the rollout axis is sharded over the local devices
+
+
+def _cut(units: list[list[tuple[int, int]]], sizes: list[int]) -> list[Batch]:
+    """Each group's (condition, rollout) list cut into batches of its size, numbered in group order."""
+    batches: list[Batch] = []
+    for g, (us, size) in enumerate(zip(units, sizes)):
+        for start in range(0, len(us), size):
+            chunk = us[start:start + size]
             slices, (c0, r0), prev = [], chunk[0], chunk[0]
             for ci, r in chunk[1:] + [(-1, -1)]:
                 if ci != prev[0] or r != prev[1] + 1:
@@ -115,32 +142,60 @@ def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollout
                     c0, r0 = ci, r
                 prev = (ci, r)
             batches.append(Batch(index=len(batches), group=g, size=size, slices=tuple(slices)))
-    return Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=batches, rollouts=n,
-                seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine)
+    return batches
 
 
-def _fit_batch(sc: config.Scenario, cap: int) -> int:
-    """The largest batch (<= cap) whose compiled run fits MEMORY_FRACTION of the
-    accelerator's memory, from XLA's memory analysis of a 64-rollout batch.
-    CPU (no memory stats): cap."""
+MIN_FITTED_ROLLOUTS = 64      # the fitter never cuts a group's batches below this
+
+
+def _memory_budget() -> float | None:
+    """Bytes one batch may use on each device (MEMORY_FRACTION of its free
+    memory), or None where the device reports no memory limit (CPU)."""
     dev = jax.devices()[0]
-    stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
-    if not stats or "bytes_limit" not in stats or cap <= 64:
-        return cap
-    probe = 64
-    eng = engine(params.static_of(sc))
-    p = params.batch_params([(0, sc, 0, probe)], probe, sc.seed, eng.geo)
-    bank = _bank_for([sc], eng.static.camera)[0]
-    mem = sim.Engine.run.lower(eng, p, bank, jnp.zeros(0, jnp.int32)).compile().memory_analysis()
-    per = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / probe
-    free = (stats["bytes_limit"] - stats.get("bytes_in_use", 0)) * jax.local_device_count()
-    return int(max(probe, min(cap, MEMORY_FRACTION * free // max(per, 1.0))))
+    st = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+    if not st or "bytes_limit" not in st:
+        return None
+    return MEMORY_FRACTION * (st["bytes_limit"] - st.get("bytes_in_use", 0))
+
+
+def _fit_batches(pl: Plan, units: list[list[tuple[int, int]]], sizes: list[int]) -> None:
+    """On an accelerator, compile each group's first batch at its planned size
+    (the executable that batch will run, kept for it) and read XLA's memory
+    analysis; a group whose batch needs more than the budget is cut again, at
+    the size that the measured bytes per rollout allow (never below
+    MIN_FITTED_ROLLOUTS).  So a batch that fits compiles once; one that does
+    not compiles at its fitted size in run_batch.  CPU: nothing to do."""
+    budget = _memory_budget()
+    if budget is None:
+        return
+    for g in range(len(units)):
+        if sizes[g] <= MIN_FITTED_ROLLOUTS:
+            continue
+        b = next(bb for bb in pl.batches if bb.group == g)
+        eng, p, bank, idx, *_ = _inputs(pl, b)
+        mem = _executable(eng, b.size, p, bank, idx).memory_analysis()
+        need = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
+        if need > budget:
+            per = need / b.size
+            sizes[g] = _round_to_devices(int(max(MIN_FITTED_ROLLOUTS, min(sizes[g], budget // max(per, 1.0)))))
+            pl.batches = _cut(units, sizes)
 
 
 def _bank_for(scs: list[config.Scenario], camera_on: bool):
     if camera_on:
         return params.texture_bank(scs)
     return jnp.zeros(1, jnp.float32), [0] * len(scs)
+
+
+def _group_bank(pl: Plan, group: int, camera_on: bool):
+    """The texture bank of a group (every distinct floor texture of its
+    conditions, so every batch of it has one shape) and each member condition's
+    texture index; made once per plan and group, not per batch."""
+    if group not in pl._banks:
+        members = sorted({s.cond for bb in pl.batches if bb.group == group for s in bb.slices})
+        bank, tex_ids = _bank_for([pl.conditions[ci][1] for ci in members], camera_on)
+        pl._banks[group] = (bank, dict(zip(members, tex_ids)))
+    return pl._banks[group]
 
 
 def _shard(p: sim.Params, bank):
@@ -171,25 +226,38 @@ class BatchResult:
     run_s: float        # the jitted call itself
 
 
-def run_batch(pl: Plan, b: Batch) -> BatchResult:
-    """Fly one batch on the plan's engine and turn its final state into rows."""
-    if pl.engine == "reference":
-        return _run_batch_reference(pl, b)
+def _inputs(pl: Plan, b: Batch):
+    """What a batch's compiled run takes: (engine, padded and sharded Params,
+    texture bank, trace indices, [(condition, rollout)] of its rows, the traced
+    [(row, (condition, rollout))])."""
     eng = engine_of(pl, b)
     p, bank = _batch_inputs(pl, b, eng.static.camera)
     p, bank = _shard(_pad(p, b.size), bank)
     where = [(s.cond, r) for s in b.slices for r in range(s.r0, s.r1)]
     traced = [(i, cr) for i, cr in enumerate(where) if cr[1] in pl.trace_rollouts]
-    n_tr = _trace_slots(pl, b.group)
-    idx = np.zeros(n_tr, np.int32)
+    idx = np.zeros(_trace_slots(pl, b.group), np.int32)
     idx[:len(traced)] = [i for i, _ in traced]
-    t0 = time.perf_counter()
-    ckey = (eng.static, b.size, n_tr, tuple(np.shape(bank)), jax.tree_util.tree_structure(p),
+    return eng, p, bank, jnp.asarray(idx), where, traced
+
+
+def _executable(eng: sim.Engine, size: int, p: sim.Params, bank, idx):
+    """The AOT-compiled Engine.run for these input shapes, compiled once per process."""
+    ckey = (eng.static, size, int(idx.shape[0]), tuple(np.shape(bank)), jax.tree_util.tree_structure(p),
             tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)))
     if ckey not in _COMPILED:
-        _COMPILED[ckey] = sim.Engine.run.lower(eng, p, bank, jnp.asarray(idx)).compile()
+        _COMPILED[ckey] = sim.Engine.run.lower(eng, p, bank, idx).compile()
+    return _COMPILED[ckey]
+
+
+def run_batch(pl: Plan, b: Batch) -> BatchResult:
+    """Fly one batch on the plan's engine and turn its final state into rows."""
+    if pl.engine == "reference":
+        return _run_batch_reference(pl, b)
+    eng, p, bank, idx, where, traced = _inputs(pl, b)
+    t0 = time.perf_counter()
+    exe = _executable(eng, b.size, p, bank, idx)
     t1 = time.perf_counter()
-    state, tr = _COMPILED[ckey](p, bank, jnp.asarray(idx))
+    state, tr = exe(p, bank, idx)
     state = jax.block_until_ready(jax.device_get(state))
     t2 = time.perf_counter()
     rows = _rows(pl, where, _columns(state, p, eng.static))
@@ -214,10 +282,7 @@ def engine_of(pl: Plan, b: Batch) -> sim.Engine:
 def _batch_inputs(pl: Plan, b: Batch, camera_on: bool):
     """A batch's Params (unpadded) and its group's texture bank."""
     conds = pl.conditions
-    group_members = sorted({s.cond for bb in pl.batches if bb.group == b.group for s in bb.slices})
-    # The texture bank is built over the whole group, so every batch of it has one shape.
-    bank, tex_ids = _bank_for([conds[ci][1] for ci in group_members], camera_on)
-    tex_of = dict(zip(group_members, tex_ids))
+    bank, tex_of = _group_bank(pl, b.group, camera_on)
     p = params.batch_params([(pl.noise[s.cond], conds[s.cond][1], s.r0, s.r1) for s in b.slices],
                             pl.rollouts, pl.seed, engine_of(pl, b).geo, [tex_of[s.cond] for s in b.slices])
     return p, bank
@@ -291,13 +356,15 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     """Per-rollout metric columns, (B,) each, from a batch's final state."""
     cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
     cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
-    # Horizontal drift, also for failed rollouts (frozen where they failed).
+    # The final horizontal offset from the setpoint over the time flown (takeoff to the end, or to the
+    # failure: failed rollouts are frozen where they failed), m/s.  A rate of the final offset, not a drift
+    # measured along the flight.
     qpos = np.asarray(state.data.qpos, np.float64)
     sp = np.asarray(p.flight.pos_xy_sp_m)
     t_end = np.where(cols["failed"], cols["t_fail_s"], st.n_steps * st.dt_s)
     flown = np.maximum(t_end - np.asarray(p.flight.takeoff_at_s), 1e-3)
     cols["final_pos_err_m"] = np.hypot(qpos[:, 0] - sp[:, 0], qpos[:, 1] - sp[:, 1])
-    cols["drift_mps"] = cols["final_pos_err_m"] / flown
+    cols["final_offset_rate_mps"] = cols["final_pos_err_m"] / flown
     cols["sonar_valid_frac"] = np.asarray(state.n_sonar_valid) / np.maximum(np.asarray(state.n_sonar), 1)
     cols["alt_kf_rejected"] = np.asarray(state.est.altitude.n_rejected_total).astype(np.int64)
     n_frames = np.maximum(np.asarray(state.n_frames), 1.0)

@@ -19,18 +19,13 @@ import json
 import sys
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Iterator
-
-import numpy as np
+from typing import Callable, Iterator
 
 from harness import config, rundir, runner
+from harness.rundir import RunDirError, batch_path, trace_path  # the run directory's format lives in rundir
 
 CODE_DIRS = ("harness", "estimators")
 ROOT = Path(__file__).resolve().parent.parent
-
-
-class RunDirError(Exception):
-    """A run directory that cannot be used or written (one line, for the CLI)."""
 
 
 def code_version() -> str:
@@ -58,14 +53,6 @@ def run_key(sc: config.Scenario, engine: str = "mjx") -> str:
 def default_dir(sc: config.Scenario, key: str, base: Path = Path("runs")) -> Path:
     """Keyed by the run, so running the same sweep again resumes it."""
     return base / f"{sc.name}-{key[:10]}"
-
-
-def batch_path(out: Path, i: int) -> Path:
-    return out / "results" / f"batch-{i:05d}.parquet"
-
-
-def trace_path(out: Path, i: int) -> Path:
-    return out / "traces" / f"batch-{i:05d}.npz"
 
 
 def _batch_to_json(b: runner.Batch) -> dict:
@@ -237,16 +224,10 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
 
 
 def gather(out: Path, pl: runner.Plan) -> runner.RunResult:
-    """Every batch's rows (from their files, so a resumed run reads what an
-    uninterrupted one does), sorted by (condition, rollout)."""
-    rows: list[dict[str, Any]] = []
-    traces: dict[tuple[int, int], dict[str, np.ndarray]] = {}
-    for b in pl.batches:
-        rows += rundir.read_rows(batch_path(out, b.index))
-        tp = trace_path(out, b.index)
-        if tp.exists():
-            traces.update(rundir.read_traces(tp))
-    rows.sort(key=lambda r: (r["condition"], r["rollout"]))
+    """Every batch's rows (from their files, through the run directory's one
+    reader, so a resumed run reads what an uninterrupted one does and what
+    the reports read), sorted by (condition, rollout)."""
+    rows, traces = rundir.read_batches(out, [b.index for b in pl.batches])
     return runner.RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)
 
 

@@ -55,35 +55,22 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _summaries(result):
-    from reports import summary
-    overall = summary.summarize(result.rows)
-    per = summary.by_condition(result.rows, result.conditions)
-    return overall, per
-
-
 def cmd_run(a) -> int:
     from harness import runner
+    from reports import stats, summary
     sc, raw = config.load(a.scenario, a.set)
     result = runner.run(sc, raw, a.scenario, engine=a.engine)
-    overall, per = _summaries(result)
-    from reports import summary
-    factors = summary.variant_factors(result.rows, result.conditions)
+    rs = stats.run_stats(result.rows, result.conditions)
     if a.json:
-        obj = dict(overall, scenario=sc.name)
-        if len(per) > 1:
-            obj["conditions"] = [dict(c) for c in per]
-        if factors:
-            obj["variant_factors"] = factors
-        json.dump(obj, sys.stdout, default=float)
+        json.dump(summary.json_view(rs, sc.name), sys.stdout, default=float)
         sys.stdout.write("\n")
     else:
-        print(f"{sc.name}: {overall['n_rollouts']} rollouts x {sc.sim.duration_s:g} s "
+        print(f"{sc.name}: {rs.overall['n']} rollouts x {sc.sim.duration_s:g} s "
               f"(hold from {sc.flight.hold_start_s:g} s), estimator {sc.estimator.variant}")
-        print(summary.text_table(overall, per))
-        if overall["n_failed"]:
-            print(f"failed: {overall['n_failed']} ({overall['failure_causes']}), excluded from the averages")
-        for line in summary.factor_lines(factors):
+        print(summary.text_table(rs))
+        if rs.overall["n_failed"]:
+            print(f"failed: {summary.failure_text(rs.overall)}, excluded from the values")
+        for line in summary.factor_lines(rs.factors):
             print(line)
     return 0
 
@@ -99,16 +86,14 @@ def cmd_sweep(a) -> int:
     if a.ray:
         from harness import ray_backend
         backend = ray_backend.backend(a.ray)
-    res, written = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
-                                            backend=backend, engine=a.engine)
-    overall = summary.summarize(res.result.rows)
-    per = summary.by_condition(res.result.rows, res.result.conditions)
-    print(summary.text_table(overall, per))
-    for line in summary.factor_lines(summary.variant_factors(res.result.rows, res.result.conditions)):
+    res, written, rs = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
+                                                backend=backend, engine=a.engine)
+    print(summary.text_table(rs))
+    for line in summary.factor_lines(rs.factors):
         print(line)
     print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
     print(f"results: {res.out / 'results'}")
-    if res.out / "report.html" in written:
+    if res.out / "report.html" in written:      # only what was written (no plotly: no report)
         print(f"report:  {res.out / 'report.html'}")
     return 0
 
@@ -131,10 +116,11 @@ def cmd_list(a) -> int:
 
 
 def cmd_report(a) -> int:
-    from reports import html, rundata
+    from harness import rundir
+    from reports import html
     if a.out is None and len(a.run_dirs) > 1:
         raise config.ScenarioError("report: --out is needed for more than one RUN_DIR")
-    runs = [rundata.load(d) for d in a.run_dirs]
+    runs = [rundir.read_run(d) for d in a.run_dirs]
     out = a.out or a.run_dirs[0] / "report.html"
     html.write(runs, out)
     print(f"report: {out}")
@@ -142,8 +128,12 @@ def cmd_report(a) -> int:
 
 
 def cmd_rundir(a) -> int:
-    from harness import sweep
-    sc, _ = config.load(a.scenario, a.set)
+    from harness import runner, sweep
+    sc, raw = config.load(a.scenario, a.set)
+    if a.batch_rollouts is not None and a.batch_rollouts < 1:
+        raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
+    # What `sweep` with these options refuses, this refuses too (before naming a directory).
+    runner.check_engine(config.conditions(sc, raw, a.scenario), a.engine)
     print(a.out or sweep.default_dir(sc, sweep.run_key(sc, a.engine)))
     return 0
 
@@ -178,12 +168,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"harness: error: {getattr(e, 'filename', '') or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except Exception as e:  # a texture file that exists but is not an image
-        from harness.sweep import RunDirError
+        from harness.rundir import RunDirError
         from harness.textures import TextureError
         from harness_cli.gate import BaselineError
         from harness_cli.outputs import ReportError
-        from reports.rundata import RunDataError
-        if isinstance(e, (RunDirError, RunDataError, BaselineError, ReportError)):
+        if isinstance(e, (RunDirError, BaselineError, ReportError)):
             print(f"harness: error: {e}", file=sys.stderr)
             return 2
         if not isinstance(e, TextureError):

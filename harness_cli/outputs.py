@@ -1,6 +1,8 @@
 """What a sweep leaves beside its rows: summary.json, report.md and
-report.html, computed from the run directory by reports/.  Joins the
-simulator's sweep and the statistics, so it lives above both."""
+report.html (with tables/), computed from the run directory by reports/.
+Joins the simulator's sweep and the statistics, so it lives above both.
+The run's statistics are computed once here (reports.stats.run_stats) and
+given to the summary, the report, its tables and the CLI's printout."""
 from __future__ import annotations
 
 import sys
@@ -13,34 +15,33 @@ class ReportError(Exception):
     """The summary of a finished sweep could not be written (one line, for the CLI)."""
 
 
-def write(res: sweep.SweepResult, sc: config.Scenario) -> list[Path]:
+def write(res: sweep.SweepResult, sc: config.Scenario):
     """The summary, its Markdown table and the HTML report of a finished sweep.
-    Returns the paths written; a report that cannot be built here (plotly or
-    OpenCV missing, as on a bare GPU image) is skipped with one line on
-    stderr saying how to make it, and every row stays."""
-    from reports import summary
-    out, rows, conds = res.out, res.result.rows, res.result.conditions
-    overall = summary.summarize(rows)
-    per = summary.by_condition(rows, conds)
-    factors = summary.variant_factors(rows, conds)
+    Returns (the paths written, the run's stats.RunStats).  A report that
+    cannot be built here (plotly or OpenCV missing, as on a bare GPU image) is
+    skipped with one line on stderr saying how to make it, and every row
+    stays; it is then not among the paths."""
+    from reports import stats, summary
+    out = res.out
+    rs = stats.run_stats(res.result.rows, res.result.conditions)
     written = [out / "summary.json", out / "report.md"]
     try:
-        rundir.write_json(written[0], {"overall": overall, "conditions": per, "variant_factors": factors})
-        rundir.write_text(written[1], summary.markdown_report(sc.name, sc.description, overall, per))
+        rundir.write_json(written[0], summary.json_view(rs, sc.name, every_condition=True))
+        rundir.write_text(written[1], summary.markdown_report(sc.name, sc.description, rs))
     except OSError as e:
         raise ReportError(f"{out}: cannot write the summary: {e.strerror or e}; every batch is kept") from None
     try:
-        from reports import html, rundata
-        html.write([rundata.load(out)], out / "report.html")
+        from reports import html
+        html.write([rundir.read_run(out)], out / "report.html", [rs])
         written.append(out / "report.html")
     except ImportError as e:
         print(f"harness: report.html not written ({e}); run `harness report {out}` where plotly and OpenCV "
               "are installed", file=sys.stderr)
-    return written
+    return written, rs
 
 
-def sweep_and_report(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, **kw) -> tuple[
-        sweep.SweepResult, list[Path]]:
-    """harness.sweep.sweep, then :func:`write`."""
+def sweep_and_report(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, **kw):
+    """harness.sweep.sweep, then :func:`write`: (SweepResult, paths written, RunStats)."""
     res = sweep.sweep(sc, raw, source, out, **kw)
-    return res, write(res, sc)
+    written, rs = write(res, sc)
+    return res, written, rs

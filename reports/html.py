@@ -1,7 +1,12 @@
 """The self-contained HTML report of one or more run directories.
 
 One page, no network: plotly.js is embedded once, images are inline PNG.
-Every text that comes from a scenario file is escaped.  Reads RunData only;
+Every text that comes from a scenario file is escaped.  Each run is one
+:class:`Entry`, keyed by a label unique within the report (the scenario name,
+or with the run directory's name when two runs share a scenario), and carries
+its :class:`stats.RunStats`, computed once and used by every section and
+table.  What the report states about a run is computed from that run's rows;
+it holds no canned findings.  Reads run directories only (harness.rundir);
 never runs the simulator."""
 from __future__ import annotations
 
@@ -10,15 +15,18 @@ import csv
 import html
 import io
 import json
+import dataclasses
 import math
+import re
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
 from harness import rundir  # the run directory's file formats (no simulator)
-from reports import stats, summary
-from reports.rundata import RunData
+from reports import stats
+
+RunData = rundir.Run     # what the report reads: a finished run directory
 
 MAX_TRAJ_PER_RUN = 16        # top-view trajectories per run (the traced rollouts, by condition)
 TRAJ_POINTS = 400            # samples kept per trajectory
@@ -60,10 +68,11 @@ class Page:
     def p(self, text: str, raw: bool = False) -> None:
         self.parts.append(f"<p>{text if raw else esc(text)}</p>")
 
-    def table(self, head: list[str], body: list[list[str]], raw: bool = True) -> None:
+    def table(self, head: list[str], body: list[list[str]], raw: bool = True, tid: str | None = None) -> None:
         th = "".join(f"<th>{esc(h)}</th>" for h in head)
         trs = "".join("<tr>" + "".join(f"<td>{c if raw else esc(c)}</td>" for c in r) + "</tr>" for r in body)
-        self.parts.append(f'<table><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>')
+        a = f' id="{esc(tid)}"' if tid else ""
+        self.parts.append(f'<table{a}><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>')
 
     def plot(self, fig: dict) -> None:
         pid = f"plot{len(self.plots)}"
@@ -95,64 +104,140 @@ def _finite(xs: Iterable) -> list:
     return [None if (x is None or (isinstance(x, float) and not math.isfinite(x))) else x for x in xs]
 
 
+# ---- runs in the report ------------------------------------------------------
+
+@dataclasses.dataclass
+class Entry:
+    """One run of the report: its label (unique within the report), its data
+    and its statistics (computed once)."""
+    label: str
+    run: RunData
+    stats: stats.RunStats
+
+
+def _safe(x: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", x).strip("_") or "run"
+
+
+def labels(runs: list[RunData]) -> list[str]:
+    """A label per run, unique within the report and safe as a file name: the
+    scenario name, or "name@directory" where runs share a scenario name (two
+    sweeps of one scenario), numbered where even that repeats."""
+    names = [_safe(r.name) for r in runs]
+    out = [n if names.count(n) == 1 else f"{n}@{_safe(r.path.name)}" for n, r in zip(names, runs)]
+    seen: dict[str, int] = {}
+    for i, lab in enumerate(out):
+        if out.count(lab) > 1:
+            seen[lab] = seen.get(lab, 0) + 1
+            out[i] = f"{lab}-{seen[lab]}"
+    return out
+
+
+def entries(runs: list[RunData], run_stats: list[stats.RunStats | None] | None = None) -> list[Entry]:
+    """The report's runs, labelled, each with its stats (those given, else
+    computed here, once)."""
+    given = list(run_stats) if run_stats is not None else [None] * len(runs)
+    return [Entry(lab, run, st if st is not None else stats.run_stats(run.rows, run.conditions))
+            for lab, run, st in zip(labels(runs), runs, given)]
+
+
+def _is_paper_table(run: RunData) -> bool:
+    return any(c.get("case") in ("indoor", "flow_only") for c in run.conditions)
+
+
+def _aid(kind: str, label: str) -> str:
+    """A table's element id: kind and run label."""
+    return f"{kind}-{_safe(label)}"
+
+
 # ---- sections ---------------------------------------------------------------
 
-def _summary(pg: Page, runs: list[RunData], per_run: dict[str, list]) -> None:
+def _summary(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Summary", "summary")
     body = []
-    for run in runs:
-        n = len(run.rows)
-        nf = sum(bool(r["failed"]) for r in run.rows)
-        overall = summary.summarize(run.rows)
-        body.append([esc(run.name), esc(run.description), str(len(run.conditions)), str(n), str(nf),
-                     _fmt(overall.get("avg_pos_err_m")), _fmt(overall.get("max_pos_err_m"))])
-    pg.table(["run", "description", "conditions", "rollouts", "failed", "avg pos err m", "max pos err m"], body)
+    for e in ents:
+        o = e.stats.overall
+        body.append([esc(e.label), esc(e.run.description), str(len(e.run.conditions)), str(o["n"]), str(o["n_failed"]),
+                     _cell(o["metrics"]["avg_pos_err_m"]), _fmt(o["metrics"]["max_pos_err_m"]["value"])])
+    pg.table(["run", "description", "conditions", "rollouts", "failed", "avg pos err m", "max pos err m"], body,
+             tid="summary-table")
     pg.p("Failed rollouts (NaN, hit the floor, tilted past 60 deg, 10 m away) are counted and excluded from "
-         "every value.  Intervals are 95% percentile bootstrap intervals over rollouts (scipy.stats.bootstrap); "
-         "max position error is the worst rollout's, without an interval.")
+         "every value.  Intervals are 95% percentile bootstrap intervals over rollouts (scipy.stats.bootstrap) of "
+         "the statistic shown (a pooled std's interval is of the pooled std); max position error is the worst "
+         "rollout's, without an interval.")
 
 
-def _paper_table(pg: Page, runs: list[RunData], per_run: dict[str, list]) -> None:
+def _causes(causes: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(causes.items())) or "none"
+
+
+def cell_findings(row: dict[str, Any], cell: dict[str, Any]) -> str:
+    """What the run measured for a paper-table cell that does not hold, from
+    its own rows: the statistic and its interval, the rollouts it is over,
+    the failures by cause, the median beside it, and where the interval
+    stands against the bound."""
+    unit = cell["unit"]
+    if cell["value"] is None:
+        return (f'{row["row"]}, {cell["label"]}: no rollout of {row["n"]} flew to the end '
+                f'(failed: {_causes(row["failure_causes"])}).')
+    ci = cell["ci95"]
+    s = (f'{row["row"]}, {cell["label"]}: measured {_fmt(cell["value"])} {unit} ({cell["how"]}'
+         + (f"; 95% interval {_fmt(ci[0])} to {_fmt(ci[1])}" if ci else "") + ") over "
+         f'{cell["n_values"]} of {row["n"]} rollouts (failed: {_causes(row["failure_causes"])}), median '
+         f'{_fmt(cell["median"])} {unit}; the paper says {cell["bound"]}: {cell["verdict"]}')
+    if cell["verdict"] == "inconclusive":
+        s += f" (the interval straddles the bound with {cell['n_values']} rollouts)"
+    return s + "."
+
+
+def factor_findings(row: dict[str, Any], factors: list[dict[str, Any]]) -> list[str]:
+    """The run's own factors of the row's estimator to the reference."""
+    out = []
+    for f in factors:
+        if f["variant"] != row["estimator"] or f["factor"] is None:
+            continue
+        ci = f"; 95% {'paired ' if f.get('paired') else ''}bootstrap interval {_fmt(f['ci95'][0], 2)} to " \
+             f"{_fmt(f['ci95'][1], 2)}" if f["ci95"] else ""
+        out.append(f'{row["row"]}: in this run {f["variant"]} / {f["reference"]} {f["metric"]} is '
+                   f'{_fmt(f["factor"], 2)}x{ci} (failed {f["failed"][0]}/{f["n"][0]} vs '
+                   f'{f["failed"][1]}/{f["n"][1]}).')
+    return out
+
+
+def _paper_table(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "The paper's table", "paper-table")
-    run = next((r for r in runs if any(c.get("case") in ("indoor", "flow_only") for c in r.conditions)), None)
-    if run is None:
+    shown = [e for e in ents if _is_paper_table(e.run)]
+    if not shown:
         pg.p("No paper_table run in this report (scenarios/paper_table.toml).")
         return
-    table = stats.paper_table(per_run[run.name])
     head = ["test condition", "N (failed)"] + [BY_LABEL[c] for c in stats.PAPER_COLUMNS]
-    body, notes = [], []
-    for row in table:
-        cells = []
-        for c in row["cells"]:
-            cls = {"holds": "ok", "fails": "bad", "inconclusive": "warn"}.get(c["verdict"], "")
-            cells.append(f'<span class="{cls}">{_cell(c)}</span><br><span class="bound">paper {esc(c["bound"])}: '
-                         f'{esc(c["verdict"])}</span>')
-            if c["verdict"] != "holds":
-                notes.append(f'{row["row"]}, {c["label"]}: measured {_fmt(c["value"])} '
-                             f'{c["unit"]}, the paper says {c["bound"]} ({c["verdict"]}).')
-        body.append([esc(row["row"]), f'{row["n"]} ({row["n_failed"]})'] + cells)
-    pg.table(head, body)
-    pg.p(f"From run {esc(run.name)} ({esc(run.path)}).  '~' is read as within a factor of 2.  A verdict is "
-         "'holds' when the whole interval is inside the bound, 'fails' when it is wholly outside, "
-         "'inconclusive' otherwise.", raw=True)
-    if notes:
-        pg.h(3, "Cells outside their bound, and the measured causes")
-        items = "".join(f"<li>{esc(n)}</li>" for n in notes)
-        pg.parts.append(f"<ul>{items}</ul>")
-        pg.p(CAUSES_TEXT)
+    for e in shown:
+        if len(shown) > 1:
+            pg.h(3, e.label)
+        table = stats.paper_table(e.stats.conditions)
+        body, notes = [], []
+        for row in table:
+            cells = []
+            for c in row["cells"]:
+                cls = {"holds": "ok", "fails": "bad", "inconclusive": "warn"}.get(c["verdict"], "")
+                cells.append(f'<span class="{cls}">{_cell(c)}</span><br><span class="bound">paper '
+                             f'{esc(c["bound"])}: {esc(c["verdict"])}</span>')
+                if c["verdict"] != "holds":
+                    notes.append(cell_findings(row, c))
+            if any(c["verdict"] != "holds" for c in row["cells"]):
+                notes += factor_findings(row, e.stats.factors)
+            body.append([esc(row["row"]), f'{row["n"]} ({row["n_failed"]})'] + cells)
+        pg.table(head, body, tid=_aid("paper-table", e.label))
+        pg.p(f"From run {esc(e.label)} ({esc(e.run.path)}).  '~' is read as within a factor of 2.  A verdict is "
+             "'holds' when the whole interval is inside the bound, 'fails' when it is wholly outside, "
+             "'inconclusive' otherwise.", raw=True)
+        if notes:
+            pg.h(3 if len(shown) == 1 else 4, f"{e.label}: cells outside their bound, as this run measured them")
+            items = "".join(f"<li>{esc(n)}</li>" for n in notes)
+            pg.parts.append(f"<ul>{items}</ul>")
 
 
-CAUSES_TEXT = (
-    "Measured causes (README 'Findings', H100 runs of 64 to 1024 rollouts): flow_only is about 1.9x paper in average "
-    "position error, not more than 5x; removing its scale error, its divergent flow or its noisier altitude loop one "
-    "at a time does not close the gap; its barometer (MS5611 noise, an assumed 0.3 m drift) gives an altitude std "
-    "near 0.15 m as the paper reports, but its attitude stays within 1 deg.  With the calibrated MPU-6000 bias the "
-    "indoor row holds; with RotorS's uncalibrated bias (0.196 m/s^2) it does not, because the climb below the 0.5 m "
-    "flow gate is flown without position feedback.  Small CPU-sized runs give wide intervals: 'inconclusive' there "
-    "means more rollouts, not a different answer.  Outdoors the row differs from the indoor one by grass, a 20% "
-    "absorbent floor and 1.5 m/s of wind with Dryden turbulence (same estimator and gains); which of them drives "
-    "the larger error has not been isolated yet.")
-BY_LABEL = {m.column: m.label for m in stats.METRICS}
+BY_LABEL = {m.name: m.label for m in stats.METRICS}
 
 
 def eval_repr(x: str) -> str:
@@ -164,24 +249,24 @@ def _numeric(vals: list) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
 
 
-def _condition_sections(pg: Page, runs: list[RunData], per_run: dict[str, list]) -> None:
+def _condition_sections(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Error against condition", "conditions")
     shown = False
-    for run in runs:
-        per = per_run[run.name]
+    for e in ents:
+        run, per = e.run, e.stats.conditions
         keys = stats.swept_keys(run.conditions)
         if not keys or len(per) < 2:
             continue
         shown = True
-        pg.h(3, f"{run.name}: " + ", ".join(keys))
+        pg.h(3, f"{e.label}: " + ", ".join(keys))
         t = stats.condition_table(per)
         head = ["condition"] + [f"{v}: avg pos err m" for v in t["columns"]]
         body = [[esc(_cond_name(r["condition"]))] + [
             (_cell(r["cells"][v]) + f' <span class="ci">N={r["cells"][v]["n"]}, failed {r["cells"][v]["n_failed"]}</span>')
             if v in r["cells"] else "-" for v in t["columns"]] for r in t["rows"]]
-        pg.table(head, body)
+        pg.table(head, body, tid=_aid("conditions", e.label))
         x_key = next((k for k in keys if k != "case" and _numeric([c.get(k) for c in run.conditions])), None)
-        fig = {"data": [], "layout": {"title": {"text": f"{run.name}: avg position error"},
+        fig = {"data": [], "layout": {"title": {"text": f"{e.label}: avg position error"},
                                       "yaxis": {"title": {"text": "avg pos err [m]"}},
                                       "xaxis": {"title": {"text": x_key or "condition"}}, "height": 380}}
         others = [k for k in keys if k != x_key] if x_key else []
@@ -216,15 +301,23 @@ def _condition_sections(pg: Page, runs: list[RunData], per_run: dict[str, list])
         pg.p("No run in this report sweeps a condition.")
 
 
-def _variance_law(pg: Page, runs: list[RunData]) -> None:
+def _variance_law(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "The variance law", "variance-law")
-    run = next((r for r in runs if "camera.binning" in stats.swept_keys(r.conditions)), None)
-    if run is None:
+    shown = [e for e in ents if "camera.binning" in stats.swept_keys(e.run.conditions)]
+    if not shown:
         pg.p("No variance_law run in this report (scenarios/variance_law.toml).")
         return
+    for e in shown:
+        if len(shown) > 1:
+            pg.h(3, e.label)
+        _variance_law_of(pg, e)
+
+
+def _variance_law_of(pg: Page, e: Entry) -> None:
+    run = e.run
     law = stats.variance_law(run.rows, run.conditions)
     if not law["n_points"] or law["pixel"]["b"] is None:
-        pg.p(f"Run {run.name}: too few rollouts with a velocity estimate and attitude changes to fit.")
+        pg.p(f"Run {e.label}: too few rollouts with a velocity estimate and attitude changes to fit.")
         return
     body = []
     for name, label in (("pixel", "sigma_u^2 [px^2] on (R/F)^2 sigma_dphi^2"),
@@ -233,7 +326,8 @@ def _variance_law(pg: Page, runs: list[RunData]) -> None:
         f = law[name]
         ci = f["b_ci95"]
         body.append([esc(label), _fmt(f["b"]), f"[{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else "-", _fmt(f["r2"]), str(f["n"])])
-    pg.table(["fit (log-log, per rollout)", "exponent b", "95% CI", "R^2", "points"], body)
+    pg.table(["fit (log-log, per rollout)", "exponent b", "95% CI", "R^2", "points"], body,
+             tid=_aid("variance-law", e.label))
     px, m, ma = law["pixel"], law["metric"], law["metric_attitude_only"]
     holds = px["b_ci95"] and px["b_ci95"][0] <= 1.0 <= px["b_ci95"][1]
     width = px["b_ci95"][1] - px["b_ci95"][0] if px["b_ci95"] else float("inf")
@@ -247,7 +341,7 @@ def _variance_law(pg: Page, runs: list[RunData]) -> None:
         verdict = (f"R^2 {_fmt(m['r2'])} with (R/F)^2 versus {_fmt(ma['r2'])} without: the data support the law "
                    "with R/F in metric velocity too")
     big = sum(1 for p_ in law["points"] if p_["var_u"] > 9.0)
-    pg.p(f"The paper's law predicts b = 1.  In pixel units the fitted exponent is {_fmt(px['b'])}, 95% interval "
+    pg.p(f"Run {e.label}.  The paper's law predicts b = 1.  In pixel units the fitted exponent is {_fmt(px['b'])}, 95% interval "
          f"{_fmt(px['b_ci95'][0])} to {_fmt(px['b_ci95'][1])} ({'consistent with' if holds else 'not consistent with'} "
          f"1; interval width {_fmt(width, 2)}).  In metric velocity the focal length cancels (v = u h / (f dt)); "
          f"{verdict}.  {big} rollout(s) have a flow error above 3 px rms per frame (the loop diverging or the flow "
@@ -259,21 +353,22 @@ def _variance_law(pg: Page, runs: list[RunData]) -> None:
     fig = {"data": [{"type": "scatter", "mode": "markers", "x": x, "y": y, "text": text, "name": "rollouts"},
                     {"type": "scatter", "mode": "lines", "x": xs, "y": np.exp(px["a"]) * xs ** px["b"],
                      "name": f"fit b = {px['b']:.2f}"}],
-           "layout": {"title": {"text": f"{run.name}: variance law (pixel units)"}, "height": 420,
+           "layout": {"title": {"text": f"{e.label}: variance law (pixel units)"}, "height": 420,
                       "xaxis": {"type": "log", "title": {"text": "(R/F)^2 sigma_dphi^2 [px^2]"}},
                       "yaxis": {"type": "log", "title": {"text": "sigma_u^2 [px^2 per frame^2]"}}}}
     pg.plot(fig)
 
 
-def _trajectories(pg: Page, runs: list[RunData]) -> None:
+def _trajectories(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Trajectories (top view)", "trajectories")
     shown = False
-    for run in runs:
+    for e in ents:
+        run = e.run
         keys = [k for k in sorted(run.traces) if "pos_m" in run.traces[k]][:MAX_TRAJ_PER_RUN]
         if not keys:
             continue
         shown = True
-        fig = {"data": [], "layout": {"title": {"text": f"{run.name}: true (solid) and estimated (dotted) x-y"},
+        fig = {"data": [], "layout": {"title": {"text": f"{e.label}: true (solid) and estimated (dotted) x-y"},
                                       "height": 460, "xaxis": {"title": {"text": "x east [m]"}},
                                       "yaxis": {"title": {"text": "y north [m]"}, "scaleanchor": "x"}}}
         for (c, r) in keys:
@@ -308,15 +403,16 @@ def frame_png(tr: dict[str, np.ndarray], scale: int = 2) -> bytes:
     return png.tobytes()
 
 
-def _frames(pg: Page, runs: list[RunData]) -> None:
+def _frames(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Camera frames and region flow", "frames")
     shown = 0
-    for run in runs:
+    for e in ents:
+        run = e.run
         for (c, r), tr in sorted(run.traces.items()):
             if "frame_cur" in tr:
                 kept = int(np.sum(tr["flow_kept"]))
                 lb = int(np.sum(tr.get("flow_valid", tr["flow_kept"]))) - kept
-                pg.img(frame_png(tr), f"{run.name}, {_cond_name(run.conditions[c])}, rollout {r}: "
+                pg.img(frame_png(tr), f"{e.label}, {_cond_name(run.conditions[c])}, rollout {r}: "
                                       f"{kept}/{len(tr['flow_kept'])} region vectors kept, {lb} rejected by "
                                       "Liang-Barsky (red), the rest unusable (grey)")
                 shown += 1
@@ -324,43 +420,46 @@ def _frames(pg: Page, runs: list[RunData]) -> None:
         pg.p("No camera frames in these runs (oracle-only runs, or no traced rollouts).")
 
 
-def _estimators(pg: Page, runs: list[RunData], per_run: dict[str, list]) -> None:
+def _estimators(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Estimator comparison", "estimators")
     body = []
-    for run in runs:
-        for f in summary.variant_factors(run.rows, run.conditions):
+    for e in ents:
+        for f in e.stats.factors:
             if f["factor"] is None:
                 continue
             ci = f"[{_fmt(f['ci95'][0], 2)}, {_fmt(f['ci95'][1], 2)}]" if f["ci95"] else "-"
-            body.append([esc(run.name), esc(f["variant"]), esc(_cond_name(f["condition"])), _fmt(f["factor"], 2), ci,
+            body.append([esc(e.label), esc(f["variant"]), esc(_cond_name(f["condition"])), _fmt(f["factor"], 2), ci,
                          "yes" if f.get("paired") else "no", f"{f['failed'][0]}/{f['n'][0]} vs {f['failed'][1]}/{f['n'][1]}"])
     if body:
-        pg.table(["run", "variant", "condition", "avg pos err / paper's", "95% CI", "paired", "failed"], body)
+        pg.table(["run", "variant", "condition", "avg pos err / paper's", "95% CI", "paired", "failed"], body,
+                 tid="factors-table")
     else:
         pg.p("No run in this report compares a variant with paper.")
     pg.h(3, "Estimate errors per condition")
     pg.p("Over each condition's rollouts (per-rollout rmse values), in the columns trajectory-evaluation tools "
-         "use; dead-reckoning drift is the final distance from the setpoint per minute flown, with its interval.")
-    for run in runs:
+         "use; the last column is the final horizontal offset from the setpoint divided by the time flown "
+         "(m/min; a rate of the final offset, not a drift measured along the flight), with its interval.")
+    for e in ents:
         body = []
-        for c in per_run[run.name]:
+        for c in e.stats.conditions:
             for col, label in (("vel_est_rmse_mps", "velocity rmse m/s"), ("pos_est_rmse_m", "dead-reckoned position rmse m")):
-                e = c["estimate_errors"][col]
+                er = c["estimate_errors"][col]
                 body.append([esc(_cond_name(c["values"])), esc(c["estimator"]), esc(label)]
-                            + [_fmt(e[k]) for k in ("rmse", "mean", "median", "std", "min", "max")]
-                            + [_cell(c["metrics"]["drift_m_per_min"]) if col == "pos_est_rmse_m" else ""])
+                            + [_fmt(er[k]) for k in ("rmse", "mean", "median", "std", "min", "max")]
+                            + [_cell(c["metrics"]["final_offset_rate_m_per_min"]) if col == "pos_est_rmse_m" else ""])
         if body:
-            pg.p(f"<b>{esc(run.name)}</b>", raw=True)
-            pg.table(["condition", "estimator", "error", "rmse", "mean", "median", "std", "min", "max", "drift m/min"], body)
+            pg.p(f"<b>{esc(e.label)}</b>", raw=True)
+            pg.table(["condition", "estimator", "error", "rmse", "mean", "median", "std", "min", "max",
+                      "final offset / flight time m/min"], body, tid=_aid("estimate-errors", e.label))
 
 
-def _provenance(pg: Page, runs: list[RunData]) -> None:
+def _provenance(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Provenance", "provenance")
     body = []
-    for run in runs:
-        p = run.provenance
+    for e in ents:
+        run, p = e.run, e.run.provenance
         pk = p.get("packages", {})
-        body.append([esc(run.name), esc(run.path), esc(p.get("git_commit")), esc(p.get("code_version")),
+        body.append([esc(e.label), esc(run.path), esc(p.get("git_commit")), esc(p.get("code_version")),
                      esc(", ".join(p.get("devices", []))), esc(p.get("seed")), esc(p.get("started")), esc(p.get("ended")),
                      esc(", ".join(f"{k} {v}" for k, v in pk.items() if v))])
     pg.table(["run", "directory", "git commit", "code version", "devices", "seed", "started", "ended", "packages"], body)
@@ -376,44 +475,52 @@ nav a{margin-right:1em}
 """
 
 
-def build(runs: list[RunData]) -> str:
-    """The report page of these runs."""
-    per_run = {run.name: stats.condition_stats(run.rows, run.conditions) for run in runs}
+def build(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | None] | None = None) -> str:
+    """The report page of these runs (or of entries already made)."""
+    ents = _as_entries(runs, run_stats)
     pg = Page()
     pg.parts.append('<nav>' + "".join(f'<a href="#{a}">{t}</a>' for a, t in (
         ("summary", "Summary"), ("paper-table", "Paper table"), ("conditions", "Conditions"),
         ("variance-law", "Variance law"), ("trajectories", "Trajectories"), ("frames", "Frames"),
         ("estimators", "Estimators"), ("gains", "Gain fitting"), ("provenance", "Provenance"))) + "</nav>")
-    _summary(pg, runs, per_run)
-    _paper_table(pg, runs, per_run)
-    _condition_sections(pg, runs, per_run)
-    _variance_law(pg, runs)
-    _trajectories(pg, runs)
-    _frames(pg, runs)
-    _estimators(pg, runs, per_run)
+    _summary(pg, ents)
+    _paper_table(pg, ents)
+    _condition_sections(pg, ents)
+    _variance_law(pg, ents)
+    _trajectories(pg, ents)
+    _frames(pg, ents)
+    _estimators(pg, ents)
     pg.h(2, "Gain fitting", "gains")
     pg.p("Not yet: `harness tune` is a later issue.")
-    _provenance(pg, runs)
+    _provenance(pg, ents)
     plots = "\n".join(f"Plotly.newPlot({_json(pid)}, {_json(fig['data'])}, {_json(fig['layout'])}, "
                       "{responsive: true});" for pid, fig in pg.plots)
-    title = "Hover harness report: " + ", ".join(run.name for run in runs)
+    title = "Hover harness report: " + ", ".join(e.label for e in ents)
     return (f"<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{esc(title)}</title>"
             f"<style>{CSS}</style><script>{_plotly_js()}</script></head><body>"
             f"<h1>{esc(title)}</h1>" + "\n".join(pg.parts) + f"<script>{plots}</script></body></html>\n")
 
 
-def exports(runs: list[RunData]) -> dict[str, Any]:
-    """Every table of the report as plain data (written as JSON and CSV)."""
+def _as_entries(runs, run_stats=None) -> list[Entry]:
+    runs = list(runs)
+    if runs and all(isinstance(r, Entry) for r in runs):
+        return runs
+    return entries(runs, run_stats)
+
+
+def exports(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | None] | None = None) -> dict[str, Any]:
+    """Every table of the report as plain data (written as JSON and CSV), keyed
+    "LABEL.table" by run label."""
     out: dict[str, Any] = {}
-    for run in runs:
-        per = stats.condition_stats(run.rows, run.conditions)
-        out[f"{run.name}.conditions"] = per
-        if any(c.get("case") in ("indoor", "flow_only") for c in run.conditions):
-            out[f"{run.name}.paper_table"] = stats.paper_table(per)
+    for e in _as_entries(runs, run_stats):
+        run, per = e.run, e.stats.conditions
+        out[f"{e.label}.conditions"] = per
+        if _is_paper_table(run):
+            out[f"{e.label}.paper_table"] = stats.paper_table(per)
         if "camera.binning" in stats.swept_keys(run.conditions):
             law = stats.variance_law(run.rows, run.conditions)
-            out[f"{run.name}.variance_law"] = {k: v for k, v in law.items() if k != "points"}
-        out[f"{run.name}.variant_factors"] = summary.variant_factors(run.rows, run.conditions)
+            out[f"{e.label}.variance_law"] = {k: v for k, v in law.items() if k != "points"}
+        out[f"{e.label}.variant_factors"] = e.stats.factors
     return out
 
 
@@ -437,14 +544,16 @@ def _csv_rows(name: str, table: Any) -> tuple[list[str], list[list]] | None:
     return None
 
 
-def write(runs: list[RunData], out: Path) -> list[Path]:
+def write(runs: list[RunData], out: Path, run_stats: list[stats.RunStats | None] | None = None) -> list[Path]:
     """report.html at `out`, and every table as JSON and CSV in `out`'s
-    folder under tables/.  Returns the paths written."""
+    folder under tables/ (run_stats: the runs' stats where already computed).
+    Returns the paths written."""
     out = Path(out)
+    ents = entries(list(runs), run_stats)
     tables = out.parent / "tables"
     tables.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, table in exports(runs).items():
+    for name, table in exports(ents).items():
         written.append(tables / f"{name}.json")
         rundir.write_text(written[-1], json.dumps(table, indent=1, default=float) + "\n")
         flat = _csv_rows(name, table)
@@ -455,6 +564,6 @@ def write(runs: list[RunData], out: Path) -> list[Path]:
             w.writerows(flat[1])
             written.append(tables / f"{name}.csv")
             rundir.write_text(written[-1], buf.getvalue())
-    rundir.write_text(out, build(runs))
+    rundir.write_text(out, build(ents))
     written.append(out)
     return written

@@ -1,6 +1,13 @@
-"""Monte Carlo statistics from rollout rows: per-condition aggregates with 95%
-bootstrap intervals, estimate-error statistics, the paper's table with its
-bounds, and error-vs-condition tables.  Rows only; never runs the simulator.
+"""Monte Carlo statistics from rollout rows: the one aggregator.
+
+Every figure that `harness run` (text and --json), `harness sweep`,
+summary.json, report.html and its tables print comes from here: per group of
+rollouts (a condition, or all of a run) each metric's aggregate by the
+statistic its column calls for (:data:`METRICS`) with a 95% percentile
+bootstrap interval of that same statistic; the paired factors between
+estimator variants; the paper's table with its bounds; error-vs-condition
+tables; the variance law.  :func:`run_stats` computes a run's aggregates once,
+for everything that shows them.  Rows only; never runs the simulator.
 Failed rollouts are counted in every aggregate and excluded from its value."""
 from __future__ import annotations
 
@@ -28,63 +35,86 @@ def _max(x, axis=-1):
 
 @dataclasses.dataclass(frozen=True)
 class Metric:
-    """How a per-rollout column aggregates over a condition's rollouts."""
-    column: str
+    """How a per-rollout column aggregates over a group's rollouts.
+
+    name: the aggregate's key; column: the rows' column it reads (default:
+    name), times `scale`; stat: the statistic over rollouts (vectorised along
+    `axis`), which the interval is a percentile bootstrap of; interval: False
+    for extremes (a bootstrap of the max is not an interval)."""
+    name: str
     label: str
     unit: str
-    stat: Callable          # over rollouts, vectorised along `axis`
-    how: str                # what the aggregate is, in words
-    bootstrap: bool = True  # False for extremes (a bootstrap of the max is not an interval)
+    stat: Callable
+    how: str
+    interval: bool = True
+    column: str = ""
+    scale: float = 1.0
+
+    @property
+    def source(self) -> str:
+        return self.column or self.name
 
 
+POOLED = "within-flight std, pooled over rollouts: the rms of the per-rollout stds"
 METRICS: tuple[Metric, ...] = (
     Metric("avg_pos_err_m", "avg position error (x,y)", "m", _mean, "mean over rollouts of the hold-phase mean"),
     Metric("max_pos_err_m", "max position error", "m", _max, "largest over rollouts of the hold-phase maximum", False),
-    Metric("alt_std_m", "altitude std dev", "m", _rms, "within-flight std, pooled (rms) over rollouts"),
-    Metric("rollpitch_std_deg", "roll/pitch std dev", "deg", _rms, "larger of roll and pitch std, pooled over rollouts"),
-    Metric("vel_est_rmse_mps", "velocity estimate rmse", "m/s", _rms, "pooled over rollouts"),
-    Metric("pos_est_rmse_m", "dead-reckoned position rmse", "m", _rms, "pooled over rollouts"),
-    Metric("alt_est_rmse_m", "height estimate rmse", "m", _rms, "pooled over rollouts"),
-    Metric("att_est_rmse_deg", "roll/pitch estimate rmse", "deg", _rms, "pooled over rollouts"),
-    Metric("drift_m_per_min", "dead-reckoning drift", "m/min", _mean, "final distance from the setpoint per minute flown"),
-    Metric("camera_on_frac", "camera gated on", "-", _mean, "fraction of frames inside the altitude gate"),
-    Metric("flow_quality_mean", "flow quality", "-", _mean, "mean over frames"),
+    Metric("max_pos_err_m_mean", "mean of the max position errors", "m", _mean,
+           "mean over rollouts of the hold-phase maximum", column="max_pos_err_m"),
+    Metric("alt_std_m", "altitude std dev", "m", _rms, POOLED),
+    Metric("rollpitch_std_deg", "roll/pitch std dev", "deg", _rms,
+           "larger of roll and pitch std per rollout, pooled (rms) over rollouts"),
+    Metric("roll_std_deg", "roll std dev", "deg", _rms, POOLED),
+    Metric("pitch_std_deg", "pitch std dev", "deg", _rms, POOLED),
+    Metric("alt_mean_m", "mean altitude", "m", _mean, "mean over rollouts of the hold-phase mean height"),
+    Metric("vel_est_rmse_mps", "velocity estimate rmse", "m/s", _rms, "per-rollout rmse, pooled (rms) over rollouts"),
+    Metric("pos_est_rmse_m", "dead-reckoned position rmse", "m", _rms, "per-rollout rmse, pooled (rms) over rollouts"),
+    Metric("alt_est_rmse_m", "height estimate rmse", "m", _rms, "per-rollout rmse, pooled (rms) over rollouts"),
+    Metric("att_est_rmse_deg", "roll/pitch estimate rmse", "deg", _rms, "per-rollout rmse, pooled (rms) over rollouts"),
+    Metric("yaw_est_rmse_deg", "yaw estimate rmse", "deg", _rms, "per-rollout rmse, pooled (rms) over rollouts"),
+    Metric("final_offset_rate_m_per_min", "final offset / flight time", "m/min", _mean,
+           "mean over rollouts of the final horizontal distance from the setpoint divided by the time flown",
+           column="final_offset_rate_mps", scale=60.0),
+    Metric("camera_on_frac", "camera gated on", "-", _mean, "mean over rollouts of the fraction of frames inside "
+           "the altitude gate"),
+    Metric("flow_quality_mean", "flow quality", "-", _mean, "mean over rollouts of the mean over frames"),
 )
-BY_COLUMN = {m.column: m for m in METRICS}
+BY_COLUMN = {m.name: m for m in METRICS}
+ESTIMATE_ERRORS = ("vel_est_rmse_mps", "pos_est_rmse_m", "alt_est_rmse_m", "att_est_rmse_deg")
 
 
-def _values(rows: list[dict[str, Any]], column: str) -> np.ndarray:
+def column_values(rows: Iterable[dict[str, Any]], column: str, scale: float = 1.0) -> np.ndarray:
     """The column over the rows that flew to the end (finite values only)."""
     out = []
     for r in rows:
         if r["failed"]:
             continue
-        v = r.get(column) if column != "drift_m_per_min" else _drift_m_per_min(r)
+        v = r.get(column)
         if v is not None and math.isfinite(v):
-            out.append(float(v))
+            out.append(scale * float(v))
     return np.asarray(out, np.float64)
 
 
-def _drift_m_per_min(r: dict[str, Any]) -> float | None:
-    v = r.get("drift_mps")
-    return None if v is None else 60.0 * float(v)
-
-
 def aggregate(rows: Iterable[dict[str, Any]], metric: Metric, n_resamples: int = N_RESAMPLES) -> dict[str, Any]:
-    """{value, ci95, n, n_failed} of one metric over rows; ci95 is a 95%
-    percentile bootstrap interval (scipy.stats.bootstrap, seeded), None for
-    extremes or fewer than 2 values."""
+    """{value, ci95, median, n, n_values, n_failed} of one metric over rows.
+    value: metric.stat over the finished rollouts' values; ci95: a 95%
+    percentile bootstrap interval of that same statistic (scipy.stats.bootstrap,
+    seeded), so it lies within the values' range (a pooled std's interval is
+    >= 0); None for extremes or fewer than 2 values.  median: the median of
+    the per-rollout values, beside the statistic."""
     rows = list(rows)
-    x = _values(rows, metric.column)
-    out = {"value": None, "ci95": None, "n": len(rows), "n_failed": sum(bool(r["failed"]) for r in rows)}
+    x = column_values(rows, metric.source, metric.scale)
+    out = {"value": None, "ci95": None, "median": None, "n": len(rows), "n_values": int(x.size),
+           "n_failed": sum(bool(r["failed"]) for r in rows)}
     if x.size == 0:
         return out
     out["value"] = float(metric.stat(x))
-    if metric.bootstrap and x.size >= 2 and np.ptp(x) > 0:
+    out["median"] = float(np.median(x))
+    if metric.interval and x.size >= 2 and np.ptp(x) > 0:
         res = stats.bootstrap((x,), metric.stat, n_resamples=n_resamples, method="percentile", vectorized=True,
                               rng=np.random.default_rng(0))
         out["ci95"] = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
-    elif metric.bootstrap and x.size >= 2:
+    elif metric.interval and x.size >= 2:
         out["ci95"] = [out["value"], out["value"]]
     return out
 
@@ -111,23 +141,97 @@ def error_stats(x: np.ndarray) -> dict[str, float | None]:
             "std": float(x.std()), "min": float(x.min()), "max": float(x.max())}
 
 
+def group_stats(rows: Iterable[dict[str, Any]], metrics: Iterable[Metric] = METRICS) -> dict[str, Any]:
+    """One group of rollouts: N, failures by cause, every metric's aggregate,
+    and the rollouts' estimate errors as error_stats."""
+    rs = list(rows)
+    causes: dict[str, int] = {}
+    for r in rs:
+        if r["failed"]:
+            causes[r["failure_cause"]] = causes.get(r["failure_cause"], 0) + 1
+    return {"n": len(rs), "n_failed": sum(causes.values()), "failure_causes": causes,
+            "metrics": {m.name: aggregate(rs, m) for m in metrics},
+            "estimate_errors": {k: error_stats(column_values(rs, k)) for k in ESTIMATE_ERRORS}}
+
+
 def condition_stats(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
                     metrics: Iterable[Metric] = METRICS) -> list[dict[str, Any]]:
-    """Per condition: its values, N, failures by cause, every metric's aggregate,
-    and the rollouts' estimate errors as error_stats."""
+    """Per condition: its index, values and estimator, and group_stats of its rows."""
     metrics = list(metrics)
+    return [{"condition": ci, "values": values_, "estimator": rs[0]["estimator"] if rs else None,
+             **group_stats(rs, metrics)}
+            for (ci, values_), rs in zip(enumerate(conditions), rows_by_condition(rows, len(conditions)))]
+
+
+def overall_stats(rows: list[dict[str, Any]], metrics: Iterable[Metric] = METRICS) -> dict[str, Any]:
+    """group_stats over every rollout of a run (all conditions together)."""
+    return {"condition": None, "values": {}, **group_stats(rows, metrics)}
+
+
+@dataclasses.dataclass
+class RunStats:
+    """A run's aggregates, computed once (:func:`run_stats`) and passed to
+    everything that shows them."""
+    overall: dict[str, Any]
+    conditions: list[dict[str, Any]]
+    factors: list[dict[str, Any]]
+
+
+def run_stats(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]) -> RunStats:
+    return RunStats(overall=overall_stats(rows), conditions=condition_stats(rows, conditions),
+                    factors=variant_factors(rows, conditions))
+
+
+# ---- factors between estimator variants --------------------------------------
+
+def _ratio_of_means(a, b, axis=-1):
+    return np.nanmean(a, axis) / np.nanmean(b, axis)
+
+
+def variant_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], reference: str = "paper",
+                    metric: str = "avg_pos_err_m", n_resamples: int = N_RESAMPLES) -> list[dict[str, Any]]:
+    """Ratio of each variant's mean `metric` to the reference variant's, for
+    conditions that differ only in the estimator, with a 95% percentile
+    bootstrap interval (scipy.stats.bootstrap).  Failed rollouts are excluded
+    from the means and counted.  Where both variants flew the same noise
+    draws (rows' `noise_group` and `rollout` match: common random numbers),
+    the bootstrap resamples the flight pairs (``paired``); otherwise it
+    resamples each variant's rollouts on their own."""
+    def group_key(ci):
+        return tuple(sorted((k, repr(v)) for k, v in conditions[ci].items() if k not in ("case", "estimator.variant")))
+
+    def flights(rs):
+        return {(r.get("noise_group"), r["rollout"]): (np.nan if r["failed"] else float(r[metric])) for r in rs}
+
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    for r in rows:
+        groups.setdefault(group_key(r["condition"]), {}).setdefault(r["estimator"], []).append(r)
     out = []
-    for (ci, values), rs in zip(enumerate(conditions), rows_by_condition(rows, len(conditions))):
-        causes: dict[str, int] = {}
-        for r in rs:
-            if r["failed"]:
-                causes[r["failure_cause"]] = causes.get(r["failure_cause"], 0) + 1
-        item = {"condition": ci, "values": values, "estimator": rs[0]["estimator"] if rs else None,
-                "n": len(rs), "n_failed": sum(causes.values()), "failure_causes": causes,
-                "metrics": {m.column: aggregate(rs, m) for m in metrics},
-                "estimate_errors": {k: error_stats(_values(rs, k))
-                                    for k in ("vel_est_rmse_mps", "pos_est_rmse_m", "alt_est_rmse_m", "att_est_rmse_deg")}}
-        out.append(item)
+    for key, by_variant in groups.items():
+        if reference not in by_variant:
+            continue
+        ref = flights(by_variant[reference])
+        for name, rs in sorted(by_variant.items()):
+            if name == reference:
+                continue
+            got = flights(rs)
+            paired = None not in {g for g, _ in got} and got.keys() == ref.keys()
+            order = sorted(ref) if paired else None
+            x = np.array([got[k] for k in order] if paired else list(got.values()), np.float64)
+            y = np.array([ref[k] for k in order] if paired else list(ref.values()), np.float64)
+            item = {"variant": name, "reference": reference, "metric": metric, "condition": dict((k, v) for k, v in key),
+                    "n": [len(rs), len(by_variant[reference])],
+                    "failed": [sum(r["failed"] for r in rs), sum(r["failed"] for r in by_variant[reference])],
+                    "paired": paired, "factor": None, "ci95": None}
+            nx, ny = np.isfinite(x).sum(), np.isfinite(y).sum()
+            if nx and ny and np.nanmean(y) > 0:
+                item["factor"] = float(_ratio_of_means(x, y))
+                if nx > 1 and ny > 1:
+                    data = (x, y) if paired else (x[np.isfinite(x)], y[np.isfinite(y)])
+                    res = stats.bootstrap(data, _ratio_of_means, paired=paired, n_resamples=n_resamples,
+                                          method="percentile", vectorized=True, rng=np.random.default_rng(0))
+                    item["ci95"] = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+            out.append(item)
     return out
 
 
@@ -183,8 +287,10 @@ def paper_table(per_condition: list[dict[str, Any]]) -> list[dict[str, Any]]:
             agg = c["metrics"][col]
             m = BY_COLUMN[col]
             cells.append({"column": col, "label": m.label, "unit": m.unit, "value": agg["value"], "ci95": agg["ci95"],
+                          "median": agg["median"], "n_values": agg["n_values"], "how": m.how,
                           "bound": bound.text(m.unit), "verdict": bound.verdict(agg["value"], agg["ci95"])})
-        out.append({"row": title, "case": case, "n": c["n"], "n_failed": c["n_failed"], "cells": cells})
+        out.append({"row": title, "case": case, "condition": c["condition"], "estimator": c["estimator"],
+                    "n": c["n"], "n_failed": c["n_failed"], "failure_causes": c["failure_causes"], "cells": cells})
     return out
 
 

@@ -12,7 +12,8 @@ import pytest
 
 from harness import config
 from harness_cli import outputs
-from reports import html, rundata
+from harness import rundir
+from reports import html
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 EVIL = '<script>window.__pwned = 1</script> & "quotes"'
@@ -27,7 +28,7 @@ def runs(tmp_path_factory):
     for name, extra in (("paper_table", [f"description={json.dumps(EVIL)}"]),
                         ("variance_law", ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
         sc, raw = config.load(config.SCENARIO_DIR / f"{name}.toml", TINY + extra)
-        res, _ = outputs.sweep_and_report(sc, raw, name, base / name, display=False)
+        res, *_ = outputs.sweep_and_report(sc, raw, name, base / name, display=False)
         out.append(res.out)
     return out
 
@@ -39,7 +40,7 @@ def test_sweep_writes_its_own_report(runs):
 
 
 def test_report_sections_tables_and_escaping(runs, tmp_path):
-    data = [rundata.load(d) for d in runs]
+    data = [rundir.read_run(d) for d in runs]
     out = tmp_path / "report.html"
     html.write(data, out)
     page = out.read_text()
@@ -72,7 +73,7 @@ def test_report_in_headless_chromium(runs, tmp_path):
     assert Path(CHROMIUM).exists(), "Debian's chromium is missing: apt-get install -y chromium (.ci/run does)"
     from playwright.sync_api import sync_playwright
     out = tmp_path / "report.html"
-    html.write([rundata.load(d) for d in runs], out)
+    html.write([rundir.read_run(d) for d in runs], out)
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         page = browser.new_page(viewport={"width": 1280, "height": 900})

@@ -1,8 +1,10 @@
-"""Summaries and comparisons from rows alone (no simulation)."""
+"""Summaries and comparisons from rows alone (no simulation): the factors
+between variants, and the flat views (run --json, summary.json) of the one
+aggregator."""
 import numpy as np
 import pytest
 
-from reports import summary
+from reports import stats, summary
 
 
 def rows_for(variant, values, cond, failed=(), noise_group=None):
@@ -17,7 +19,7 @@ def test_variant_factor_and_its_bootstrap_interval():
     flow = 0.5 + 0.1 * rng.standard_normal(200)
     rows = rows_for("paper", paper, 0) + rows_for("flow_only", flow, 1, failed={3, 7})
     conds = [{"estimator.variant": "paper"}, {"estimator.variant": "flow_only"}]
-    (f,) = summary.variant_factors(rows, conds)
+    (f,) = stats.variant_factors(rows, conds)
     ok = np.delete(flow, [3, 7])
     assert f["variant"] == "flow_only" and f["factor"] == pytest.approx(ok.mean() / paper.mean())
     lo, hi = f["ci95"]
@@ -31,7 +33,7 @@ def test_factors_pair_only_matching_conditions():
             + rows_for("paper", [0.2, 0.2], 2) + rows_for("flow_only", [0.2, 0.2], 3))
     conds = [{"case": "a", "wind.mean_speed_mps": 0.0}, {"case": "b", "wind.mean_speed_mps": 0.0},
              {"case": "c", "wind.mean_speed_mps": 3.0}, {"case": "d", "wind.mean_speed_mps": 3.0}]
-    fs = {f["condition"]["wind.mean_speed_mps"]: f["factor"] for f in summary.variant_factors(rows, conds)}
+    fs = {f["condition"]["wind.mean_speed_mps"]: f["factor"] for f in stats.variant_factors(rows, conds)}
     assert fs == {"0.0": pytest.approx(4.0), "3.0": pytest.approx(1.0)}
 
 
@@ -55,11 +57,11 @@ def test_paired_flights_narrow_the_factor_interval():
     ref = np.exp(rng.normal(np.log(0.1), 0.6, 128))
     x = 2.0 * ref * (1 + 0.02 * rng.standard_normal(128))
     conds = [{"estimator.variant": "paper"}, {"estimator.variant": "flow_only"}]
-    paired = summary.variant_factors(rows_for("paper", ref, 0, noise_group=0)
+    paired = stats.variant_factors(rows_for("paper", ref, 0, noise_group=0)
                                      + rows_for("flow_only", x, 1, noise_group=0), conds)[0]
-    alone = summary.variant_factors(rows_for("paper", ref, 0) + rows_for("flow_only", x, 1), conds)[0]
+    alone = stats.variant_factors(rows_for("paper", ref, 0) + rows_for("flow_only", x, 1), conds)[0]
     assert paired["paired"] and not alone["paired"]
-    failed = summary.variant_factors(rows_for("paper", ref, 0, noise_group=0)
+    failed = stats.variant_factors(rows_for("paper", ref, 0, noise_group=0)
                                      + rows_for("flow_only", x, 1, failed={5}, noise_group=0), conds)[0]
     keep = np.arange(128) != 5
     assert failed["paired"] and failed["factor"] == pytest.approx(x[keep].mean() / ref.mean())
@@ -77,3 +79,27 @@ def test_noise_groups_share_draws_across_estimators_only():
              {"case": "c", "gains.flow.q_px": 1.0, "wind.mean_speed_mps": 0.0},
              {"case": "d", "estimator.variant": "paper", "wind.mean_speed_mps": 3.0}]
     assert params.noise_groups(conds) == [0, 0, 0, 1]
+
+
+def test_flat_views_are_the_aggregator_s_numbers():
+    """summarize / by_condition / json_view (run --json, summary.json) print
+    stats' aggregates: the same value and interval, under flat keys."""
+    rng = np.random.default_rng(4)
+    rows = []
+    for ci in range(2):
+        for i, v in enumerate(0.05 * (ci + 1) + 0.01 * rng.standard_normal(12)):
+            rows.append({"condition": ci, "rollout": i, "estimator": "paper", "failed": i == 3,
+                         "failure_cause": "flyaway" if i == 3 else "", "avg_pos_err_m": float(v),
+                         "alt_std_m": float(abs(v) / 10), "max_pos_err_m": float(3 * v)})
+    conds = [{"wind.mean_speed_mps": 0.0}, {"wind.mean_speed_mps": 3.0}]
+    rs = stats.run_stats(rows, conds)
+    obj = summary.json_view(rs, "x")
+    for flat, agg in [(obj, rs.overall)] + list(zip(obj["conditions"], rs.conditions)):
+        for m in stats.METRICS:
+            a = agg["metrics"][m.name]
+            assert flat[m.name] == a["value"] and flat[m.name + "_ci95"] == a["ci95"], m.name
+        assert flat["n_rollouts"] == agg["n"] and flat["n_failed"] == agg["n_failed"] == agg["failure_causes"]["flyaway"]
+    assert obj["alt_std_m"] == pytest.approx(np.sqrt(np.mean([r["alt_std_m"] ** 2 for r in rows if not r["failed"]])))
+    assert obj["max_pos_err_m"] == max(r["max_pos_err_m"] for r in rows if not r["failed"])
+    assert summary.summarize(rows) == summary.flat(rs.overall)
+    assert summary.by_condition(rows, conds) == obj["conditions"]

@@ -48,10 +48,47 @@ def test_max_is_the_worst_rollout_without_an_interval():
     assert agg["value"] == 0.5 and agg["ci95"] is None
 
 
-def test_drift_is_in_metres_per_minute():
-    rows = rows_of([0.0, 0.0], extra={"drift_mps": 0.01})
-    agg = stats.aggregate(rows, stats.BY_COLUMN["drift_m_per_min"])
+def test_final_offset_rate_is_in_metres_per_minute():
+    """The column is the final horizontal offset over the time flown (m/s); the
+    report shows it per minute."""
+    rows = rows_of([0.0, 0.0], extra={"final_offset_rate_mps": 0.01})
+    agg = stats.aggregate(rows, stats.BY_COLUMN["final_offset_rate_m_per_min"])
     assert agg["value"] == pytest.approx(0.6)
+    assert "drift_m_per_min" not in stats.BY_COLUMN
+
+
+def test_a_pooled_std_gets_an_interval_of_the_pooled_std_never_below_zero():
+    """The interval is a percentile bootstrap of the statistic shown (the rms
+    of the per-rollout stds), not a t-interval of their plain mean: on a
+    skewed sample the t-interval of the mean goes below zero and does not
+    contain the rms; the bootstrap interval of the rms is >= 0, inside the
+    values' range, and contains it."""
+    from scipy import stats as sps
+    x = np.array([0.001, 0.0012, 0.0011, 0.3])        # one rollout's altitude wandered
+    agg = stats.aggregate(rows_of(x, column="alt_std_m"), stats.BY_COLUMN["alt_std_m"])
+    rms = float(np.sqrt(np.mean(x ** 2)))
+    assert agg["value"] == pytest.approx(rms)
+    lo, hi = agg["ci95"]
+    t_lo = x.mean() - sps.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
+    assert t_lo < 0                                       # what the old summary printed
+    assert x.min() <= lo <= rms <= hi <= x.max()
+    ref = sps.bootstrap((x,), lambda v, axis=-1: np.sqrt(np.mean(v ** 2, axis=axis)), n_resamples=stats.N_RESAMPLES,
+                        method="percentile", vectorized=True, rng=np.random.default_rng(0)).confidence_interval
+    assert [lo, hi] == pytest.approx([ref.low, ref.high])
+
+
+@pytest.mark.parametrize("metric", [m for m in stats.METRICS if m.interval])
+def test_every_interval_lies_in_the_range_of_its_values(metric):
+    """Means of fractions stay in [0, 1], pooled stds and rmse >= 0: a
+    percentile bootstrap of each metric's own statistic cannot leave the range
+    of the per-rollout values (scaled as the metric is)."""
+    rng = np.random.default_rng(7)
+    x = rng.beta(0.3, 3.0, 6)                            # skewed, in [0, 1], a few rollouts
+    agg = stats.aggregate(rows_of(x, column=metric.source), metric)
+    lo, hi = agg["ci95"]
+    v = metric.scale * x
+    assert v.min() - 1e-12 <= lo <= hi <= v.max() + 1e-12
+    assert agg["median"] == pytest.approx(np.median(v)) and agg["n_values"] == 6
 
 
 def test_error_stats_columns():

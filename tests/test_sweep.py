@@ -76,14 +76,14 @@ def test_kill_9_mid_sweep_then_resume_gives_identical_rows(scen, reference, tmp_
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "harness", "sweep", str(scen), "--out", str(out),
                              "--batch-rollouts", str(BATCH)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    first = sweep.batch_path(out, 0)
+    first = rundir.batch_path(out, 0)
     deadline = time.time() + 600
     while not first.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the sweep ended before it could be killed"
-    finished = [i for i in range(4) if sweep.batch_path(out, i).exists()]
+    finished = [i for i in range(4) if rundir.batch_path(out, i).exists()]
     assert 0 in finished and len(finished) < 4
     r = harness_cli("sweep", str(scen), "--out", str(out), "--batch-rollouts", str(BATCH))
     assert r.returncode == 0, r.stderr[-2000:]
@@ -96,10 +96,10 @@ def test_kill_9_mid_sweep_then_resume_gives_identical_rows(scen, reference, tmp_
 def test_damaged_batch_files_are_recomputed_never_read(scen, reference, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(reference[0], out)
-    p = sweep.batch_path(out, 2)
+    p = rundir.batch_path(out, 2)
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])          # half-written
     (out / "results" / "batch-00003.parquet.tmp").write_bytes(b"x")  # a write that never got renamed
-    sweep.trace_path(out, 1).write_bytes(b"not an npz")               # batch 1 holds rollout 1's trace
+    rundir.trace_path(out, 1).write_bytes(b"not an npz")               # batch 1 holds rollout 1's trace
     sc, raw = config.load(scen)
     res = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
     assert res.computed == [1, 2] and res.reused == [0, 3]
@@ -145,7 +145,7 @@ def test_a_full_disk_keeps_the_finished_batches(scen, reference, tmp_path, monke
     monkeypatch.setattr(rundir, "write_rows", full_after_first)
     with pytest.raises(sweep.RunDirError, match="No space left on device; 1 finished batch"):
         sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
-    assert sweep.batch_path(out, 0).exists() and not sweep.batch_path(out, 1).exists()
+    assert rundir.batch_path(out, 0).exists() and not rundir.batch_path(out, 1).exists()
     monkeypatch.setattr(rundir, "write_rows", real)
     res = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
     assert res.computed == [1, 2, 3] and res.reused == [0]
