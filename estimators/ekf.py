@@ -43,15 +43,12 @@ class EkfState:
     x: jnp.ndarray         # (6,)
     P: jnp.ndarray         # (6, 6)
     gyro_int: jnp.ndarray  # (3,) since the last frame
-    n_flow: jnp.ndarray    # () flow updates taken
-    n_flow_rej: jnp.ndarray  # () flow updates gated out
 
 
 def init(h0_m, dtype=jnp.float32) -> EkfState:
     x = jnp.zeros(6, dtype).at[2].set(h0_m)
     P = jnp.diag(jnp.asarray([1e-4, 1e-4, 1e-2, 1e-2, 1e-2, 1e-2], dtype))
-    z = jnp.zeros((), dtype)
-    return EkfState(x=x, P=P, gyro_int=jnp.zeros(3, dtype), n_flow=z, n_flow_rej=z)
+    return EkfState(x=x, P=P, gyro_int=jnp.zeros(3, dtype))
 
 
 def predict(s: EkfState, quat_wxyz, accel_b, rate_b, dt_s, p: EkfParams, g=9.81) -> EkfState:
@@ -99,7 +96,5 @@ def update_flow(s: EkfState, flow_px, quality, frame, quat_wxyz, rate_b, nav: Fl
     x, P, nis = _update(s.x, s.P, flow_px - z_hat, H, jnp.eye(2, dtype=s.x.dtype) * sigma ** 2)
     in_gate = (s.x[2] >= nav.gate_h_min_m) & (s.x[2] <= nav.gate_h_max_m) & (quality >= nav.quality_min)
     take = frame & in_gate & (nis <= p.gate_chi2_flow)
-    out = s.replace(x=jnp.where(take, x, s.x), P=jnp.where(take, P, s.P),
-                    n_flow=s.n_flow + take.astype(s.n_flow.dtype),
-                    n_flow_rej=s.n_flow_rej + (frame & in_gate & ~take).astype(s.n_flow.dtype))
+    out = s.replace(x=jnp.where(take, x, s.x), P=jnp.where(take, P, s.P))
     return out.replace(gyro_int=jnp.where(frame, jnp.zeros_like(s.gyro_int), s.gyro_int))

@@ -19,7 +19,7 @@ from estimators.variants import VARIANTS
 from harness import camera, control, sensors, sim, textures, vehicle, wind
 from harness.config import Scenario
 
-GRAVITY = 9.81
+GRAVITY = sim.GRAVITY_MPS2
 
 
 def static_of(sc: Scenario) -> sim.Static:
@@ -34,8 +34,8 @@ def static_of(sc: Scenario) -> sim.Static:
 
 
 def rest_height_m(geo: vehicle.Geometry, mass_kg: float) -> float:
-    """CG height of the vehicle standing on its landing gear."""
-    return -float(geo.gear_pos_b[0, 2]) - mass_kg * GRAVITY / (4 * vehicle.GEAR_K_N_PER_M)
+    """CG height of the vehicle standing on its landing gear (sim.rest_height_m, in float64)."""
+    return sim.rest_height_m(float(geo.gear_pos_b[0, 2]), mass_kg)
 
 
 def image_shape(sc: Scenario) -> tuple[int, int]:

@@ -127,6 +127,17 @@ class SimState:
 STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle", "camera", "baro")
 
 
+GRAVITY_MPS2 = 9.81
+
+
+def rest_height_m(gear_z_m, mass_kg):
+    """CG height of the vehicle standing on its landing gear (the take-off
+    point): the gear's depth below the CG less the springs' static deflection.
+    gear_z_m: the gear sites' body z (m, negative).  The one formula: numpy
+    floats in params (the barometer's offset), traced float32 in the engine."""
+    return -gear_z_m - mass_kg * GRAVITY_MPS2 / (4 * vehicle.GEAR_K_N_PER_M)
+
+
 def stream_keys(key):
     """(n_streams,) keys of one rollout, in STREAMS order."""
     return jax.random.split(key, len(STREAMS))
@@ -149,7 +160,7 @@ class Engine:
     # ------------------------------------------------------------ one rollout
     def _z0(self, p: Params):
         """CG height at rest on the landing gear (the take-off point)."""
-        return -self.geo.gear_pos_b[0, 2] - p.vehicle.mass_kg * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
+        return rest_height_m(self.geo.gear_pos_b[0, 2], p.vehicle.mass_kg)
 
     def init(self, p: Params) -> SimState:
         st, geo = self.static, self.geo
@@ -185,29 +196,29 @@ class Engine:
             rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
         )
 
-    def frame(self, s: SimState, kf, p: Params, bank):
-        """The camera's frame kf (rendered at the end of its period), (H, W) DN."""
+    def frame(self, s: SimState, frame_idx, p: Params, bank):
+        """Camera frame number frame_idx (rendered at the end of its period), (H, W) DN."""
         st = self.static
-        t = (kf + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
-        key = jax.random.fold_in(p.keys[STREAMS.index("camera")], kf)
+        t = (frame_idx + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
+        key = jax.random.fold_in(p.keys[STREAMS.index("camera")], frame_idx)
         return camera.render(s.data.qpos, t, key, p.camera, bank, p.boxes, st.cam_shape)
 
-    def camera_update(self, s: SimState, prev, kf, p: Params, bank):
-        """Render frame kf, run the flow sensor against the previous frame and
+    def camera_update(self, s: SimState, prev, frame_idx, p: Params, bank):
+        """Render frame number frame_idx, run the flow sensor against the previous frame and
         hand its output to the estimator.  Returns (state, frame)."""
-        cur = self.frame(s, kf, p, bank)
+        cur = self.frame(s, frame_idx, p, bank)
         flow_px, quality, _, _, _ = est_flow.frame_flow(prev, cur, p.flow)
-        return self.take_flow(s, flow_px, quality, kf, p), cur
+        return self.take_flow(s, flow_px, quality, frame_idx, p), cur
 
-    def take_flow(self, s: SimState, flow_px, quality, kf, p: Params) -> SimState:
-        """Hold frame kf's flow sensor output (flow_px (2,) px/frame, quality
+    def take_flow(self, s: SimState, flow_px, quality, frame_idx, p: Params) -> SimState:
+        """Hold the flow sensor output of frame number frame_idx (flow_px (2,) px/frame, quality
         ()) for the estimator's next tick, and count the frame."""
         held = s.held.replace(flow_px=flow_px, flow_quality=quality, flow_new=jnp.array(True))
         nav = p.est.flow
         on = (s.estimate.h_m >= nav.gate_h_min_m) & (s.estimate.h_m <= nav.gate_h_max_m)
         # Attitude change between frames (the variance law's sigma_dphi,dtheta), hold phase only.
         rp = frames.quat_wxyz_to_euler(s.data.qpos[3:7])[:2]
-        t = (kf + 1).astype(jnp.float32) * (self.static.every_cam * self.static.dt_s)
+        t = (frame_idx + 1).astype(jnp.float32) * (self.static.every_cam * self.static.dt_s)
         in_hold = (t >= p.flight.hold_start_s) & (s.n_frames > 0)
         new = s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality, n_frames=s.n_frames + 1.0,
                         n_camera_on=s.n_camera_on + on.astype(jnp.float32), rp_last_frame_rad=rp,
@@ -356,11 +367,11 @@ class Engine:
         def tick(s, k):
             return vstep(s, k, params), None
 
-        def period(carry, kf):  # one camera period of ticks, then the frame
+        def period(carry, frame_idx):  # one camera period of ticks, then the frame
             s, fr = carry
-            s, _ = jax.lax.scan(tick, s, kf * st.every_cam + jnp.arange(st.every_cam))
+            s, _ = jax.lax.scan(tick, s, frame_idx * st.every_cam + jnp.arange(st.every_cam))
             if st.camera:
-                s, fr = vcam(s, fr, kf, params, bank)
+                s, fr = vcam(s, fr, frame_idx, params, bank)
             return (s, fr), None
 
         frames_per_trace = st.every_trace // st.every_cam

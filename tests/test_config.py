@@ -164,3 +164,24 @@ def test_reference_page_is_current(root):
     assert page == config.reference_markdown() + "\n", "run `make docs` and commit docs/scenario-reference.md"
     for key in ("`sonar.spike_prob`", "`camera.people[].radius_m`", "`design.random.method`", "`gains.flow.q_px`"):
         assert key in page
+
+
+def test_duplicated_facts_have_one_home():
+    """Texture kinds (harness.textures), the sonar mount (the MJCF) and the rest
+    height (sim.rest_height_m) are each stated once; what reads them agrees."""
+    import jax.numpy as jnp
+    import numpy as np
+    from harness import params, sim, textures, vehicle
+    for kind in textures.KINDS:
+        assert config.Floor(texture=kind).texture == kind and kind in config.Floor.model_fields["texture"].description
+    assert config.MJCF_PATH == vehicle.MJCF_PATH
+    geo = vehicle.geometry(vehicle.load_mjmodel(500))
+    sonar = np.asarray(geo.sonar_pos_b)
+    assert sonar[0] == 0.0 and sonar[1] == 0.0                        # the schema's offset is along body -z only
+    assert np.float32(config.Sonar().mount_offset_m) == np.float32(-sonar[2])
+    assert config.Sonar().mount_offset_m == 0.04                     # unchanged by the move
+    m = 1.4
+    z64 = params.rest_height_m(geo, m)
+    z32 = sim.rest_height_m(geo.gear_pos_b[0, 2], jnp.float32(m))
+    assert z64 == -float(geo.gear_pos_b[0, 2]) - m * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
+    assert float(z32) == pytest.approx(z64, abs=1e-6)
