@@ -496,11 +496,25 @@ class Scenario(Section):
         if self.flight.hold_start_s >= self.sim.duration_s:
             raise CrossFieldError("flight.hold_start_s", f"must be below sim.duration_s={self.sim.duration_s}",
                                   ("sim.duration_s",))
+        if VARIANTS[self.estimator.variant].horizontal != "oracle":   # the camera flies: the flow needs a region
+            c, r = self.camera, self.flow.region_px
+            W, H = c.sensor_width_px // c.binning, c.sensor_height_px // c.binning
+            if flow_regions(H, W, r) == 0:
+                raise CrossFieldError(
+                    "flow.region_px", f"no region of {r} px fits the {W} x {H} px binned image "
+                    f"(allowed at most {min(W, H) - 2} px here; got {r})",
+                    ("camera.binning", "camera.sensor_width_px", "camera.sensor_height_px", "estimator.variant"))
         bad = [i for i in self.output.trace_rollouts if i >= self.rollouts]
         if bad:
             raise CrossFieldError("output.trace_rollouts", f"indices must be below rollouts={self.rollouts} (got {bad})",
                                   ("rollouts",))
         return self
+
+
+def flow_regions(height: int, width: int, region: int) -> int:
+    """How many regions estimators.flow.region_centres lays on the image (the
+    same count, without importing JAX; a test keeps them equal)."""
+    return max(0, (width - 2) // region) * max(0, (height - 2) // region)
 
 
 # ---------------------------------------------------------------- loading
@@ -706,13 +720,13 @@ def _error_keys(err: ValidationError) -> tuple[str, ...]:
 
 
 def _override_behind(err: ValidationError, overrides: list[str]) -> str | None:
-    """The key of the first ``--set`` that set a key behind the error (or a
-    table holding one), else None."""
-    keys = _error_keys(err)
-    for item in overrides:
-        k = item.split("=", 1)[0].strip()
-        if any(x == k or x.startswith(k + ".") for x in keys):
-            return k
+    """The key of a ``--set`` that set a key behind the error (or a table
+    holding one), the reported key's first, else None."""
+    sets = [item.split("=", 1)[0].strip() for item in overrides]
+    for x in _error_keys(err):
+        for k in sets:
+            if x == k or x.startswith(k + "."):
+                return k
     return None
 
 

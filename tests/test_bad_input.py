@@ -173,3 +173,25 @@ def test_non_integral_value_for_an_int_field_is_refused(tmp_path, body, sets, ke
         assert "whole number" in err and ("got 0.5" in err or "got 500.5" in err), err
     if key == "sim.physics_hz":
         assert "allowed [100, 2000]" in err, err
+
+
+@pytest.mark.parametrize("sets,named", [
+    (["estimator.variant=paper", "flow.region_px=200"], "flow.region_px"),
+    (["estimator.variant=ekf", "camera.binning=16"], "camera.binning"),
+])
+def test_flow_region_larger_than_the_image_is_refused_before_flying(tmp_path, sets, named):
+    """run used to end in an IndexError traceback after compiling; validate accepted it."""
+    p = write(tmp_path, "")
+    for cmd in ("validate", "run"):
+        err = one_error_line(harness(cmd, str(p), *[x for s in sets for x in ("--set", s)], cwd=tmp_path))
+        assert err.startswith(f"harness: error: --set {named} (on {p}): flow.region_px: no region of "), err
+    # the oracle flies no camera, so its flow settings are not checked
+    r = harness("validate", str(p), "--set", "flow.region_px=200", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+
+
+def test_flow_region_count_matches_the_flow_sensor():
+    from estimators import flow
+    for H, W in ((120, 188), (30, 47), (1, 1), (10, 10), (11, 40)):
+        for r in (8, 9, 30, 200):
+            assert config.flow_regions(H, W, r) == len(flow.region_centres(H, W, r)), (H, W, r)
