@@ -141,3 +141,79 @@ def test_triad_initialisation_is_exact_without_noise():
         mag = frames.rotate_world_to_body(q_true, p.mag_ref_world)
         q = attitude.triad_quat_wxyz(acc, mag, p.mag_ref_world)
         np.testing.assert_allclose(np.asarray(frames.quat_wxyz_to_euler(q)), rpy, atol=1e-5)
+
+
+def test_joint_ekf_is_consistent_on_its_own_model():
+    """The joint EKF (estimators/ekf.py) open loop on truth drawn from its own
+    model: white acceleration of PSD q on [p, h, v] (level, still attitude,
+    the accelerometer reading gravity only), range at 50 Hz with noise
+    r_range_m, raw flow at 100 Hz drawn from its flow model (camera velocity
+    over camera height) with noise flow_noise_px, gates open.  A consistent
+    filter has mean NEES = 6 (state dimension) and mean NIS = 1 (range) and 2
+    (flow).  Measured (300 runs x 4 s, from 1 s on): NEES 5.98, NIS range
+    1.00, flow 2.00; each bound is the measured value +- 4 sd of its mean
+    over runs (NEES sd of the mean 0.07, NIS 0.02 / 0.02)."""
+    from estimators import ekf
+    from harness import config, params, vehicle
+    sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=ekf"])
+    P = params.condition_params(sc, vehicle.geometry(vehicle.load_mjmodel(500)))
+    q = 0.05
+    kp = P.est.ekf.replace(accel_psd=jnp.float32(q), gate_sigma=jnp.float32(1e4), gate_chi2_flow=jnp.float32(1e8))
+    nav = P.est.flow.replace(gate_h_min_m=jnp.float32(-1e3), gate_h_max_m=jnp.float32(1e3), quality_min=jnp.float32(0.0))
+    n_runs, n = 300, 2000
+    dt = DT
+    off, r, sig = float(kp.range_offset_m), float(kp.r_range_m), float(kp.flow_noise_px)
+    rng = np.random.default_rng(1)
+    F = np.eye(6); F[0:3, 3:6] = dt * np.eye(3)
+    Q1 = q * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+    L = np.linalg.cholesky(np.kron(Q1, np.eye(3)))   # state order [p(3), v(3)]
+    s0 = ekf.init(jnp.float32(1.0))
+    x = np.asarray(s0.x, np.float64) + rng.normal(size=(n_runs, 6)) * np.sqrt(np.diag(np.asarray(s0.P, np.float64)))
+    quat = jnp.asarray([1.0, 0.0, 0.0, 0.0], jnp.float32)
+    zero3 = jnp.zeros(3, jnp.float32)
+    pf = jax.jit(jax.vmap(lambda x: ekf.predicted_flow(x, quat, zero3, zero3, nav)))
+    truth = []
+    for k in range(n):
+        x = x @ F.T + rng.normal(size=(n_runs, 6)) @ L.T
+        truth.append(x.copy())
+    truth = np.stack(truth, 1)                                          # (runs, n, 6)
+    z_rng = truth[..., 2] - off + r * rng.normal(size=(n_runs, n))
+    h = lambda x: np.asarray(pf(jnp.asarray(x.reshape(-1, 6), jnp.float32)), np.float64).reshape(x.shape[:-1] + (2,))
+    z_flow = h(truth) + sig * rng.normal(size=(n_runs, n, 2))
+    acc = jnp.asarray([0.0, 0.0, float(P.est.attitude.gravity_mps2)], jnp.float32)
+    g = float(P.est.attitude.gravity_mps2)
+    ks = jnp.arange(n)
+
+    def one(zr, zf):
+        def body(s, inp):
+            k, zr, zf = inp
+            s = ekf.predict(s, quat, acc, zero3, jnp.float32(dt), kp, g)
+            pre_r = (s.x, s.P)
+            s = ekf.update_range(s, zr, k % 10 == 0, kp)
+            pre_f = (s.x, s.P)
+            s = ekf.update_flow(s, zf, jnp.float32(1.0), k % 5 == 0, quat, zero3, nav, kp)
+            return s, (s.x, s.P, pre_r, pre_f)
+        return jax.lax.scan(body, s0, (ks, zr, zf))[1]
+
+    xs, Ps, (xr, Pr), (xf, Pf) = jax.jit(jax.vmap(one))(jnp.asarray(z_rng, jnp.float32), jnp.asarray(z_flow, jnp.float32))
+    xs, Ps = np.asarray(xs, np.float64), np.asarray(Ps, np.float64)
+    t0 = 500
+    e = (xs - truth)[:, t0:]
+    nees_run = np.einsum("rti,rtij,rtj->rt", e, np.linalg.inv(Ps[:, t0:]), e).mean(1)
+    # NIS from the states before each update, H of the flow model by central differences
+    kr = np.arange(t0, n, 10)
+    xr, Pr = np.asarray(xr, np.float64)[:, kr], np.asarray(Pr, np.float64)[:, kr]
+    nis_r = ((z_rng[:, kr] + off - xr[..., 2]) ** 2 / (Pr[..., 2, 2] + r * r)).mean(1)
+    kf = np.arange(t0, n, 5)
+    xf, Pf = np.asarray(xf, np.float64)[:, kf].reshape(-1, 6), np.asarray(Pf, np.float64)[:, kf].reshape(-1, 6, 6)
+    eps = 1e-3
+    H = np.stack([(h(xf + eps * np.eye(6)[j]) - h(xf - eps * np.eye(6)[j])) / (2 * eps) for j in range(6)], -1)
+    nu = z_flow[:, kf].reshape(-1, 2) - h(xf)
+    S = H @ Pf @ np.swapaxes(H, 1, 2) + sig * sig * np.eye(2)
+    nis_f = np.einsum("ni,nij,nj->n", nu, np.linalg.inv(S), nu).reshape(n_runs, -1).mean(1)
+    sem = lambda a: a.std(ddof=1) / np.sqrt(len(a))
+    print(f"NEES {nees_run.mean():.3f} +- {sem(nees_run):.3f}, NIS range {nis_r.mean():.3f} +- {sem(nis_r):.3f}, "
+          f"flow {nis_f.mean():.3f} +- {sem(nis_f):.3f}")
+    assert abs(nees_run.mean() - 6.0) < 4 * 0.15
+    assert abs(nis_r.mean() - 1.0) < 4 * 0.007
+    assert abs(nis_f.mean() - 2.0) < 4 * 0.007
