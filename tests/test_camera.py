@@ -119,6 +119,19 @@ def test_blackout_and_blobs():
     assert col - (W - 1) / 2 == pytest.approx(F * 0.05 / 0.96, abs=1.0)
 
 
+def test_flicker_modulates_the_illumination():
+    """flicker_amp 0.2 at 10 Hz on the 0.8-grey floor: the frame's mean level
+    follows 0.8 (1 + 0.2 sin(2 pi 10 t)) x 255 DN (no sensor noise here), and
+    the frame stays uniform (flicker is global illumination, not texture)."""
+    tile = textures.make("white", 1.0)
+    cp = cam(flicker_amp=0.2, flicker_hz=10.0)
+    for t in (0.0, 0.025, 0.075, 0.0125):
+        img = render(tile, qpos(0, 0, 1.0), cp, t=t)
+        expect = 0.8 * (1 + 0.2 * math.sin(2 * math.pi * 10.0 * t)) * 255
+        assert img.mean() == pytest.approx(expect, rel=1e-4), t
+        assert img.std() < 1e-3 * expect
+
+
 def test_unreadable_texture_file_is_a_clear_error(tmp_path):
     with pytest.raises(textures.TextureError, match="missing or unreadable"):
         textures.make(str(tmp_path / "nope.png"), 1.0)
