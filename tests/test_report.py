@@ -3,6 +3,7 @@ text, tables exported, and the page opened in headless Chromium (Debian's
 chromium, driven by Playwright) with no console error and data in every plot."""
 import csv
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 from harness import config
 from harness_cli import outputs
 from harness import rundir
-from reports import html
+from reports import html, stats
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 EVIL = '<script>window.__pwned = 1</script> & "quotes"'
@@ -96,3 +97,116 @@ def test_report_in_headless_chromium(runs, tmp_path):
     for pl in plots:
         assert pl["traces"] > 0 and pl["points"] > 0 and pl["drawn"] > 0, pl
     assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def _table(page: str, tid: str) -> list[list[str]]:
+    """The body cells of the table with this id, as text (tags stripped, entities unescaped)."""
+    m = re.search(rf'<table id="{re.escape(tid)}">(.*?)</table>', page, re.S)
+    assert m, f"no table {tid}"
+    body = m.group(1).split("<tbody>", 1)[1]
+    text = lambda c: __import__("html").unescape(re.sub(r"<[^>]+>", " ", c)).split()
+    return [[" ".join(text(c)) for c in re.findall(r"<td>(.*?)</td>", tr, re.S)]
+            for tr in re.findall(r"<tr>(.*?)</tr>", body, re.S)]
+
+
+def _cell_text(agg) -> str:
+    """What html prints for an aggregate: value [low, high]."""
+    t = html._fmt(agg["value"])
+    return t + (f" [{html._fmt(agg['ci95'][0])}, {html._fmt(agg['ci95'][1])}]" if agg["ci95"] else "")
+
+
+def _same(a, b):
+    """JSON-read tables against the statistics computed here (floats to 1e-12)."""
+    if isinstance(b, dict):
+        assert isinstance(a, dict) and a.keys() == b.keys(), (a, b)
+        for k in b:
+            _same(a[k], b[k])
+    elif isinstance(b, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            _same(x, y)
+    elif isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-15)
+    else:
+        assert a == b
+
+
+def test_the_report_s_numbers_are_the_statistics_of_the_run(runs, tmp_path):
+    """Every number in report.html's summary and paper table, and every
+    tables/*.json, is what stats computes from the run's own rows."""
+    data = [rundir.read_run(d) for d in runs]
+    out = tmp_path / "report.html"
+    html.write(data, out)
+    page = out.read_text()
+    paper = data[0]
+    rs = stats.run_stats(paper.rows, paper.conditions)
+    expected = stats.paper_table(rs.conditions)
+    _same(json.loads((tmp_path / "tables" / "paper_table.paper_table.json").read_text()), expected)
+    _same(json.loads((tmp_path / "tables" / "paper_table.conditions.json").read_text()), rs.conditions)
+    _same(json.loads((tmp_path / "tables" / "paper_table.variant_factors.json").read_text()), rs.factors)
+    body = _table(page, "paper-table-paper_table")
+    assert [r[0] for r in body] == [r["row"] for r in expected]
+    for tr, row in zip(body, expected):
+        assert tr[1] == f'{row["n"]} ({row["n_failed"]})'
+        for td, c in zip(tr[2:], row["cells"]):
+            assert td.startswith(_cell_text(c) + " paper"), (td, c)
+            assert td.endswith(f'{c["bound"]}: {c["verdict"]}')
+    summary_rows = {r[0]: r for r in _table(page, "summary-table")}
+    for run in data:
+        o = stats.overall_stats(run.rows)
+        assert summary_rows[run.name][3:7] == [str(o["n"]), str(o["n_failed"]), _cell_text(o["metrics"]["avg_pos_err_m"]),
+                                               html._fmt(o["metrics"]["max_pos_err_m"]["value"])]
+
+
+def test_findings_are_computed_from_the_run(runs):
+    """No canned causes: each cell outside its bound is described by what this
+    run measured (its value, interval, rollouts, failures by cause, median)."""
+    run = rundir.read_run(runs[0])
+    page = html.build([run])
+    assert not hasattr(html, "CAUSES_TEXT") and "1.9x paper" not in page
+    rs = stats.run_stats(run.rows, run.conditions)
+    notes = [html.cell_findings(row, c) for row in stats.paper_table(rs.conditions) for c in row["cells"]
+             if c["verdict"] != "holds"]
+    assert notes, "the tiny run should leave some cell short of 'holds'"
+    for n in notes:
+        assert html.esc(n) in page
+    row = {"row": "R", "n": 4, "n_failed": 1, "failure_causes": {"flyaway": 1}, "estimator": "flow_only"}
+    cell = {"label": "avg position error (x,y)", "unit": "m", "value": 0.31, "ci95": [0.2, 0.45], "median": 0.22,
+            "n_values": 3, "how": "mean over rollouts", "bound": "> 0.5 m", "verdict": "fails"}
+    text = html.cell_findings(row, cell)
+    assert "0.310 m" in text and "0.200 to 0.450" in text and "3 of 4 rollouts" in text
+    assert "flyaway 1" in text and "median 0.220 m" in text and "> 0.5 m: fails" in text
+    factor = {"variant": "flow_only", "reference": "paper", "metric": "avg_pos_err_m", "factor": 1.5,
+              "ci95": [1.2, 1.9], "paired": True, "failed": [1, 0], "n": [4, 4], "condition": {}}
+    (f,) = html.factor_findings(row, [factor, dict(factor, variant="ekf")])
+    assert "1.50x" in f and "paired bootstrap interval 1.20 to 1.90" in f
+
+
+def test_two_runs_of_one_scenario_get_two_tables(runs, tmp_path):
+    """Keyed by run, not by scenario name: a second run of paper_table (here
+    the first with every position error doubled) keeps its own tables and
+    numbers beside the first's."""
+    first = runs[0]
+    second = tmp_path / "paper_table-again"
+    shutil.copytree(first, second)
+    for f in sorted((second / "results").glob("batch-*.parquet")):
+        meta, _ = rundir.read_meta(f)
+        rows = rundir.read_rows(f)
+        for r in rows:
+            r["avg_pos_err_m"] = 2 * r["avg_pos_err_m"] if r["avg_pos_err_m"] is not None else None
+        rundir.write_rows(f, rows, meta)
+    data = [rundir.read_run(d) for d in (first, second)]
+    out = tmp_path / "two" / "report.html"
+    html.write(data, out)
+    page = out.read_text()
+    labels = html.labels(data)
+    assert len(set(labels)) == 2 and all(lab.startswith("paper_table@") for lab in labels)
+    values = []
+    for lab, run in zip(labels, data):
+        rs = stats.run_stats(run.rows, run.conditions)
+        got = json.loads((out.parent / "tables" / f"{lab}.conditions.json").read_text())
+        _same(got, rs.conditions)
+        body = _table(page, html._aid("paper-table", lab))
+        assert body[1][2].startswith(_cell_text(stats.paper_table(rs.conditions)[1]["cells"][0]))
+        values.append(got[1]["metrics"]["avg_pos_err_m"]["value"])
+    assert values[1] == pytest.approx(2 * values[0])

@@ -162,16 +162,35 @@ def test_progress_reports_flight_seconds_per_second(reference):
     assert first["batches_flown"] == [0, 1, 2, 3] and first["flight_s_per_s"] == pytest.approx(pr.flight_s_per_s)
 
 
-def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, reference, tmp_path):
-    pytest.importorskip("ray")
-    out, marker = tmp_path / "run", tmp_path / "killed"
-    r = harness_cli("sweep", str(scen), "--out", str(out), "--batch-rollouts", str(BATCH), "--ray", "local",
-                    env={"HARNESS_TEST_KILL_WORKER_ONCE": str(marker)}, timeout=900)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert marker.exists(), "no worker was killed"
-    assert "batches: 4 flown, 0 reused" in r.stdout
+def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, reference, tmp_path, monkeypatch):
+    """One Ray task per batch on a local cluster gives the local rows; the task
+    that the test makes kill its worker (as a crashed node would; injected
+    here by monkeypatch, not in the backend) is retried."""
+    ray = pytest.importorskip("ray")
+    from harness import ray_backend
+    marker = str(tmp_path / "killed")
+
+    def kills_its_first_worker(pl, b, marker=marker):   # pickled by value into the workers
+        import os as os_
+        from harness import runner as runner_
+        try:
+            fd = os_.open(marker, os_.O_CREAT | os_.O_EXCL | os_.O_WRONLY)
+        except FileExistsError:
+            return runner_.run_batch(pl, b)
+        os_.write(fd, str(b.index).encode())
+        os_.close(fd)
+        os_._exit(1)
+
+    monkeypatch.setattr(ray_backend, "_task", kills_its_first_worker)
     sc, raw = config.load(scen)
-    same_rows(sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), BATCH)).rows, reference[1].result.rows)
+    try:
+        res = sweep.sweep(sc, raw, str(scen), tmp_path / "run", BATCH, backend=ray_backend.backend("local"),
+                          display=False)
+    finally:
+        ray.shutdown()
+    assert os.path.exists(marker), "no worker was killed"
+    assert sorted(res.computed) == [0, 1, 2, 3] and not res.reused
+    same_rows(res.result.rows, reference[1].result.rows)
 
 
 def test_rollout_axis_sharded_over_two_devices(scen, reference, tmp_path):
@@ -188,3 +207,66 @@ def test_rollout_axis_sharded_over_two_devices(scen, reference, tmp_path):
     for a, b in zip(rows, reference[1].result.rows):
         for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "alt_est_rmse_m"):
             assert a[k] == pytest.approx(b[k], rel=2e-3), k
+
+
+def _main(capsys, *argv):
+    from harness_cli import main
+    rc = main.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_a_sweep_without_plotly_prints_no_report_line_and_keeps_every_row(scen, reference, tmp_path, monkeypatch,
+                                                                          capsys):
+    """Where plotly cannot be imported the sweep writes no report.html: it prints
+    no 'report:' line, says on stderr how to make the report, and keeps every
+    row (and the summary).  With plotly, the line and the file are there."""
+    out = tmp_path / "run"
+    shutil.copytree(reference[0], out)
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "plotly", None)
+        m.setitem(sys.modules, "plotly.offline", None)
+        rc, o, e = _main(capsys, "sweep", scen, "--out", out, "--batch-rollouts", BATCH)
+    assert rc == 0, e
+    assert "report:" not in o and not (out / "report.html").exists()
+    assert "report.html not written" in e and f"harness report {out}" in e and e.count("\n") == 1, e
+    assert "batches: 0 flown, 4 reused" in o and f"results: {out / 'results'}" in o
+    same_rows(rundir.read_run(out).rows, reference[1].result.rows)
+    assert json.loads((out / "summary.json").read_text())["n_rollouts"] == 4 and (out / "report.md").exists()
+    rc, o, e = _main(capsys, "sweep", scen, "--out", out, "--batch-rollouts", BATCH)
+    assert rc == 0 and f"report:  {out / 'report.html'}" in o and (out / "report.html").exists()
+
+
+def test_a_sweep_computes_its_statistics_once(scen, reference, tmp_path, monkeypatch, capsys):
+    """Condition statistics and the variant-factor bootstrap run once per sweep
+    (the printout, summary.json, report.md, report.html and its tables share them)."""
+    from reports import stats
+    out = tmp_path / "run"
+    shutil.copytree(reference[0], out)
+    calls = {"condition_stats": 0, "variant_factors": 0, "overall_stats": 0}
+    for name in calls:
+        real = getattr(stats, name)
+
+        def counted(*a, _real=real, _name=name, **kw):
+            calls[_name] += 1
+            return _real(*a, **kw)
+        monkeypatch.setattr(stats, name, counted)
+    rc, o, e = _main(capsys, "sweep", scen, "--out", out, "--batch-rollouts", BATCH)
+    assert rc == 0 and (out / "report.html").exists(), e
+    assert calls == {"condition_stats": 1, "variant_factors": 1, "overall_stats": 1}
+
+
+def test_rundir_refuses_what_run_and_sweep_refuse_for_the_reference_engine(scen, tmp_path, capsys):
+    """`harness rundir ... --engine reference` checks the engine's support as
+    `run` and `sweep` do: the same one-line error, exit 2, nothing written."""
+    bad = ["--engine", "reference", "--set", 'flow.method="sad"']
+    errs = []
+    for cmd in ("run", "sweep", "rundir"):
+        extra = ["--out", tmp_path / "run"] if cmd == "sweep" else []
+        rc, o, e = _main(capsys, cmd, scen, *bad, *extra)
+        assert rc == 2 and o == "" and e.count("\n") == 1 and "flow.method" in e, (cmd, o, e)
+        errs.append(e)
+    assert errs[0] == errs[1] == errs[2] and not (tmp_path / "run").exists()
+    rc, ref_dir, _ = _main(capsys, "rundir", scen, "--engine", "reference")
+    rc2, mjx_dir, _ = _main(capsys, "rundir", scen)
+    assert rc == rc2 == 0 and ref_dir.strip() != mjx_dir.strip()

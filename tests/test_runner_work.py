@@ -1,0 +1,51 @@
+"""Work the runner does once, not per batch: the accelerator batch fitter's
+compile is the executable the batch then runs (checked on the CPU with a
+pretend memory budget), and a group's texture bank is made once."""
+import pickle
+
+import numpy as np
+
+from harness import config, params, runner
+
+SMOKE = config.SCENARIO_DIR / "smoke.toml"
+SHORT = ["rollouts=70", "sim.duration_s=1.5", "flight.hold_start_s=1.0", "flight.takeoff_at_s=0.2"]
+
+
+def test_a_batch_that_fits_compiles_once_and_one_that_does_not_is_cut(monkeypatch):
+    sc, raw = config.load(SMOKE, SHORT)
+    monkeypatch.setattr(runner, "_COMPILED", {})
+    monkeypatch.setattr(runner, "_memory_budget", lambda: 1e15)        # everything fits
+    pl = runner.plan(sc, raw, "smoke")
+    assert [b.size for b in pl.batches] == [70] and len(runner._COMPILED) == 1   # compiled at plan time
+    res = runner.run_batch(pl, pl.batches[0])
+    assert len(runner._COMPILED) == 1 and len(res.rows) == 70             # ... and that executable ran
+    monkeypatch.setattr(runner, "_memory_budget", lambda: 1.0)         # nothing fits: cut to the floor
+    pl = runner.plan(sc, raw, "smoke")
+    assert [b.size for b in pl.batches] == [runner.MIN_FITTED_ROLLOUTS] * 2
+    assert [b.n_rollouts for b in pl.batches] == [64, 6]
+    monkeypatch.setattr(runner, "_memory_budget", lambda: None)        # CPU: no fitting, no compile
+    monkeypatch.setattr(runner, "_COMPILED", {})
+    pl = runner.plan(sc, raw, "smoke")
+    assert [b.size for b in pl.batches] == [70] and not runner._COMPILED
+
+
+def test_the_texture_bank_is_made_once_per_group(monkeypatch):
+    sc, raw = config.load(config.SCENARIO_DIR / "paper_table.toml", ["rollouts=2"])
+    made = []
+    real = params.texture_bank
+
+    def counted(scs):
+        made.append(len(scs))
+        return real(scs)
+    monkeypatch.setattr(params, "texture_bank", counted)
+    pl = runner.plan(sc, raw, "paper_table", batch_rollouts=2)
+    groups = {b.group for b in pl.batches}
+    assert len(pl.batches) == 3 and len(groups) == 1
+    banks = [runner._batch_inputs(pl, b, True)[1] for b in pl.batches]
+    assert made == [3]                                    # one bank over the group's three conditions
+    assert all(bk is banks[0] for bk in banks)
+    again = pickle.loads(pickle.dumps(pl))               # a Ray worker gets the plan without the bank
+    assert again._banks == {} and again.batches == pl.batches
+    np.testing.assert_array_equal(np.asarray(runner._batch_inputs(again, again.batches[0], True)[1]),
+                                  np.asarray(banks[0]))
+    assert made == [3, 3]
