@@ -9,7 +9,7 @@ SWEEPS ?= paper_table altitude wind texture attitude_noise variance_law sonar_fa
 SWEEP_ARGS ?=
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.cache/jax
 
-.PHONY: venv browser sweep test regress regress-update bench docs lock clean
+.PHONY: venv browser sweep test regress regress-power regress-update bench docs lock clean
 
 venv: $(STAMP)
 
@@ -49,6 +49,12 @@ bench: $(STAMP)
 # The CI regression gate: scenarios/regression.toml against tests/baselines/regression.json.
 regress: $(STAMP)
 	$(VENV)/bin/harness regress
+
+# The gate's power at the shipped sizes (tests/gate_power/, outside make test): four perturbations
+# must fail its paired check; the unchanged code at another batch size and sharded over 2 CPU devices
+# must pass.  Six gate runs, under pytest's tmp dir.
+regress-power: $(STAMP)
+	HARNESS_GATE_POWER=1 $(PY) -m pytest -q -s --durations=0 tests/gate_power
 
 # Rewrite the baselines; the reason is recorded in the baseline file with the commit.
 regress-update: $(STAMP)
