@@ -527,14 +527,16 @@ def exports(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | 
 def _csv_rows(name: str, table: Any) -> tuple[list[str], list[list]] | None:
     """Flatten an export table for CSV (conditions and paper tables)."""
     if name.endswith(".conditions"):
-        head = ["condition", "values", "estimator", "metric", "value", "ci95_low", "ci95_high", "n", "n_failed"]
+        head = ["condition", "values", "estimator", "metric", "value", "ci95_low", "ci95_high", "median", "n",
+                "n_values", "n_failed"]
         body = [[c["condition"], json.dumps(c["values"], default=str), c["estimator"], m, a["value"],
-                 *(a["ci95"] or [None, None]), a["n"], a["n_failed"]] for c in table for m, a in c["metrics"].items()]
+                 *(a["ci95"] or [None, None]), a["median"], a["n"], a["n_values"], a["n_failed"]]
+                for c in table for m, a in c["metrics"].items()]
         return head, body
     if name.endswith(".paper_table"):
-        head = ["row", "n", "n_failed", "column", "value", "ci95_low", "ci95_high", "bound", "verdict"]
-        body = [[r["row"], r["n"], r["n_failed"], c["column"], c["value"], *(c["ci95"] or [None, None]), c["bound"],
-                 c["verdict"]] for r in table for c in r["cells"]]
+        head = ["row", "n", "n_failed", "column", "value", "ci95_low", "ci95_high", "median", "bound", "verdict"]
+        body = [[r["row"], r["n"], r["n_failed"], c["column"], c["value"], *(c["ci95"] or [None, None]), c["median"],
+                 c["bound"], c["verdict"]] for r in table for c in r["cells"]]
         return head, body
     if name.endswith(".variant_factors"):
         head = ["variant", "reference", "metric", "condition", "factor", "ci95_low", "ci95_high", "paired"]

@@ -77,7 +77,7 @@ def test_a_pooled_std_gets_an_interval_of_the_pooled_std_never_below_zero():
     assert [lo, hi] == pytest.approx([ref.low, ref.high])
 
 
-@pytest.mark.parametrize("metric", [m for m in stats.METRICS if m.interval])
+@pytest.mark.parametrize("metric", [m for m in stats.METRICS if m.interval], ids=lambda m: m.name)
 def test_every_interval_lies_in_the_range_of_its_values(metric):
     """Means of fractions stay in [0, 1], pooled stds and rmse >= 0: a
     percentile bootstrap of each metric's own statistic cannot leave the range
