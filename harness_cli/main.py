@@ -69,7 +69,7 @@ def cmd_run(a) -> int:
               f"(hold from {sc.flight.hold_start_s:g} s), estimator {sc.estimator.variant}")
         print(summary.text_table(rs))
         if rs.overall["n_failed"]:
-            print(f"failed: {summary.failure_text(rs.overall)}, excluded from the values")
+            print(f"failures: {summary.failure_text(rs.overall)}, excluded from the values")
         for line in summary.factor_lines(rs.factors):
             print(line)
     return 0
