@@ -112,3 +112,54 @@ def test_mixer_inverts_the_allocation(u):
     z_b = np.asarray(frames.quat_wxyz_to_rotmat(frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32))))[:, 2]
     np.testing.assert_allclose(force, u[0] * z_b, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(tau, u[1:], rtol=1e-5, atol=1e-6)
+
+
+def test_per_rollout_airframe_reaches_mjx():
+    """vehicle.model_with under vmap: three rollouts with their own mass,
+    inertia, motor lag and thrust limit, one MJX step each from the same
+    state and commands, against MuJoCo's C engine with its model edited the
+    same way (the command above the lower thrust limits is clamped by the
+    actuator's ctrlrange; the lag follows each tau)."""
+    import jax
+    import mujoco
+    from harness.vehicle import mjx
+    m = vehicle.load_mjmodel(500)
+    bid = GEO.body_id
+    cases = [dict(mass_kg=1.1, inertia_kgm2=[0.015, 0.017, 0.03], motor_tau_s=0.015, thrust_max_n=9.0),
+             dict(mass_kg=1.4, inertia_kgm2=[0.0211, 0.0219, 0.0366], motor_tau_s=0.02, thrust_max_n=11.2),
+             dict(mass_kg=1.8, inertia_kgm2=[0.03, 0.028, 0.05], motor_tau_s=0.03, thrust_max_n=6.0)]
+    qpos0 = np.array([0.0, 0.0, 2.0, 0.995, 0.0499, 0.0, 0.0998]); qpos0[3:] /= np.linalg.norm(qpos0[3:])
+    qvel0 = np.array([0.2, -0.1, 0.05, 0.3, -0.2, 0.4])
+    act0, ctrl = np.array([3.0, 3.5, 2.5, 4.0]), np.array([12.0, 3.0, 0.0, 7.0])
+    expect = []
+    for c in cases:
+        mc = vehicle.load_mjmodel(500)
+        mc.body_mass[bid] = c["mass_kg"]
+        mc.body_inertia[bid] = c["inertia_kgm2"]
+        mc.actuator_dynprm[:, 0] = c["motor_tau_s"]
+        mc.actuator_ctrlrange[:, 1] = c["thrust_max_n"]
+        d = mujoco.MjData(mc)
+        mujoco.mj_setConst(mc, d)           # the C engine's derived quantities (subtree masses) after the edit
+        d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = qpos0, qvel0, act0, ctrl
+        for _ in range(5):
+            mujoco.mj_step(mc, d)
+        expect.append(np.concatenate([d.qvel, d.act]))
+    vps = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[vp(**c) for c in cases])
+    mx = mjx.put_model(m)
+    d0 = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos0, jnp.float32), qvel=jnp.asarray(qvel0, jnp.float32),
+                                   act=jnp.asarray(act0, jnp.float32), ctrl=jnp.asarray(ctrl, jnp.float32))
+
+    @jax.jit
+    @jax.vmap
+    def five(v):
+        model = vehicle.model_with(mx, v, bid)
+        d = d0
+        for _ in range(5):
+            with jax.numpy_dtype_promotion("standard"):
+                d = mjx.step(model, d)
+        return jnp.concatenate([d.qvel, d.act])
+
+    got = np.asarray(five(vps), np.float64)
+    np.testing.assert_allclose(got, np.stack(expect), rtol=1e-5, atol=2e-6)
+    # and the three really differ (mass and inertia change the accelerations)
+    assert np.abs(got[0] - got[2]).max() > 1e-2
