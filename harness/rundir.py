@@ -17,14 +17,15 @@ import subprocess
 import tomllib
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import tomli_w
 
-from harness import config
+if TYPE_CHECKING:      # file formats only: reading a run directory needs no scenario schema (nor textures)
+    from harness import config
 
 # The numeric packages whose versions decide a rollout's numbers (in the run key and the platform fingerprint).
 CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
