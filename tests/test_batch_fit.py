@@ -1,0 +1,103 @@
+"""The accelerator batch-size fitter (harness/runner.py: plan -> _fit_batches)
+without an accelerator: a device that reports a memory limit, and compiled
+executables whose memory analysis grows with the batch as XLA's does (a fixed
+part plus bytes per rollout).  The fitted batches must fit the budget, be as
+large as the measured bytes per rollout allow, cover every rollout once, and
+leave a group that fits alone."""
+import types
+
+import jax
+import pytest
+
+from harness import config, runner
+
+GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+FIXED_B, PER_ROLLOUT_B = 50e6, 2e6          # the fake executable's memory model
+LIMIT_B, IN_USE_B = 1.2e9, 0.2e9
+
+
+class FakeDevice:
+    platform = "gpu"
+
+    def memory_stats(self):
+        return {"bytes_limit": LIMIT_B, "bytes_in_use": IN_USE_B}
+
+
+@pytest.fixture
+def fake_accelerator(monkeypatch):
+    compiled = []
+
+    def executable(eng, size, p, bank, idx):
+        compiled.append(size)
+        assert jax.tree_util.tree_leaves(p)[0].shape[0] == size   # compiled for the batch it measures
+        mem = types.SimpleNamespace(temp_size_in_bytes=FIXED_B + PER_ROLLOUT_B * size,
+                                    argument_size_in_bytes=0, output_size_in_bytes=0)
+        return types.SimpleNamespace(memory_analysis=lambda: mem)
+
+    real_budget, real_devices = runner._memory_budget, jax.devices
+
+    def budget():
+        # runner reads the device's memory through jax.devices(); only there is it the fake one
+        jax.devices = lambda *a: [FakeDevice()]
+        try:
+            return real_budget()
+        finally:
+            jax.devices = real_devices
+
+    monkeypatch.setattr(runner, "_memory_budget", budget)
+    monkeypatch.setattr(runner, "_executable", executable)
+    return compiled
+
+
+def _scenario(tmp_path, rollouts):
+    p = tmp_path / "fit.toml"
+    p.write_text(f'include = ["{GAINS}"]\nname = "fit"\nseed = 1\nrollouts = {rollouts}\n[sim]\nduration_s = 2.0\n'
+                 '[flight]\nhold_start_s = 1.0\n[[design.cases]]\nname = "a"\n'
+                 '[[design.cases]]\nname = "b"\nset = { "sonar.spike_prob" = 0.1 }\n')
+    sc, raw = config.load(p)
+    return sc, raw, str(p)
+
+
+def _fit_1200(tmp_path):
+    sc, raw, src = _scenario(tmp_path, 600)                  # one group of 1200 rollouts
+    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    sizes = {b.size for b in pl.batches}
+    assert len(sizes) == 1                                   # one compiled shape per group
+    return pl, sizes.pop(), runner.MEMORY_FRACTION * (LIMIT_B - IN_USE_B)   # budget 600 MB
+
+
+def test_fitter_cuts_a_group_to_what_the_budget_allows(tmp_path, fake_accelerator):
+    pl, size, budget = _fit_1200(tmp_path)
+    assert fake_accelerator[0] == 1200                       # measured at the planned size first
+    # the size the bytes per rollout measured at 1200 allow (2.04 MB: 293 rollouts)
+    per = (FIXED_B + PER_ROLLOUT_B * 1200) / 1200
+    assert size == int(budget // per) == 293
+    units = [(s.cond, r) for b in pl.batches for s in b.slices for r in range(s.r0, s.r1)]
+    assert sorted(units) == [(c, r) for c in range(2) for r in range(600)]
+    assert max(b.n_rollouts for b in pl.batches) == size
+
+
+@pytest.mark.xfail(strict=True, reason="runner._fit_batches scales the bytes per rollout measured at the planned "
+                   "size, so an executable with a fixed part (the replicated texture bank, constants) gets a batch "
+                   "that needs more than the budget: here 636 MB for a 600 MB budget.  Fix: measure at two sizes, "
+                   "or re-check the fitted size's own memory analysis.")
+def test_the_fitted_batch_fits_the_budget(tmp_path, fake_accelerator):
+    pl, size, budget = _fit_1200(tmp_path)
+    assert FIXED_B + PER_ROLLOUT_B * size <= budget
+
+
+def test_a_group_that_fits_is_left_alone_and_small_groups_not_measured(tmp_path, fake_accelerator):
+    sc, raw, src = _scenario(tmp_path, 100)                  # 200 rollouts: 450 MB, under the budget
+    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    assert [b.size for b in pl.batches] == [200] and fake_accelerator == [200]
+    fake_accelerator.clear()
+    sc, raw, src = _scenario(tmp_path, 20)                   # 40 rollouts: never cut below 64, not measured
+    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    assert [b.size for b in pl.batches] == [40] and fake_accelerator == []
+
+
+def test_fitter_never_cuts_below_its_floor(tmp_path, fake_accelerator, monkeypatch):
+    monkeypatch.setattr(FakeDevice, "memory_stats", lambda self: {"bytes_limit": 0.3e9, "bytes_in_use": 0.2e9})
+    sc, raw, src = _scenario(tmp_path, 600)
+    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    assert {b.size for b in pl.batches} == {runner.MIN_FITTED_ROLLOUTS}
