@@ -34,15 +34,38 @@ def test_reference_agrees_with_mjx_within_the_monte_carlo_interval(both):
             assert abs(b.mean() - a.mean()) <= half, (values, m, a, b)
 
 
+# Per rollout, the two engines fly the same noise streams through the same
+# sensor, estimator and control code; what differs is MuJoCo C vs MJX
+# (float64 / float32) and OpenCV's renderer and LK vs the JAX ones, and those
+# small differences grow where the loop is chaotic.  Measured largest
+# per-rollout relative difference over every metric (3 rollouts x 7 s):
+# indoor 0.8% (alt est rmse), outdoor calm 2.7% (pos est rmse), flow_only
+# 16% (vel est rmse, one rollout; rollpitch std 9%).  Bounds: about 3x that (indoor:
+# 2%, the tolerance this test had on the indoor altitude metrics).
+REL_TOL = {"indoor": 0.02, "outdoor_calm": 0.08, "flow_only": 0.5}
+
+
 def test_reference_rollouts_fly_the_same_flights(both):
-    """Same sensor noise streams and the same code: in still air (the indoor
-    case) the per-rollout height errors match to 2%.  (In turbulence the
-    small physics and flow differences grow, and only the means agree.)"""
+    """Paired by rollout, every metric: (1) the engines agree within REL_TOL of
+    the value; (2) the paired difference is far smaller than the spread
+    between rollouts (mean |ref - mjx| under half the MJX rollouts' sd;
+    measured at most 0.25, on the outdoor alt est rmse), so each reference
+    rollout is the same flight as its MJX twin, not just a draw from the same
+    distribution (independent flights would differ by about 1.4 sd)."""
     mjx, ref = both["mjx"], both["reference"]
-    for a, b in zip(mjx.rows, ref.rows):
-        if a["cond.case"] == "indoor":
-            assert b["alt_est_rmse_m"] == pytest.approx(a["alt_est_rmse_m"], rel=0.02)
-            assert b["alt_std_m"] == pytest.approx(a["alt_std_m"], rel=0.02)
+    for ci, values in enumerate(mjx.conditions):
+        case = values["case"]
+        a_rows = [r for r in mjx.rows if r["condition"] == ci]
+        b_rows = [r for r in ref.rows if r["condition"] == ci]
+        assert [r["rollout"] for r in a_rows] == [r["rollout"] for r in b_rows]
+        for m in METRICS:
+            a = np.array([r[m] for r in a_rows])
+            b = np.array([r[m] for r in b_rows])
+            d = np.abs(b - a)
+            print(f"{case}: {m}: max rel diff {np.max(d / np.abs(a)):.3g}, mean |d| / sd {d.mean() / max(a.std(ddof=1), 1e-12):.2f}")
+            assert np.all(d <= REL_TOL[case] * np.abs(a) + 1e-9), (case, m, a, b)
+            if a.std(ddof=1) > 1e-6 * np.abs(a).mean():
+                assert d.mean() < 0.5 * a.std(ddof=1), (case, m, a, b)
 
 
 def test_opencv_frame_matches_the_jax_frame():
