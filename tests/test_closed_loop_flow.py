@@ -28,17 +28,20 @@ set = {{ "floor.texture" = "gravel" }}
 [[design.cases]]
 name = "white"
 set = {{ "floor.texture" = "white" }}
+[[design.cases]]
+name = "gravel_paper"
+set = {{ "floor.texture" = "gravel", "estimator.variant" = "paper" }}
 '''
 
 
 def fly(path, body):
-    """Run a scenario text; (summary per case, rows per case)."""
+    """Run a scenario text; (summary per case, rows per case, the RunResult)."""
     path.write_text(body)
     sc, raw = config.load(path)
     res = runner.run(sc, raw, str(path))
     per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
     rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
-    return per, rows
+    return per, rows, res
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +50,7 @@ def flights(tmp_path_factory):
 
 
 def test_flow_closes_the_loop_over_texture(flights):
-    per, rows = flights
+    per, rows, _ = flights
     s = per["gravel"]
     assert s["n_failed"] == 0
     assert s["avg_pos_err_m"] < 0.15 and s["max_pos_err_m"] < 0.4
@@ -59,7 +62,7 @@ def test_flow_closes_the_loop_over_texture(flights):
 
 
 def test_blank_floor_degrades_without_nan_and_reports_it(flights):
-    per, rows = flights
+    per, rows, _ = flights
     for r in rows["white"]:
         assert r["flow_quality_mean"] < 0.05           # nothing to track
         metrics = [r[k] for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "vel_est_rmse_mps")]
@@ -67,12 +70,12 @@ def test_blank_floor_degrades_without_nan_and_reports_it(flights):
             assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
         else:
             assert all(math.isfinite(m) for m in metrics)
-        assert math.isfinite(r["final_pos_err_m"]) and math.isfinite(r["drift_mps"])
+        assert math.isfinite(r["final_pos_err_m"]) and math.isfinite(r["final_offset_rate_mps"])
     # Without flow the velocity is taken as zero and the vehicle drifts on
     # its attitude-estimate error; the drift is reported (and a 10 m excursion
     # is flagged as a flyaway, not averaged in).
-    drift_white = np.mean([r["drift_mps"] for r in rows["white"]])
-    drift_gravel = np.mean([r["drift_mps"] for r in rows["gravel"]])
+    drift_white = np.mean([r["final_offset_rate_mps"] for r in rows["white"]])
+    drift_gravel = np.mean([r["final_offset_rate_mps"] for r in rows["gravel"]])
     assert drift_white > 5 * drift_gravel
 
 
@@ -86,12 +89,17 @@ set = { "estimator.variant" = "ekf" }
 name = "flow_only"
 set = { "estimator.variant" = "flow_only" }
 [[design.cases]]
-name = "paper_blind"
-set = { "estimator.variant" = "paper", "camera.blackout" = true, "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
-[[design.cases]]
 name = "ekf_blind"
 set = { "estimator.variant" = "ekf", "camera.blackout" = true, "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
-'''
+[[design.cases]]
+name = "paper_outage"
+set = { "estimator.variant" = "paper", "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
+[[design.cases]]
+name = "ekf_outage"
+set = { "estimator.variant" = "ekf", "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
+''' + "".join(f'[[design.cases]]\nname = "{v}"\nset = {{ "estimator.variant" = "{v}" }}\n'
+                for v in ("paper_gyro", "paper_no_flow_kf", "flow_only_sonar_scale", "flow_only_sonar_hold",
+                          "flow_only_no_divergence"))
 
 
 @pytest.fixture(scope="module")
@@ -100,71 +108,174 @@ def variants(tmp_path_factory):
 
 
 def test_variants_fly_in_one_run_without_nan(variants):
-    per, rows = variants
+    per, rows, _ = variants
     for name, rs in rows.items():
-        assert {r["estimator"] for r in rs} == {name.replace("_blind", "")}
+        assert {r["estimator"] for r in rs} == {name.replace("_blind", "").replace("_outage", "")}
         for r in rs:
             assert r["failed"] or all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "vel_est_rmse_mps"))
             assert 0.0 <= r["flow_quality_mean"] <= 1.0 and 0.0 <= r["camera_on_frac"] <= 1.0
+    for name in ("paper", "ekf", "flow_only", "ekf_outage", "paper_gyro", "paper_no_flow_kf",
+                 "flow_only_sonar_scale", "flow_only_sonar_hold", "flow_only_no_divergence"):
+        assert per[name]["n_failed"] == 0, (name, per[name]["failure_causes"])
+
+
+def _paired(rows, a, b, key):
+    """Per-rollout values of `key` for cases a and b, paired by rollout (the
+    cases share their noise group, so rollout r is the same flight)."""
+    ra, rb = sorted(rows[a], key=lambda r: r["rollout"]), sorted(rows[b], key=lambda r: r["rollout"])
+    assert [r["noise_group"] for r in ra] == [r["noise_group"] for r in rb]
+    return np.array([r[key] for r in ra]), np.array([r[key] for r in rb])
 
 
 def test_blacked_out_camera_and_silent_sonar_degrade_without_nan(variants):
     """Lens covered for the whole flight and no echo for 3 s of the hold:
     quality is zero, the flow chains take no velocity; the rollouts either fly
-    on (finite metrics) or are flagged with a cause, never NaN.  Through the
-    outage the EKF propagates height on the accelerometer and holds it.  The
-    seed's constant-velocity sonar filter cannot: its velocity estimate stays
-    at its last value, the altitude loop's velocity integrator winds up, and
-    the vehicle leaves its height (measured: up to 1.5 m in 3 s, README
-    "Findings"); the metrics report that as alt_std_m, and the filter
-    re-locks on the first echoes after the outage."""
-    per, rows = variants
-    held = 0
-    for name in ("paper_blind", "ekf_blind"):
-        for r in rows[name]:
-            assert r["flow_quality_mean"] == 0.0
-            assert math.isfinite(r["final_pos_err_m"]) and math.isfinite(r["drift_mps"])
-            if r["failed"]:
-                assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
-                continue
-            assert r["sonar_valid_frac"] < 0.8             # the 3 s outage happened
-            assert all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "alt_est_rmse_m"))
-            if name == "ekf_blind":
-                assert r["alt_std_m"] < 0.02
-                held += 1
-    assert held >= 1
+    on (finite metrics) or are flagged with a cause, never NaN (with no flow
+    the EKF's velocity is dead-reckoned on the accelerometer and most rollouts
+    leave 10 m: measured 2 of 3 flag a flyaway)."""
+    per, rows, _ = variants
+    for r in rows["ekf_blind"]:
+        assert r["flow_quality_mean"] == 0.0
+        assert math.isfinite(r["final_pos_err_m"])
+        if r["failed"]:
+            assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
+            assert r["final_pos_err_m"] >= 10.0
+            continue
+        assert all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "alt_est_rmse_m"))
+
+
+def test_sonar_outage_the_ekf_holds_and_the_seed_filter_does_not(variants):
+    """A 3 s sonar outage in the hold (6 to 9 s), camera working.  The EKF
+    propagates height on the accelerometer and keeps flying on every rollout.
+    The seed's constant-velocity filter predicts at its last velocity, the
+    altitude loop's velocity integrator winds up against an estimate that
+    does not move, and the vehicle leaves its height (README "Findings";
+    on these flights it sinks into the floor).  Paired on the same flights.
+    Measured: EKF alt std 0.062, 0.058, 0.047 m (no outage: 0.0039 to
+    0.0042 m; with the camera on, flow updates move the unranged height
+    through its 1/h scale: alt est rmse 0.04 to 0.08 m), bound mean + 4 sd
+    = 0.09 m; the seed filter: all 3 hit the floor, 2.1 to 2.6 s into the
+    outage."""
+    per, rows, _ = variants
+    ekf = sorted(rows["ekf_outage"], key=lambda r: r["rollout"])
+    paper = sorted(rows["paper_outage"], key=lambda r: r["rollout"])
+    for e, p in zip(ekf, paper):
+        assert e["sonar_valid_frac"] < 0.8 and p["sonar_valid_frac"] < 0.8    # the 3 s outage happened
+        assert not e["failed"] and e["alt_std_m"] < 0.09
+        assert (p["failed"] and p["failure_cause"] == "hit_floor") or p["alt_std_m"] > 5 * e["alt_std_m"]
 
 
 def test_ekf_estimates_velocity_better_than_the_seed_chain(variants):
-    per, _ = variants
+    """Paired by rollout (the same flights): the EKF's velocity error is well
+    under the seed chain's on every rollout.  Measured ratios 0.36, 0.13, 0.45
+    (README, 64 x 30 s on an H100: 0.0129 / 0.0232 = 0.56); bound 0.7."""
+    per, rows, _ = variants
     assert per["ekf"]["n_failed"] == 0 and per["paper"]["n_failed"] == 0
-    assert per["ekf"]["vel_est_rmse_mps"] < per["paper"]["vel_est_rmse_mps"]
+    ekf, paper = _paired(rows, "ekf", "paper", "vel_est_rmse_mps")
+    print("vel est rmse ekf / paper per rollout:", np.round(ekf / paper, 3))
+    assert np.all(ekf < 0.7 * paper)
 
 
 def test_flow_only_holds_height_on_the_barometer_worse_than_on_sonar(variants):
     """The seed's baseline row: without the sonar, the height (barometer,
     MS5611 noise and an assumed drift) wanders by ~0.1 m instead of ~mm."""
-    per, rows = variants
-    ok = [r for r in rows["flow_only"] if not r["failed"]]
-    assert ok, "every flow_only rollout failed"
-    assert np.mean([r["alt_std_m"] for r in ok]) > 10 * per["paper"]["alt_std_m"]
-    assert np.mean([r["alt_est_rmse_m"] for r in ok]) > 10 * per["paper"]["alt_est_rmse_m"]
+    per, rows, _ = variants
+    fo, pa = _paired(rows, "flow_only", "paper", "alt_std_m")
+    assert np.all(fo > 10 * pa)          # measured 0.077 to 0.137 m against 0.0042 to 0.0044 m
+    fo, pa = _paired(rows, "flow_only", "paper", "alt_est_rmse_m")
+    assert np.all(fo > 10 * pa)          # measured 0.20 to 0.41 m against 0.0022 to 0.0029 m
 
 
-def test_run_reports_the_factor_between_variants(tmp_path, root):
-    """`harness run` on a design over variants prints each variant's factor to
-    `paper` (here on 3 short rollouts: the plumbing, not the figure)."""
+def test_gyro_compensation_steadies_the_attitude_and_the_velocity(variants):
+    """paper_gyro (integrated gyro x focal length, as PX4) against the seed's
+    crossed formula on the same flights: roll/pitch std and velocity error
+    both fall.  Measured ratios per rollout: roll/pitch std 0.19, 0.17, 0.22;
+    velocity error 0.32, 0.12, 0.40 (README, RotorS bias, 64 x 30 s:
+    0.14 / 1.60 deg).  Bounds 0.5 and 0.7."""
+    per, rows, _ = variants
+    g, p = _paired(rows, "paper_gyro", "paper", "rollpitch_std_deg")
+    assert np.all(g < 0.5 * p)
+    g, p = _paired(rows, "paper_gyro", "paper", "vel_est_rmse_mps")
+    assert np.all(g < 0.7 * p)
+
+
+def test_without_the_flow_kalman_filter_the_attitude_is_steadier(variants):
+    """paper_no_flow_kf: the flow Kalman filter's lag works against the
+    instantaneous rotation compensation, so removing it lowers roll/pitch
+    std on every flight (README "Findings").  Measured ratios 0.89, 0.91,
+    0.91 on these flights; bound 0.97 (the filter is really switched off:
+    the ratio would be 1 otherwise)."""
+    per, rows, _ = variants
+    a, b = _paired(rows, "paper_no_flow_kf", "paper", "rollpitch_std_deg")
+    assert np.all(a < 0.97 * b)
+
+
+def test_flow_only_variants_take_the_height_each_names(variants):
+    """Each flow_only ablation swaps one height: the hold on sonar gives the
+    paper's mm-level altitude std on the same flights; the hold on the
+    barometer (flow_only, _sonar_scale, _no_divergence) gives flow_only's
+    0.1 m.  Measured: sonar hold alt std equal to paper's within 3%
+    (0.0044 / 0.0042 / 0.0044 m), baro holds within 0.1% of flow_only's.
+    The two ablations that keep the baro hold still fly different horizontal
+    estimates from flow_only (measured velocity-error differences 0.0017 to
+    0.0077 m/s per rollout)."""
+    per, rows, _ = variants
+    sh, pa = _paired(rows, "flow_only_sonar_hold", "paper", "alt_std_m")
+    np.testing.assert_allclose(sh, pa, rtol=0.1)
+    fo = _paired(rows, "flow_only", "paper", "alt_std_m")[0]
+    assert np.all(sh < 0.1 * fo)
+    for name in ("flow_only_sonar_scale", "flow_only_no_divergence"):
+        a, b = _paired(rows, name, "flow_only", "alt_std_m")
+        np.testing.assert_allclose(a, b, rtol=0.02)
+        a, b = _paired(rows, name, "flow_only", "vel_est_rmse_mps")
+        assert np.all(np.abs(a - b) > 0.0008), name
+
+
+def _factor(rows_a, rows_ref, metric="avg_pos_err_m"):
+    """The paired ratio of means, from the rows (failed rollouts excluded)."""
+    ok = lambda rs: [r[metric] for r in rs if not r["failed"]]
+    return float(np.mean(ok(rows_a)) / np.mean(ok(rows_ref)))
+
+
+def test_variant_factors_are_the_ratio_of_the_paired_means(variants):
+    """stats.variant_factors against the ratio recomputed from the rows: the
+    factor of each variant to paper on the same flights, paired, with a
+    bootstrap interval around it; none where the reference rollouts all
+    failed (the outage cases' own noise group)."""
+    from reports import stats
+    per, rows, res = variants
+    fs = stats.variant_factors(res.rows, res.conditions)
+    by = {(f["variant"], bool(f["condition"])): f for f in fs}
+    for name in ("ekf", "flow_only", "paper_gyro", "paper_no_flow_kf", "flow_only_sonar_hold"):
+        f = by[(name, False)]
+        assert f["reference"] == "paper" and f["paired"] and f["n"] == [3, 3]
+        assert f["factor"] == pytest.approx(_factor(rows[name], rows["paper"]), rel=1e-12)
+        lo, hi = f["ci95"]
+        assert lo <= f["factor"] <= hi and hi > lo
+    # where every reference rollout failed there is no factor, and the failures are counted
+    f = by[("ekf", True)]
+    assert f["factor"] is None and f["failed"] == [sum(r["failed"] for r in rows["ekf_outage"]), 3]
+
+
+def test_run_reports_the_factor_between_variants(tmp_path, flights, root):
+    """`harness run --json` (the console script, another process) on the
+    flights scenario prints paper_corrected's factor to paper on gravel,
+    equal to the one recomputed from this process's rows of the same
+    flights (so the subprocess also flew them bit for bit)."""
     import json
     import subprocess
     import sys
-    p = tmp_path / "v.toml"
-    p.write_text(VARIANTS_BODY.replace("rollouts = 2", "rollouts = 3"))
-    r = subprocess.run([sys.executable, "-m", "harness", "run", str(p), "--json"], capture_output=True, text=True,
-                       cwd=root, timeout=900)
+    from pathlib import Path
+    per, rows, _ = flights
+    p = tmp_path / "t.toml"
+    p.write_text(BODY)
+    exe = Path(sys.executable).with_name("harness")
+    r = subprocess.run([str(exe), "run", str(p), "--json"], capture_output=True, text=True, cwd=root, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
-    names = {f["variant"]: f for f in out["variant_factors"]}
-    assert set(names) == {"ekf", "flow_only"}
-    for f in names.values():
-        assert f["reference"] == "paper" and f["n"] == [3, 3]
-        assert f["factor"] is None or (f["factor"] > 0 and (f["ci95"] is None or f["ci95"][0] <= f["factor"] <= f["ci95"][1]))
+    fs = [f for f in out["variant_factors"] if f["variant"] == "paper_corrected"]
+    assert len(fs) == 1
+    f = fs[0]
+    assert f["reference"] == "paper" and f["n"] == [2, 2] and f["paired"]
+    assert f["factor"] == _factor(rows["gravel"], rows["gravel_paper"])
+    assert f["ci95"][0] <= f["factor"] <= f["ci95"][1]
