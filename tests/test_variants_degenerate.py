@@ -35,10 +35,10 @@ def stream(rng):
         flow_valid=jnp.asarray(k % 5 == 1))
 
 
-@pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_no_nan_without_flow_and_without_sonar(variant):
-    p = P.est.replace(variant=pipeline.variant_code(variant))
-    m = stream(np.random.default_rng(0))
+@jax.jit
+def _fly(m, p):
+    """The estimator over the stream; the variant is data (p.variant), so
+    every variant runs this one compiled program."""
     m0 = jax.tree_util.tree_map(lambda x: x[0], m)
     s0 = pipeline.init(m0, jnp.float32(1.0), jnp.zeros(2, jnp.float32), p)
 
@@ -46,7 +46,13 @@ def test_no_nan_without_flow_and_without_sonar(variant):
         s, e = pipeline.step(s, mk, p)
         return s, e
 
-    _, est = jax.jit(lambda s, m: jax.lax.scan(body, s, m))(s0, m)
+    return jax.lax.scan(body, s0, m)[1]
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_no_nan_without_flow_and_without_sonar(variant):
+    p = P.est.replace(variant=jax.tree_util.tree_map(jnp.asarray, pipeline.variant_code(variant)))
+    est = _fly(stream(np.random.default_rng(0)), p)
     for name, x in vars(est).items():
         assert np.all(np.isfinite(np.asarray(x))), (variant, name)
     if VARIANTS[variant].horizontal == "flow":
