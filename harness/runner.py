@@ -146,6 +146,7 @@ def _cut(units: list[list[tuple[int, int]]], sizes: list[int]) -> list[Batch]:
 
 
 MIN_FITTED_ROLLOUTS = 64      # the fitter never cuts a group's batches below this
+MAX_FIT_TRIES = 4             # compiles per group at most while fitting
 
 
 def _memory_budget() -> float | None:
@@ -161,23 +162,36 @@ def _memory_budget() -> float | None:
 def _fit_batches(pl: Plan, units: list[list[tuple[int, int]]], sizes: list[int]) -> None:
     """On an accelerator, compile each group's first batch at its planned size
     (the executable that batch will run, kept for it) and read XLA's memory
-    analysis; a group whose batch needs more than the budget is cut again, at
-    the size that the measured bytes per rollout allow (never below
-    MIN_FITTED_ROLLOUTS).  So a batch that fits compiles once; one that does
-    not compiles at its fitted size in run_batch.  CPU: nothing to do."""
+    analysis.  A group whose batch needs more than the budget is cut again
+    and the cut size is measured too (its executable is again the one kept):
+    first at the size the bytes per rollout measured so far allow, then, if
+    that still does not fit (memory has a part that does not grow with the
+    batch: the replicated texture bank, constants), at the size the line
+    through the last two measurements allows; never below
+    MIN_FITTED_ROLLOUTS.  So a batch that fits compiles once, one that does
+    not compiles at each size tried.  CPU: nothing to do."""
     budget = _memory_budget()
     if budget is None:
         return
+    ndev = jax.local_device_count()
     for g in range(len(units)):
-        if sizes[g] <= MIN_FITTED_ROLLOUTS:
-            continue
-        b = next(bb for bb in pl.batches if bb.group == g)
-        eng, p, bank, idx, *_ = _inputs(pl, b)
-        mem = _executable(eng, b.size, p, bank, idx).memory_analysis()
-        need = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
-        if need > budget:
-            per = need / b.size
-            sizes[g] = _round_to_devices(int(max(MIN_FITTED_ROLLOUTS, min(sizes[g], budget // max(per, 1.0)))))
+        measured: list[tuple[int, float]] = []
+        while sizes[g] > MIN_FITTED_ROLLOUTS and len(measured) < MAX_FIT_TRIES:
+            b = next(bb for bb in pl.batches if bb.group == g)
+            eng, p, bank, idx, *_ = _inputs(pl, b)
+            mem = _executable(eng, b.size, p, bank, idx).memory_analysis()
+            need = float(mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
+            measured.append((b.size, need))
+            if need <= budget:
+                break
+            fit = budget / (need / b.size)                    # bytes per rollout as measured here
+            if len(measured) >= 2:                             # the line through the last two
+                (s1, m1), (s2, m2) = measured[-2:]
+                slope = (m1 - m2) / (s1 - s2)
+                if slope > 0:
+                    fit = (budget - (m2 - slope * s2)) / slope
+            new = max(MIN_FITTED_ROLLOUTS, min(b.size - ndev, int(fit) // ndev * ndev))
+            sizes[g] = new
             pl.batches = _cut(units, sizes)
 
 

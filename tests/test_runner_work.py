@@ -49,3 +49,28 @@ def test_the_texture_bank_is_made_once_per_group(monkeypatch):
     np.testing.assert_array_equal(np.asarray(runner._batch_inputs(again, again.batches[0], True)[1]),
                                   np.asarray(banks[0]))
     assert made == [3, 3]
+
+
+def test_a_cut_batch_is_measured_again_so_a_fixed_memory_part_still_fits(monkeypatch):
+    """Memory with a part that does not grow with the batch (texture bank,
+    constants): the size scaled from one measurement overshoots, so the
+    fitter measures the cut size too and fits the line through the two; the
+    batch it keeps fits the budget, and its executable is the last measured."""
+    import types
+    fixed, per, budget = 50e6, 2e6, 600e6
+    compiled = []
+
+    def executable(eng, size, p, bank, idx):
+        compiled.append(size)
+        mem = types.SimpleNamespace(temp_size_in_bytes=fixed + per * size, argument_size_in_bytes=0,
+                                    output_size_in_bytes=0)
+        return types.SimpleNamespace(memory_analysis=lambda: mem)
+
+    monkeypatch.setattr(runner, "_executable", executable)
+    monkeypatch.setattr(runner, "_memory_budget", lambda: budget)
+    sc, raw = config.load(SMOKE, ["rollouts=1200", "sim.duration_s=1.5", "flight.hold_start_s=1.0"])
+    pl = runner.plan(sc, raw, "smoke", batch_rollouts=4096)
+    size = pl.batches[0].size
+    assert compiled == [1200, 293, 275] and {b.size for b in pl.batches} == {275}
+    assert fixed + per * size <= budget < fixed + per * (size + 1)
+    assert sum(b.n_rollouts for b in pl.batches) == 1200
