@@ -298,3 +298,22 @@ def test_the_committed_baseline_records_commit_reason_tolerance_and_matches_the_
     largest = max(m["max_abs_delta"] for m in p["measured"]
                   if True) if not p["own"] else max(p["divergence"][c] for c in p["divergence"] if c not in p["own"])
     assert p["tolerance"] == pytest.approx(p["multiple"] * largest, rel=1e-9) and 0 < p["tolerance"] < 0.05
+
+
+def test_on_the_committed_baseline_a_change_twice_the_tolerance_fails_paired_and_passes_statistical(root):
+    """The shipped baseline's own rollouts (19 x 6): its rows pass every
+    check; every metric of a steady condition worse by twice the paired
+    tolerance fails the paired check there and only there, while the
+    statistical bound (mean + ~4.5 sd at n = 6) lets all of it pass."""
+    doc = json.loads((root / "tests" / "baselines" / "regression.json").read_text())
+    cs = [c["values"] for c in doc["conditions"]]
+    base_rows = [{"condition": ci, "noise_group": c["noise_group"], **r}
+                 for ci, c in enumerate(doc["conditions"]) for r in c["rollouts"]]
+    same = regression.compare(doc, base_rows, cs, platform=doc["platform"], scenario=doc["scenario"])
+    assert same.ok and same.exact == "identical" and same.paired == "pass"
+    k = 1 + 2 * doc["paired"]["tolerance"]
+    worse = [dict(r, **{m: r[m] * k for m in regression.GATED if r[m] is not None}) if doc["conditions"][r["condition"]]["name"] == "paper"
+             else r for r in base_rows]
+    cmp = regression.compare(doc, worse, cs, platform={}, scenario=doc["scenario"])
+    assert bad(cmp) == sorted(("paper", m) for m in regression.GATED)
+    assert bad(cmp, "statistical") == [] and cmp.failed_checks == ["paired"]
