@@ -83,19 +83,46 @@ def cases(tmp_path_factory):
     return sc, raw, p, res, by_name
 
 
+# `harness run scenarios/hover.toml` measured on the 2-core CI machine
+# (2026-12-16, runner.run in-process, the same flights): each summary figure
+# and its standard error over the 64 rollouts (half the summary's 95%
+# interval / 2.0; for the averages also sd / sqrt(64) of the per-rollout
+# values: avg pos err sd 0.0068 m, alt mean sd 0.00012 m).  The test asks
+# for each figure within 4 standard errors of the measured one (a Monte Carlo
+# margin: another noise draw of the same model passes; a broken loop, metric
+# or sensor model moves a figure by far more).
+HOVER = {
+    "avg_pos_err_m": (0.01585, 0.00083),
+    "alt_std_m": (0.001344, 0.0000128),        # pooled within-flight std
+    "rollpitch_std_deg": (0.0931, 0.0011),     # pooled
+    "alt_mean_m": (1.001055, 0.0000140),
+    "vel_est_rmse_mps": (0.02826, 0.0000357),  # the oracle sensor's 0.02 m/s per axis, held between samples
+    "alt_est_rmse_m": (0.002687, 0.0000106),
+}
+# The worst rollout's maximum (0.0451 m measured) is an extreme of 64: per
+# rollout the maximum is 0.0284 m mean, 0.0085 m sd.  Bound: above the mean
+# rollout's maximum, below the mean + 4 sd.
+MAX_POS_ERR = (0.0284, 0.0085)
+
+
 def test_hover_scenario_meets_done_when(root):
-    """`harness run scenarios/hover.toml`: 64 rollouts x 30 s, oracle horizontal
-    velocity, sonar altitude hold, still air, flat floor."""
-    r = subprocess.run([sys.executable, "-m", "harness", "run", "scenarios/hover.toml", "--json"],
+    """`harness run scenarios/hover.toml` (the console script): 64 rollouts x
+    30 s, oracle horizontal velocity, sonar altitude hold, still air, flat
+    floor.  Against the seed's indoor row (avg < 0.1 m, max < 0.3 m, alt std
+    < 0.03 m, roll/pitch std < 1 deg) the hold is far inside; the bounds here
+    are the measured figures with their Monte Carlo margin."""
+    from pathlib import Path
+    exe = Path(sys.executable).with_name("harness")
+    r = subprocess.run([str(exe), "run", "scenarios/hover.toml", "--json"],
                        capture_output=True, text=True, cwd=root, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
     assert out["n_rollouts"] == 64 and out["n_failed"] == 0
-    for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg"):
-        assert math.isfinite(out[k])
-    assert out["alt_std_m"] < 0.03
-    assert out["rollpitch_std_deg"] < 1.0
-    assert abs(out["alt_mean_m"] - 1.0) < 0.01
+    for k, (value, se) in HOVER.items():
+        assert abs(out[k] - value) < 4 * se, (k, out[k], value, se)
+    mean, sd = MAX_POS_ERR
+    assert mean < out["max_pos_err_m"] < mean + 4 * sd
+    assert abs(out["max_pos_err_m_mean"] - mean) < 4 * sd / math.sqrt(64)
 
 
 def test_no_failures_and_baseline_holds(cases):
@@ -106,23 +133,90 @@ def test_no_failures_and_baseline_holds(cases):
     assert s["alt_std_m"] < 0.03 and s["rollpitch_std_deg"] < 1.0
 
 
-def test_same_seed_same_numbers(cases):
-    sc, raw, p, res, _ = cases
-    again = runner.run(sc, raw, str(p))
-    for a, b in zip(res.rows, again.rows):
-        assert a == b or all((a[k] == b[k]) or (a[k] != a[k] and b[k] != b[k]) for k in a)
+SMALL = BASE.replace("rollouts = 8", "rollouts = 3") + """
+[output]
+trace_rollouts = [0, 1, 2]
+[[design.cases]]
+name = "baseline"
+[[design.cases]]
+name = "heavy"
+set = { "vehicle.mass_kg" = 1.8 }
+[[design.cases]]
+name = "light"
+set = { "vehicle.mass_kg" = 1.1 }
+"""
+
+ROWS_SCRIPT = """
+import json, sys
+import jax
+jax.config.update("jax_numpy_dtype_promotion", "strict")   # as tests/conftest.py: the same compile-cache key
+from harness import config, runner
+sc, raw = config.load(sys.argv[1])
+rows = runner.run(sc, raw, sys.argv[1]).rows
+json.dump(rows, sys.stdout, default=lambda o: o.item())
+"""
 
 
-def test_a_rollout_does_not_depend_on_its_batch(cases, tmp_path):
-    _, _, _, res, by = cases
-    p = scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 3") + '[[design.cases]]\nname = "baseline"\n')
+def _canon(rows):
+    """Rows as JSON values (numpy scalars to Python), NaN made comparable."""
+    rows = json.loads(json.dumps(rows, default=lambda o: o.item()))
+    return [{k: ("NaN" if isinstance(v, float) and v != v else v) for k, v in r.items()} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """3 rollouts of the baseline (a batch of another size than `cases`) and
+    of two other airframe masses, traced."""
+    p = scenario(tmp_path_factory.mktemp("small"), SMALL)
     sc, raw = config.load(p)
-    small = runner.run(sc, raw, str(p))
+    return sc, p, runner.run(sc, raw, str(p))
+
+
+def test_same_seed_same_numbers_in_another_process(small, root):
+    """The same scenario flown again by a separate Python process (its own
+    hash seed, its own JAX runtime) gives the same rows, bit for bit."""
+    import os
+    sc, p, res = small
+    env = dict(os.environ, PYTHONHASHSEED="12345")
+    r = subprocess.run([sys.executable, "-c", ROWS_SCRIPT, str(p)], capture_output=True, text=True, cwd=root,
+                       timeout=900, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    mine, theirs = _canon(res.rows), _canon(json.loads(r.stdout))
+    assert len(mine) == len(theirs) == 9
+    for a, b in zip(mine, theirs):
+        assert a == b
+    # and not trivially: the rollouts are different flights
+    assert len({r["avg_pos_err_m"] for r in mine}) == len(mine)
+
+
+def test_per_rollout_airframe_mass_reaches_the_physics(small):
+    """Three airframe masses in one batch, the controller believing the
+    nominal 1.4 kg: in the hold each rollout's rotors carry its own weight
+    (MuJoCo's activations, the traced thrust), so vehicle.mass_kg reached
+    MJX per rollout.  Ground effect adds 0.095% lift at the rotors' 1.03 m
+    (Cheeseman-Bennett, R / 4z = 0.031), so thrust / (m g) = 1 / 1.00095.
+    Measured 0.9988 to 0.9992 over the 9 rollouts (a wrong mass would give
+    the mass ratio, 0.78 or 1.27); bound +-0.0005."""
+    sc, _, res = small
+    g = 9.81
+    for ci, values in enumerate(res.conditions):
+        m = {"baseline": 1.4, "heavy": 1.8, "light": 1.1}[values["case"]]
+        for r in range(3):
+            tr = res.traces[(ci, r)]
+            hold = tr["t_s"] >= sc.flight.hold_start_s
+            thrust = tr["thrust_n"][hold].sum(-1).mean()
+            assert thrust / (m * g) == pytest.approx(1 / 1.00095, abs=0.0005), (values["case"], r, thrust)
+
+
+def test_a_rollout_does_not_depend_on_its_batch(cases, small):
+    _, _, _, _, by = cases
+    _, _, res = small
+    base = [r for r in res.rows if res.conditions[r["condition"]]["case"] == "baseline"]
     # Keys are per rollout, so the flight is the same; XLA vectorises a batch
-    # of 3 differently from one of 64, so float32 round-off differs (measured
+    # of 9 differently from one of 88, so float32 round-off differs (measured
     # ~1e-4 relative on the hold metrics).  A batch-dependent key would change
     # these by tens of percent.
-    for a, b in zip(small.rows, by["baseline"][0][:3]):
+    for a, b in zip(base, by["baseline"][0][:3]):
         for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "alt_est_rmse_m"):
             assert a[k] == pytest.approx(b[k], rel=2e-3), k
 
