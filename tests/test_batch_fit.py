@@ -3,7 +3,9 @@ without an accelerator: a device that reports a memory limit, and compiled
 executables whose memory analysis grows with the batch as XLA's does (a fixed
 part plus bytes per rollout).  The fitted batches must fit the budget, be as
 large as the measured bytes per rollout allow, cover every rollout once, and
-leave a group that fits alone."""
+leave a group that fits alone.  (This test's first form found that a
+fixed memory part made the fitted batch overshoot the budget; the fitter
+now measures the cut size too.)"""
 import types
 
 import jax
@@ -67,23 +69,19 @@ def _fit_1200(tmp_path):
 
 
 def test_fitter_cuts_a_group_to_what_the_budget_allows(tmp_path, fake_accelerator):
+    """1200 rollouts need 2.45 GB against a 600 MB budget.  With memory
+    50 MB + 2 MB per rollout the largest batch that fits is 275: the fitter
+    must land there (it measures each size it tries, so a fixed memory part
+    cannot make the kept batch overshoot), in one compiled shape, and the
+    batches must cover every rollout once."""
     pl, size, budget = _fit_1200(tmp_path)
     assert fake_accelerator[0] == 1200                       # measured at the planned size first
-    # the size the bytes per rollout measured at 1200 allow (2.04 MB: 293 rollouts)
-    per = (FIXED_B + PER_ROLLOUT_B * 1200) / 1200
-    assert size == int(budget // per) == 293
+    assert fake_accelerator[-1] == size                      # and the size it keeps was measured too
+    assert FIXED_B + PER_ROLLOUT_B * size <= budget          # the kept batch fits
+    assert size == int((budget - FIXED_B) // PER_ROLLOUT_B) == 275   # and is the largest that does
     units = [(s.cond, r) for b in pl.batches for s in b.slices for r in range(s.r0, s.r1)]
     assert sorted(units) == [(c, r) for c in range(2) for r in range(600)]
     assert max(b.n_rollouts for b in pl.batches) == size
-
-
-@pytest.mark.xfail(strict=True, reason="runner._fit_batches scales the bytes per rollout measured at the planned "
-                   "size, so an executable with a fixed part (the replicated texture bank, constants) gets a batch "
-                   "that needs more than the budget: here 636 MB for a 600 MB budget.  Fix: measure at two sizes, "
-                   "or re-check the fitted size's own memory analysis.")
-def test_the_fitted_batch_fits_the_budget(tmp_path, fake_accelerator):
-    pl, size, budget = _fit_1200(tmp_path)
-    assert FIXED_B + PER_ROLLOUT_B * size <= budget
 
 
 def test_a_group_that_fits_is_left_alone_and_small_groups_not_measured(tmp_path, fake_accelerator):
