@@ -415,7 +415,7 @@ def section(res: dict) -> str:
         L.append(f"**Memory.** Device limit {_fmt(mem['bytes_limit'] / 2**30)} GiB, peak in use "
                  f"{_fmt((mem['peak_bytes_in_use'] or 0) / 2**30)} GiB; XLA's memory analysis gives up to "
                  f"{_fmt(per / 2**20)} MiB per rollout, so the sweep's 60% budget fits about {_fmt(fit)} rollouts "
-                 "in one batch (harness/runner.py _fit_batch).\n")
+                 "in one batch (harness/runner.py _fit_batches).\n")
     return "\n".join(L)
 
 

@@ -23,6 +23,6 @@ for spec in sys.argv[1:]:
     sc, raw = config.load("scenarios/hover.toml", [f"estimator.variant={variant}", "floor.texture=gravel", *sets])
     rows = runner.run(sc, raw).rows
     s = summary.summarize(rows)
-    extra = {k: float(np.nanmean([r[k] for r in rows])) for k in ("camera_on_frac", "flow_quality_mean", "drift_mps")}
+    extra = {k: float(np.nanmean([r[k] for r in rows])) for k in ("camera_on_frac", "flow_quality_mean", "final_offset_rate_mps")}
     bad = [r["rollout"] for r in rows if r["failed"]]
     print(json.dumps({"variant": spec, "failed_rollouts": bad, "wall_s": round(time.time() - t0, 1), **{k: s.get(k) for k in keys}, **extra}), flush=True)
