@@ -163,3 +163,43 @@ def test_per_rollout_airframe_reaches_mjx():
     np.testing.assert_allclose(got, np.stack(expect), rtol=1e-5, atol=2e-6)
     # and the three really differ (mass and inertia change the accelerations)
     assert np.abs(got[0] - got[2]).max() > 1e-2
+
+
+def test_drag_wrench_matches_the_law_on_mujocos_own_rotor_velocities():
+    """The drag model through an independent route: a tilted, spinning,
+    moving vehicle in a gusty wind.  MuJoCo's C engine gives each rotor
+    site's world velocity (mj_objectVelocity: CG velocity plus omega x r, in
+    its own frames) and thrust axis (site_xmat); the stated law (airframe
+    drag -C |v_rel| v_rel at the CG, rotor drag -k w_i (v_rel_i in the rotor
+    plane), w_i = sqrt(T_i / c_T)) applied to those gives force and torque
+    about the CG that harness/vehicle.external_wrench must reproduce."""
+    import mujoco
+    m = vehicle.load_mjmodel(500)
+    d = mujoco.MjData(m)
+    rpy, vel, omega_b = (0.3, -0.2, 1.1), np.array([1.2, -0.7, 0.4]), np.array([2.0, -1.5, 3.0])
+    wind = np.array([3.0, 1.0, -0.5])
+    thrust = np.array([3.0, 4.0, 2.5, 3.5])
+    q = np.asarray(frames.euler_to_quat_wxyz(jnp.asarray(rpy, jnp.float32)), np.float64)
+    d.qpos[:] = [0.3, -0.4, 5.0, *(q / np.linalg.norm(q))]
+    d.qvel[:] = [*vel, *omega_b]
+    mujoco.mj_forward(m, d)
+    cd, k, ct = 0.055, 8.06428e-5, 1.105e-5
+    v_rel = vel - wind
+    force = -cd * np.linalg.norm(v_rel) * v_rel
+    torque = np.zeros(3)
+    cg = d.xipos[GEO.body_id]
+    for i, name in enumerate(vehicle.ROTOR_SITES):
+        sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)
+        v6 = np.zeros(6)
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, sid, v6, 0)   # [angular, linear], world axes
+        z = d.site_xmat[sid].reshape(3, 3)[:, 2]
+        vr = v6[3:] - wind
+        f = -k * np.sqrt(thrust[i] / ct) * (vr - (vr @ z) * z)
+        force += f
+        torque += np.cross(d.site_xpos[sid] - cg, f)
+    f, tau, _ = vehicle.external_wrench(jnp.asarray(d.qpos, jnp.float32), jnp.asarray(d.qvel, jnp.float32),
+                                        jnp.asarray(thrust, jnp.float32), jnp.asarray(wind, jnp.float32),
+                                        jnp.float32(0.0), vp(ground_effect=0.0), GEO, NO_BOXES, NO_PULSES)
+    np.testing.assert_allclose(np.asarray(f), force, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tau), torque, rtol=1e-4, atol=1e-6)
+    assert np.linalg.norm(torque) > 1e-3       # the rotation makes the rotors' drag differ: a real torque
