@@ -39,3 +39,31 @@ def test_layer_imports(pkg, forbidden):
     if pkg == "reports":   # the run directory's file formats only, never the engine
         assert not {m for m in mods if m.startswith("harness.") and m not in ("harness.rundir", "harness.config")}, \
             sorted(m for m in mods if m.startswith("harness."))
+
+
+# Inside harness/: the simulated world and the flight software it flies
+# (ARCHITECTURE.md "Layers") below the shell that plans, runs and stores it.
+WORLD = ("vehicle", "wind", "sensors", "camera", "textures", "metrics", "control", "sim")
+SHELL = ("config", "params", "runner", "reference", "sweep", "rundir", "ray_backend")
+
+
+def _harness_imports(path) -> set[str]:
+    """The harness modules a source file imports (any depth of the file)."""
+    import ast
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module == "harness":
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("harness."):
+            out.add(node.module.split(".")[1])
+        elif isinstance(node, ast.Import):
+            out |= {a.name.split(".")[1] for a in node.names if a.name.startswith("harness.")}
+    return out
+
+
+def test_the_simulated_world_imports_no_shell_module():
+    mods = {p.stem for p in (ROOT / "harness").glob("*.py")} - {"__init__", "__main__"}
+    assert mods == set(WORLD) | set(SHELL), "a new harness module: place it in WORLD or SHELL (ARCHITECTURE.md)"
+    for m in WORLD:
+        bad = _harness_imports(ROOT / "harness" / f"{m}.py") & set(SHELL)
+        assert not bad, f"harness/{m}.py imports the shell: {sorted(bad)}"
