@@ -1,5 +1,5 @@
 """The regression gate's checks (reports/regression.py) on synthetic rows with
-known spread, at the shipped sizes (19 conditions x 6 rollouts, 171 checks),
+known spread, at the shipped sizes (19 conditions x 4 rollouts, 171 checks),
 and the committed baseline's bookkeeping.  The gate's power on real
 perturbations flown at the shipped sizes is tests/gate_power/ (make
 regress-power)."""
@@ -15,7 +15,7 @@ from reports import regression
 
 PLAT = {"cpu": "x", "lock_sha256": "abc"}
 SCEN = {"name": "t", "resolved_sha256": "s1", "seed": 7}
-N_COND, N_ROLL = 19, 6          # the shipped regression scenario's size
+N_COND, N_ROLL = 19, 4          # the shipped regression scenario's size
 MEANS = list(np.geomspace(0.01, 1.0, N_COND))
 CONDS = [{"case": f"c{i}"} for i in range(N_COND)]
 PAIRED = {"tolerance": 0.01, "multiple": 10.0, "own": {}, "measured": []}
@@ -88,16 +88,16 @@ def test_paired_delta_is_the_mean_difference_over_pairs_normalised_by_the_baseli
     for r in now:
         if r["condition"] == 3:
             r["alt_std_m"] += 0.002 * (r["rollout"] + 1)        # mean +0.007
-    now[3 * N_ROLL + 5]["failed"] = True                         # rollout 5 leaves the pairs
+    now[3 * N_ROLL + N_ROLL - 1]["failed"] = True                # the last rollout leaves the pairs
     b = base_doc(b_rows)
     c = next(c for c in cmp_of(b, now).checks if c.condition == "c3" and c.metric == "alt_std_m")
     base_mean = np.mean([r["alt_std_m"] for r in b_rows if r["condition"] == 3])
-    assert c.paired == pytest.approx(np.mean([0.002 * k for k in range(1, 6)]) / base_mean, rel=1e-9)
+    assert c.paired == pytest.approx(np.mean([0.002 * k for k in range(1, N_ROLL)]) / base_mean, rel=1e-9)
     assert c.tolerance == PAIRED["tolerance"] and c.paired_verdict == "WORSE"
 
 
 def test_a_two_percent_worse_metric_fails_the_paired_check_where_it_moved_and_only_there():
-    """At the shipped sizes the statistical bound lets a mean rise by ~4.5
+    """At the shipped sizes the statistical bound lets a mean rise by ~11
     sd; the paired check catches 2% on the same flights, in one metric of
     one condition, and nothing else."""
     b = base_doc(rows())
@@ -180,9 +180,9 @@ def test_a_condition_that_had_no_failures_fails_with_two():
     b = base_doc(rows())
     one = cmp_of(b, rows(failed={(0, 1)}), platform={})
     assert bad(one, "rule") == [] and one.ok
-    two = cmp_of(b, rows(failed={(0, 1), (0, 4)}), platform={})
+    two = cmp_of(b, rows(failed={(0, 1), (0, 3)}), platform={})
     assert bad(two, "rule") == [("c0", regression.FAILED)]
-    assert "failures" in two.failed_checks and bad(two, "statistical") == []     # the binomial bound allows 4 of 6
+    assert "failures" in two.failed_checks and bad(two, "statistical") == []     # the binomial bound allows 3 of 4
     assert "failures rule: FAIL: c0 0 -> 2" in regress.verdict_lines(two, b)
     # a condition that already failed some rollouts is left to the binomial bound
     b1 = base_doc(rows(failed={(0, 0)}))
@@ -202,18 +202,19 @@ def test_bound_is_the_prediction_bound_from_the_spread():
 
 
 def test_the_statistical_check_alone_has_no_teeth_at_the_shipped_size():
-    """What issue 13 says: t(1 - 0.05/171, 5) ~ 7.7, so a condition mean may
-    rise by ~4.5 baseline sd; 4 of 6 rollouts may fail.  The paired check is
-    what catches a shift of 1 sd on the same flights."""
+    """What issue 13 says, at the shipped 4 rollouts: t(1 - 0.05/171, 3) ~
+    15.5, so a condition mean may rise by ~11 baseline sd; 3 of 4 rollouts
+    may fail (the failures rule fails 2 where there were none).  The paired
+    check is what catches a shift of 1 sd on the same flights."""
     k = stats.t.ppf(1 - 0.05 / 171, N_ROLL - 1) * math.sqrt(2) / math.sqrt(N_ROLL)
-    assert 7.5 < stats.t.ppf(1 - 0.05 / 171, 5) < 7.9 and 4.3 < k < 4.6
+    assert 15.0 < stats.t.ppf(1 - 0.05 / 171, 3) < 16.0 and 10.5 < k < 11.5
     b = base_doc(rows(sd=0.3))
     # +1 sd (30%) in every metric of condition 9: statistically indistinguishable at n = 6 ...
     now = rows(sd=0.3, scale={9: {c: 1.3 for c in regression.GATED}})
     cmp = cmp_of(b, now, platform={})
     assert bad(cmp, "statistical") == []
     assert bad(cmp) == sorted(("c9", c) for c in regression.GATED)
-    assert b["conditions"][0]["metrics"][regression.FAILED]["allowed"] == 4
+    assert b["conditions"][0]["metrics"][regression.FAILED]["allowed"] == 3
 
 
 def test_a_fresh_draw_of_the_same_distribution_passes_the_statistical_check_mostly():
@@ -295,16 +296,18 @@ def test_the_committed_baseline_records_commit_reason_tolerance_and_matches_the_
             assert m["allowed"] is None or m["allowed"] >= m["mean"]
     p = doc["paired"]
     assert p["measured"] and all(m["label"] and m["platform"] and m["rows"] > 0 for m in p["measured"])
-    largest = max(m["max_abs_delta"] for m in p["measured"]
-                  if True) if not p["own"] else max(p["divergence"][c] for c in p["divergence"] if c not in p["own"])
-    assert p["tolerance"] == pytest.approx(p["multiple"] * largest, rel=1e-9) and 0 < p["tolerance"] < 0.05
+    steady = max(v for c, v in p["divergence"].items() if c not in p["own"])
+    assert steady <= p["own_above"] < min((p["divergence"][c] for c in p["own"]), default=1.0)
+    assert p["tolerance"] == pytest.approx(p["multiple"] * steady, rel=1e-9) and 0 < p["tolerance"] < 0.1
+    for c, own in p["own"].items():
+        assert own["tolerance"] is None or own["tolerance"] == pytest.approx(p["multiple"] * p["divergence"][c])
 
 
 def test_on_the_committed_baseline_a_change_twice_the_tolerance_fails_paired_and_passes_statistical(root):
-    """The shipped baseline's own rollouts (19 x 6): its rows pass every
+    """The shipped baseline's own rollouts (19 x 4): its rows pass every
     check; every metric of a steady condition worse by twice the paired
     tolerance fails the paired check there and only there, while the
-    statistical bound (mean + ~4.5 sd at n = 6) lets all of it pass."""
+    statistical bound (mean + ~11 sd at n = 4) lets all of it pass."""
     doc = json.loads((root / "tests" / "baselines" / "regression.json").read_text())
     cs = [c["values"] for c in doc["conditions"]]
     base_rows = [{"condition": ci, "noise_group": c["noise_group"], **r}
