@@ -1,5 +1,5 @@
-"""The gate's power test flies the regression scenario six times (about 20
-minutes on 2 cores), so `make test` leaves it out: it is collected only with
+"""The gate's power test flies the regression scenario six times (10.5
+minutes on 2 quiet cores), so `make test` leaves it out: it is collected only with
 HARNESS_GATE_POWER=1, which `make regress-power` sets (CI runs it after
 `make regress`)."""
 import os

@@ -32,7 +32,7 @@ FAILING = {
     "lk_iters_8_to_4": (["flow.iters=4"], {"vel_est_rmse_mps", "pos_est_rmse_m", "avg_pos_err_m", "max_pos_err_m",
                                            "rollpitch_std_deg", "att_est_rmse_deg"}),
 }
-OTHER_BATCH = 36      # the shipped plan flies the camera group as one batch of 108 (on 1 device)
+OTHER_BATCH = 36      # the shipped plan flies the camera group as one batch of 72 (on 1 device): 36 + 36
 
 
 @pytest.fixture(scope="module")
