@@ -1,27 +1,13 @@
 """Bad input that used to slip through (issue 13, item 5): each ends in one
 line on stderr, ``harness: error: FILE: KEY.PATH: message``, and exit code 2,
 from the real console script.  None of these flies a rollout."""
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from harness import config
 
-HARNESS = Path(sys.executable).parent / "harness"
-
-
-def harness(*args, cwd):
-    return subprocess.run([str(HARNESS), *args], capture_output=True, text=True, cwd=cwd, timeout=120)
-
-
-def write(tmp_path, text, name="s.toml"):
-    (tmp_path / "gains").mkdir(exist_ok=True)
-    (tmp_path / "gains" / "default.toml").write_text((config.SCENARIO_DIR / "gains" / "default.toml").read_text())
-    p = tmp_path / name
-    p.write_text('include = ["gains/default.toml"]\n' + text)
-    return p
+from scenario_cli import HARNESS, harness, write  # noqa: F401
 
 
 def one_error_line(r) -> str:

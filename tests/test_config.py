@@ -1,27 +1,12 @@
 """Scenario loading: includes, overrides, design expansion, and bad input that
 ends in one clear line and exit code 2 (never a traceback)."""
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from harness import config
 
 
-HARNESS = Path(sys.executable).parent / "harness"   # the console script (the CLI's module may move)
-
-
-def harness(*args, cwd):
-    return subprocess.run([str(HARNESS), *args], capture_output=True, text=True, cwd=cwd, timeout=120)
-
-
-def write(tmp_path, text, name="s.toml"):
-    (tmp_path / "gains").mkdir(exist_ok=True)
-    (tmp_path / "gains" / "default.toml").write_text((config.SCENARIO_DIR / "gains" / "default.toml").read_text())
-    p = tmp_path / name
-    p.write_text('include = ["gains/default.toml"]\n' + text)
-    return p
+from scenario_cli import HARNESS, harness, write  # noqa: F401
 
 
 @pytest.mark.parametrize("body,key,allowed", [
