@@ -128,12 +128,26 @@ class Sim(Section):
     duration_s: float = F(30.0, gt=0, hi=600, unit="s", doc="flight length")
 
 
+class Excitation(Section):
+    """An identification input added to the loops (``harness tune`` flies it;
+    off by default).  Each amplitude is in its loop's command units."""
+    signal: Literal["none", "step", "doublet", "chirp"] = Field("none", description="none, step, doublet (+1 then -1), or linear chirp")
+    start_s: float = F(0.0, 0, 600, unit="s", doc="start of the excitation window")
+    duration_s: float = F(10.0, gt=0, hi=600, unit="s", doc="its length")
+    f0_hz: float = F(0.1, gt=0, hi=100, unit="Hz", doc="chirp start frequency")
+    f1_hz: float = F(3.0, gt=0, hi=100, unit="Hz", doc="chirp end frequency")
+    altitude_mps2: float = F(0.0, 0, 20, unit="m/s^2", doc="added to the altitude loop's vertical acceleration command")
+    horizontal_mps2: float = F(0.0, 0, 20, unit="m/s^2", doc="added to the horizontal loop's acceleration command, world x and y")
+    attitude_deg: float = F(0.0, 0, 30, unit="deg", doc="added to the roll and pitch setpoints")
+
+
 class Flight(Section):
     altitude_setpoint_m: float = F(1.0, gt=0, hi=10, unit="m", doc="hover height of the CG above ground")
     takeoff_at_s: float = F(1.0, 0, 60, unit="s", doc="time on the ground (filters settle) before the climb")
     climb_rate_mps: float = F(0.5, gt=0, hi=3, unit="m/s", doc="setpoint ramp rate of the climb")
     hold_start_s: float = F(8.0, 0, 600, unit="s", doc="start of the hold phase (metrics window)")
     initial_yaw_deg: float = F(0.0, -180, 180, unit="deg", doc="heading at rest, held in flight")
+    excitation: Excitation = Excitation()
 
 
 class Vehicle(Section):
@@ -394,6 +408,8 @@ class EkfGains(Section):
 
 
 class Gains(Section):
+    label: str = Field("default", min_length=1, max_length=40,
+                       description="name of this gain set (harness tune writes 'tuned'; its comparison pairs the labels)")
     flow: FlowEstimatorGains
     ekf: EkfGains
     baro_kf: AltitudeKfGains
@@ -449,6 +465,39 @@ class Design(Section):
         return self
 
 
+class TuneExcitation(Excitation):
+    """The identification flights' excitation (its start is set by tune.quiet_s)."""
+    signal: Literal["none", "step", "doublet", "chirp"] = Field("chirp", description="step, doublet or linear chirp")
+    duration_s: float = F(10.0, gt=0, hi=600, unit="s", doc="its length")
+    f0_hz: float = F(0.2, gt=0, hi=100, unit="Hz", doc="chirp start frequency")
+    f1_hz: float = F(2.0, gt=0, hi=100, unit="Hz", doc="chirp end frequency")
+    altitude_mps2: float = F(1.0, 0, 20, unit="m/s^2", doc="added to the altitude loop's vertical acceleration command")
+    horizontal_mps2: float = F(0.3, 0, 20, unit="m/s^2", doc="added to the horizontal loop's acceleration command, world x and y")
+
+
+class TuneDesign(Section):
+    ms_max: float = F(1.5, gt=1.0, hi=5, doc="bound on the sensitivity peak |S|, every identified plant")
+    mt_max: float | None = F(None, gt=1.0, hi=5, doc="bound on the complementary sensitivity peak |T| (None: off)")
+    mks_max: float | None = F(None, gt=0, hi=1e4, doc="bound on |C S|, noise to command (None: off)")
+    max_iter: int = Field(60, ge=1, le=1000, description="convex-concave iterations per design step")
+
+
+class Tune(Section):
+    """``harness tune``: identification flights, design and noise fit (docs: README "Gain fitting")."""
+    loops: list[Literal["altitude", "horizontal"]] = Field(["altitude", "horizontal"], min_length=1,
+                                                          description="loops to design (the attitude model is fitted for the horizontal plant)")
+    cases: list[str] = Field(default_factory=list, description="design cases to identify and design on (empty: every condition)")
+    rollouts: int = Field(3, ge=2, le=100_000, description="identification rollouts per condition")
+    holdout_rollouts: int = Field(1, ge=1, le=100_000, description="of which held out for the fit figures")
+    quiet_s: float = F(4.0, gt=0, hi=600, unit="s", doc="hover without excitation after flight.hold_start_s (the noise fit's data)")
+    excitation: TuneExcitation = TuneExcitation()
+    max_delay_s: float = F(0.2, gt=0, hi=2, unit="s", doc="delays searched in the loop fits")
+    nrmse_max: float = F(0.7, gt=0, hi=10, doc="held-out NRMSE of 1 s predictions above which a fit is refused (measurement noise alone gives about 0.3 on the default flights)")
+    saturation_max: float = F(0.05, 0, 1, doc="fraction of excitation samples at a rotor or tilt limit above which it is refused")
+    noise_fit: bool = Field(True, description="fit the sonar and flow filters' noises by ALS")
+    design: TuneDesign = TuneDesign()
+
+
 class Output(Section):
     trace_rollouts: list[Annotated[int, at.Ge(0)]] = Field(default_factory=list, description="rollout indices (per condition) whose time series are kept")
     trace_hz: int = Field(50, ge=1, le=2000, description="time-series sample rate [Hz]")
@@ -476,6 +525,7 @@ class Scenario(Section):
     control: Control = Control()
     gains: Gains = Field(..., description="loop gains and filter noises (include a gains file)")
     design: Design = Design()
+    tune: Tune = Tune()
     output: Output = Output()
 
     @model_validator(mode="after")
@@ -504,6 +554,9 @@ class Scenario(Section):
                     "flow.region_px", f"no region of {r} px fits the {W} x {H} px binned image "
                     f"(allowed at most {min(W, H) - 2} px here; got {r})",
                     ("camera.binning", "camera.sensor_width_px", "camera.sensor_height_px", "estimator.variant"))
+        if self.tune.holdout_rollouts >= self.tune.rollouts:
+            raise CrossFieldError("tune.holdout_rollouts", f"must be below tune.rollouts={self.tune.rollouts} "
+                                  "(at least one rollout per condition is fitted on)", ("tune.rollouts",))
         bad = [i for i in self.output.trace_rollouts if i >= self.rollouts]
         if bad:
             raise CrossFieldError("output.trace_rollouts", f"indices must be below rollouts={self.rollouts} (got {bad})",

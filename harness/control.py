@@ -55,6 +55,8 @@ class Setpoint:
     vz_ff_mps: jnp.ndarray  # () climb feed-forward
     pos_xy_m: jnp.ndarray   # (2,) world ENU
     yaw_rad: jnp.ndarray    # ()
+    excite_mps2: jnp.ndarray  # (3,) identification input added to the acceleration commands: [vertical, world x, world y]
+    excite_tilt_rad: jnp.ndarray  # () added to the roll and pitch setpoints
 
 
 @pytree
@@ -67,6 +69,34 @@ class ControlState:
     alt_int: jnp.ndarray    # ()
     hor_int: jnp.ndarray    # (2,)
     motor_cmd_n: jnp.ndarray  # (4,)
+
+
+@pytree
+class ExcitationParams:
+    """An identification input the flight controller adds to its loops (as
+    PX4's system-identification mode does): signal(t) in [-1, 1] times each
+    loop's amplitude, inside [start_s, start_s + duration_s)."""
+    kind: jnp.ndarray          # () int32: EXCITATION_KINDS index
+    start_s: jnp.ndarray
+    duration_s: jnp.ndarray
+    f0_hz: jnp.ndarray         # chirp: linear sweep from f0 to f1
+    f1_hz: jnp.ndarray
+    amp_mps2: jnp.ndarray      # (3,) [vertical, world x, world y] m/s^2
+    amp_tilt_rad: jnp.ndarray  # () roll and pitch
+
+
+EXCITATION_KINDS = ("none", "step", "doublet", "chirp")
+
+
+def excitation(t_s, p: ExcitationParams):
+    """signal(t) in [-1, 1]: step (1 in the window), doublet (+1 then -1),
+    linear chirp sin(2 pi (f0 t' + (f1 - f0) t'^2 / (2 D))), t' = t - start."""
+    tp = t_s - p.start_s
+    on = (tp >= 0) & (tp < p.duration_s)
+    phase = 2 * jnp.pi * (p.f0_hz * tp + (p.f1_hz - p.f0_hz) * tp * tp / (2 * p.duration_s))
+    sig = jnp.where(p.kind == 1, 1.0, jnp.where(p.kind == 2, jnp.where(tp < 0.5 * p.duration_s, 1.0, -1.0),
+                                                   jnp.where(p.kind == 3, jnp.sin(phase), 0.0)))
+    return jnp.where(on, sig, 0.0)
 
 
 def mixer_inverse(rotor_pos_b: np.ndarray, spin: np.ndarray, torque_per_thrust_m: float) -> np.ndarray:
@@ -88,7 +118,7 @@ def position_loop(s: ControlState, est: Estimate, sp: Setpoint, integrate, p: Co
     vz_sp = jnp.clip(p.alt_kp_pos * (sp.h_m - est.h_m) + sp.vz_ff_mps, -p.alt_vdown, p.alt_vup)
     ez = vz_sp - est.h_dot_mps
     alt_int = jnp.where(integrate, jnp.clip(s.alt_int + p.alt_ki_vel * ez * p.dt_pos_s, -p.alt_ilim, p.alt_ilim), s.alt_int)
-    az = p.alt_kp_vel * ez + alt_int
+    az = p.alt_kp_vel * ez + alt_int + sp.excite_mps2[0]
     roll, pitch = est.rpy_rad[0], est.rpy_rad[1]
     tilt = jnp.maximum(jnp.cos(roll) * jnp.cos(pitch), 0.5)
     thrust = jnp.clip(p.mass_kg * (g + az) / tilt, 0.0, 4.0 * p.thrust_max_n)
@@ -98,7 +128,7 @@ def position_loop(s: ControlState, est: Estimate, sp: Setpoint, integrate, p: Co
     v_sp = v_sp * jnp.minimum(1.0, p.hor_vmax / jnp.maximum(n, 1e-9))
     ev = v_sp - est.vel_xy_mps
     hor_int = jnp.where(integrate, jnp.clip(s.hor_int + p.hor_ki_vel * ev * p.dt_pos_s, -p.hor_ilim, p.hor_ilim), s.hor_int)
-    a_w = p.hor_kp_vel * ev + hor_int
+    a_w = p.hor_kp_vel * ev + hor_int + sp.excite_mps2[1:]
     a_h = frames.rot2d(-est.rpy_rad[2], a_w)
     tilt_sp = jnp.stack([-jnp.arctan2(a_h[1], g), jnp.arctan2(a_h[0], g)])
     tn = jnp.linalg.norm(tilt_sp)
@@ -107,7 +137,8 @@ def position_loop(s: ControlState, est: Estimate, sp: Setpoint, integrate, p: Co
 
 
 def attitude_loop(s: ControlState, est: Estimate, sp: Setpoint, p: ControlParams) -> ControlState:
-    q_sp = frames.euler_to_quat_wxyz(jnp.stack([s.tilt_sp[0], s.tilt_sp[1], sp.yaw_rad]))
+    tilt = s.tilt_sp + sp.excite_tilt_rad
+    q_sp = frames.euler_to_quat_wxyz(jnp.stack([tilt[0], tilt[1], sp.yaw_rad]))
     q_e = frames.quat_wxyz_mul(frames.quat_wxyz_conj(est.quat_wxyz), q_sp)
     q_e = q_e * jnp.where(q_e[0] < 0, -1.0, 1.0)
     rate_sp = jnp.clip(2.0 * p.att_kp * q_e[1:], -p.att_rate_lim, p.att_rate_lim)

@@ -117,6 +117,14 @@ def _altitude_params(kf, offset_m: float) -> altitude.AltitudeParams:
         accel_input=f32(1.0 if kf.accel_input else 0.0), offset_m=f32(offset_m))
 
 
+def _excitation(e) -> control.ExcitationParams:
+    f32 = lambda x: np.asarray(x, np.float32)
+    return control.ExcitationParams(
+        kind=np.asarray(control.EXCITATION_KINDS.index(e.signal), np.int32), start_s=f32(e.start_s),
+        duration_s=f32(e.duration_s), f0_hz=f32(e.f0_hz), f1_hz=f32(e.f1_hz),
+        amp_mps2=f32([e.altitude_mps2, e.horizontal_mps2, e.horizontal_mps2]), amp_tilt_rad=f32(math.radians(e.attitude_deg)))
+
+
 def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Params:
     """Numpy leaves of :class:`sim.Params` for one condition (no key, no batch axis)."""
     st = static_of(sc)
@@ -146,7 +154,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
         flight=sim.FlightParams(
             h_set_m=f32(sc.flight.altitude_setpoint_m), takeoff_at_s=f32(sc.flight.takeoff_at_s),
             climb_rate_mps=f32(sc.flight.climb_rate_mps), hold_start_s=f32(sc.flight.hold_start_s),
-            yaw0_rad=f32(math.radians(sc.flight.initial_yaw_deg)), pos_xy_sp_m=f32([0.0, 0.0])),
+            yaw0_rad=f32(math.radians(sc.flight.initial_yaw_deg)), pos_xy_sp_m=f32([0.0, 0.0]),
+            excitation=_excitation(sc.flight.excitation)),
         vehicle=vehicle.VehicleParams(
             mass_kg=f32(mass), inertia_kgm2=f32(inertia), motor_tau_s=f32(tau),
             thrust_max_n=f32(t_max), thrust_coeff=f32(v.thrust_coeff),

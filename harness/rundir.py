@@ -209,6 +209,12 @@ class Run:
     conditions: list[dict[str, Any]]            # condition values, by condition index
     traces: dict[tuple[int, int], dict[str, np.ndarray]]
     provenance: dict[str, Any]
+    tune: dict[str, Any] | None = None          # TUNE_FILE, where harness tune --compare flew the run
+
+
+# What harness tune leaves (harness/tune.py): its fits, designs and noise fit;
+# copied into the comparison's run directory so the report can show them.
+TUNE_FILE = "tune.json"
 
 
 def read_run(path: str | Path) -> Run:
@@ -228,5 +234,11 @@ def read_run(path: str | Path) -> Run:
             conds = [c["values"] for c in json.loads((path / "summary.json").read_text())["conditions"]]
         except (OSError, ValueError, KeyError) as e:
             raise RunDirError(f"{path}: no condition list ({type(e).__name__})") from None
+    tune = None
+    if (path / TUNE_FILE).exists():
+        try:
+            tune = json.loads((path / TUNE_FILE).read_text())
+        except (OSError, ValueError) as e:
+            raise RunDirError(f"{path / TUNE_FILE}: unreadable ({type(e).__name__}: {e})") from None
     return Run(path=path, name=scen.get("name", path.name), description=scen.get("description", ""),
-               key=manifest.get("run_key"), rows=rows, conditions=conds, traces=traces, provenance=prov)
+               key=manifest.get("run_key"), rows=rows, conditions=conds, traces=traces, provenance=prov, tune=tune)

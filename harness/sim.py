@@ -57,6 +57,7 @@ class FlightParams:
     hold_start_s: jnp.ndarray
     yaw0_rad: jnp.ndarray
     pos_xy_sp_m: jnp.ndarray  # (2,)
+    excitation: control.ExcitationParams
 
 
 @pytree
@@ -83,6 +84,7 @@ class Held:
     """Latest sample of the slower sensors (what a driver would hold)."""
     mag: jnp.ndarray           # (3,)
     sonar_range_m: jnp.ndarray
+    sonar_valid: jnp.ndarray   # () bool, the last sample had an echo
     vel_mps: jnp.ndarray       # (3,) oracle velocity sample
     accel_w: jnp.ndarray       # (3,) kinematic acceleration over the last tick
     flow_px: jnp.ndarray       # (2,) the flow sensor's last output, px/frame
@@ -185,11 +187,12 @@ class Engine:
         z = jnp.zeros((), jnp.float32)
         return SimState(
             data=data, wind_x=wx, wind_w=wind.velocity(wx, p.wind), imu=imu,
-            held=Held(mag=mag, sonar_range_m=rng, vel_mps=jnp.zeros(3), accel_w=jnp.zeros(3),
+            held=Held(mag=mag, sonar_range_m=rng, sonar_valid=valid, vel_mps=jnp.zeros(3), accel_w=jnp.zeros(3),
                       flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_new=jnp.array(False),
                       baro_alt_m=jnp.zeros(()), baro_drift_m=p.baro.drift_sigma_m * jax.random.normal(k_b2, ())),
             est=est, estimate=estimate, ctrl=control.init(p.ctrl),
-            sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad),
+            sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad,
+                                excite_mps2=jnp.zeros(3), excite_tilt_rad=z),
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z,
@@ -277,8 +280,10 @@ class Engine:
         armed = t >= f.takeoff_at_s
         ramp = f.climb_rate_mps * (t - f.takeoff_at_s)
         climbing = armed & (ramp < f.h_set_m)
+        sig = control.excitation(t, f.excitation)
         sp = s.sp.replace(h_m=jnp.where(armed, jnp.minimum(ramp, f.h_set_m), 0.0),
-                          vz_ff_mps=jnp.where(climbing, f.climb_rate_mps, 0.0))
+                          vz_ff_mps=jnp.where(climbing, f.climb_rate_mps, 0.0),
+                          excite_mps2=sig * f.excitation.amp_mps2, excite_tilt_rad=sig * f.excitation.amp_tilt_rad)
         integrate = armed & (e.h_m > 0.25)
         c = s.ctrl
         c = jax.lax.cond(k % st.every_pos == 0, lambda c: control.position_loop(c, e, sp, integrate, p.ctrl), lambda c: c, c)
@@ -290,7 +295,8 @@ class Engine:
         force, torque, _ = vehicle.external_wrench(qpos, qvel, d.act, wind_w, t, p.vehicle, geo, p.boxes, p.pulses)
         xfrc = jnp.zeros_like(d.xfrc_applied).at[geo.body_id].set(jnp.concatenate([force, torque]))
         mid = s.replace(wind_x=wind_x, wind_w=wind_w, imu=imu, est=est_state, estimate=e, ctrl=c, sp=sp,
-                        held=s.held.replace(mag=mag, sonar_range_m=rng, vel_mps=vel_meas, flow_new=jnp.array(False),
+                        held=s.held.replace(mag=mag, sonar_range_m=rng, sonar_valid=jnp.where(do_son, son_ok, s.held.sonar_valid),
+                                            vel_mps=vel_meas, flow_new=jnp.array(False),
                                             baro_alt_m=baro_alt, baro_drift_m=baro_drift),
                         n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
                         n_sonar=s.n_sonar + do_son.astype(jnp.int32))
@@ -404,4 +410,8 @@ def _trace(s: SimState, idx, t):
         "h_sp_m": g(s.sp.h_m), "thrust_n": g(s.data.act), "sonar_range_m": g(s.held.sonar_range_m),
         "wind_mps": g(s.wind_w), "failed": g(s.status.failed),
         "flow_px": g(s.held.flow_px), "flow_quality": g(s.held.flow_quality),
+        # the loops' own signals, for identification (harness/tune.py)
+        "sonar_valid": g(s.held.sonar_valid), "est_h_dot_mps": g(s.estimate.h_dot_mps),
+        "thrust_cmd_n": g(s.ctrl.thrust_n), "tilt_sp_rad": g(s.ctrl.tilt_sp), "motor_cmd_n": g(s.ctrl.motor_cmd_n),
+        "excite_mps2": g(s.sp.excite_mps2), "excite_tilt_rad": g(s.sp.excite_tilt_rad),
     }

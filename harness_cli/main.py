@@ -50,6 +50,19 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--update", action="store_true", help="rewrite the baseline instead of comparing")
     g.add_argument("--reason", default=None, help="why the baseline is rewritten (required with --update)")
     g.add_argument("--all", action="store_true", help="print every check, not only those that moved")
+    t = sub.add_parser("tune", help="fit the loop gains and filter noises from identification flights (cvxpy)")
+    t.add_argument("scenario")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value (tune.* too)")
+    t.add_argument("--out", type=Path, default=None, metavar="GAINS.toml", help="gains file to write (default: WORK/tuned.toml)")
+    t.add_argument("--loops", default=None, metavar="LOOPS", help="comma-separated: altitude,horizontal (default: tune.loops)")
+    t.add_argument("--work", type=Path, default=None, metavar="DIR",
+                   help="where tune.json (and compare.toml) go (default: runs/NAME-tune)")
+    t.add_argument("--compare-scenario", type=Path, default=None, metavar="FILE.toml",
+                   help="where to write the comparison scenario (default: WORK/compare.toml)")
+    t.add_argument("--compare", action="store_true",
+                   help="then fly the comparison scenario (both gain sets, same rollouts) into a run directory with its report")
+    t.add_argument("--compare-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value of the comparison (e.g. rollouts=1024)")
     ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
     ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
@@ -70,7 +83,7 @@ def cmd_run(a) -> int:
         print(summary.text_table(rs))
         if rs.overall["n_failed"]:
             print(f"failures: {summary.failure_text(rs.overall)}, excluded from the values")
-        for line in summary.factor_lines(rs.factors):
+        for line in summary.factor_lines(rs.factors) + summary.gains_factor_lines(rs.gains_factors):
             print(line)
     return 0
 
@@ -89,7 +102,7 @@ def cmd_sweep(a) -> int:
     res, written, rs = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
                                                 backend=backend, engine=a.engine)
     print(summary.text_table(rs))
-    for line in summary.factor_lines(rs.factors):
+    for line in summary.factor_lines(rs.factors) + summary.gains_factor_lines(rs.gains_factors):
         print(line)
     print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
     print(f"results: {res.out / 'results'}")
@@ -146,6 +159,60 @@ def cmd_regress(a) -> int:
                         a.reason if a.update else None, a.all)
 
 
+def cmd_tune(a) -> int:
+    from harness_cli import outputs
+    from harness import tune
+    sets = list(a.set)
+    if a.loops is not None:
+        loops = [x.strip() for x in a.loops.split(",") if x.strip()]
+        bad = [x for x in loops if x not in tune.LOOP_KEYS]
+        if bad or not loops:
+            raise config.ScenarioError(f"--loops: {bad[0] if bad else a.loops!r} is not a loop "
+                                       f"(allowed: {', '.join(tune.LOOP_KEYS)}, comma-separated)")
+        sets.append("tune.loops=[" + ", ".join(f'"{x}"' for x in loops) + "]")
+    sc, raw = config.load(a.scenario, sets)
+    work = a.work or Path("runs") / f"{sc.name}-tune"
+    out = a.out or work / "tuned.toml"
+    try:
+        info = tune.run(sc, raw, a.scenario, out, work, progress=lambda m: print(m, file=sys.stderr),
+                        compare_path=a.compare_scenario)
+    except tune.TuneError as e:
+        print(f"harness: error: {e} (no gains file written)", file=sys.stderr)
+        return 2
+    tm = info["timing_s"]
+    for loop, d in info["designs"].items():
+        worst = max(m["ms"] for m in d["margins_tuned"])
+        print(f"{loop}: " + ", ".join(f"{k} {d['start'][k]:.3g} -> {d['tuned'][k]:.3g}" for k in d["tuned"])
+              + f"; max Ms over {len(d['plants'])} plants {worst:.3f} ({d['status']}, {d['iterations']} iterations)")
+    for k, v in info["noises"].items():
+        print(f"{k}: " + (", ".join(f"{n} {x:.4g}" for n, x in v["values"].items()) if "values" in v
+                          else f"not fitted ({v['error']})"))
+    print(f"time: flights {tm['flights']:.1f} s, identification {tm['identification']:.1f} s, design {tm['design']:.1f} s, "
+          f"noise fit {tm['noise_fit']:.1f} s, total {tm['total']:.1f} s")
+    print(f"gains:   {out}")
+    print(f"details: {work / 'tune.json'}")
+    cmp_path = Path(info["compare_scenario"])
+    print(f"compare: {cmp_path}")
+    if not a.compare:
+        return 0
+    import shutil
+    import time
+    csc, craw = config.load(cmp_path, a.compare_set)
+    t0 = time.perf_counter()
+    from harness import sweep
+    res = sweep.sweep(csc, craw, str(cmp_path), None)
+    shutil.copy(work / "tune.json", res.out / "tune.json")
+    written, rs = outputs.write(res, csc)
+    from reports import summary
+    print(summary.text_table(rs))
+    for line in summary.factor_lines(rs.factors) + summary.gains_factor_lines(rs.gains_factors):
+        print(line)
+    print(f"comparison: {time.perf_counter() - t0:.1f} s; results: {res.out / 'results'}")
+    if res.out / "report.html" in written:
+        print(f"report:  {res.out / 'report.html'}")
+    return 0
+
+
 def cmd_reference(a) -> int:
     text = config.reference_markdown() + "\n"
     if a.out:
@@ -160,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
                 "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
-                "regress": cmd_regress}[a.cmd](a)
+                "regress": cmd_regress, "tune": cmd_tune}[a.cmd](a)
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2

@@ -24,7 +24,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from harness import rundir  # the run directory's file formats (no simulator)
-from reports import stats
+from reports import gains, stats
 
 RunData = rundir.Run     # what the report reads: a finished run directory
 
@@ -490,8 +490,7 @@ def build(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | No
     _trajectories(pg, ents)
     _frames(pg, ents)
     _estimators(pg, ents)
-    pg.h(2, "Gain fitting", "gains")
-    pg.p("Not yet: `harness tune` is a later issue.")
+    gains.section(pg, ents)
     _provenance(pg, ents)
     plots = "\n".join(f"Plotly.newPlot({_json(pid)}, {_json(fig['data'])}, {_json(fig['layout'])}, "
                       "{responsive: true});" for pid, fig in pg.plots)

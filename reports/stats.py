@@ -175,11 +175,12 @@ class RunStats:
     overall: dict[str, Any]
     conditions: list[dict[str, Any]]
     factors: list[dict[str, Any]]
+    gains_factors: list[dict[str, Any]] = dataclasses.field(default_factory=list)   # harness tune's comparison
 
 
 def run_stats(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]) -> RunStats:
     return RunStats(overall=overall_stats(rows), conditions=condition_stats(rows, conditions),
-                    factors=variant_factors(rows, conditions))
+                    factors=variant_factors(rows, conditions), gains_factors=gains_factors(rows, conditions))
 
 
 # ---- factors between estimator variants --------------------------------------
@@ -191,21 +192,41 @@ def _ratio_of_means(a, b, axis=-1):
 def variant_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], reference: str = "paper",
                     metric: str = "avg_pos_err_m", n_resamples: int = N_RESAMPLES) -> list[dict[str, Any]]:
     """Ratio of each variant's mean `metric` to the reference variant's, for
-    conditions that differ only in the estimator, with a 95% percentile
-    bootstrap interval (scipy.stats.bootstrap).  Failed rollouts are excluded
-    from the means and counted.  Where both variants flew the same noise
-    draws (rows' `noise_group` and `rollout` match: common random numbers),
-    the bootstrap resamples the flight pairs (``paired``); otherwise it
-    resamples each variant's rollouts on their own."""
+    conditions that differ only in the estimator (:func:`paired_factors`)."""
+    return paired_factors(rows, conditions, lambda ci, r: r["estimator"],
+                          lambda k: k in ("case", "estimator.variant"), reference, metric, n_resamples)
+
+
+def gains_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], reference: str = "default",
+                  metric: str = "avg_pos_err_m", n_resamples: int = N_RESAMPLES) -> list[dict[str, Any]]:
+    """Ratio of each gain set's mean `metric` to the reference set's (by
+    ``gains.label``, as harness tune's comparison names them), for
+    conditions that differ only in the gains (:func:`paired_factors`)."""
+    if not any("gains.label" in c for c in conditions):
+        return []
+    return paired_factors(rows, conditions, lambda ci, r: conditions[ci].get("gains.label", "default"),
+                          lambda k: k == "case" or k.startswith("gains."), reference, metric, n_resamples)
+
+
+def paired_factors(rows, conditions, label_of, ignored, reference: str, metric: str = "avg_pos_err_m",
+                   n_resamples: int = N_RESAMPLES) -> list[dict[str, Any]]:
+    """Ratio of each label's mean `metric` to the reference label's, between
+    conditions whose values are equal but for the `ignored` keys, with a 95%
+    percentile bootstrap interval (scipy.stats.bootstrap).  label_of(condition
+    index, row) names a row's label.  Failed rollouts are excluded from the
+    means and counted.  Where both labels flew the same noise draws (rows'
+    `noise_group` and `rollout` match: common random numbers), the bootstrap
+    resamples the flight pairs (``paired``); otherwise it resamples each
+    label's rollouts on their own."""
     def group_key(ci):
-        return tuple(sorted((k, repr(v)) for k, v in conditions[ci].items() if k not in ("case", "estimator.variant")))
+        return tuple(sorted((k, repr(v)) for k, v in conditions[ci].items() if not ignored(k)))
 
     def flights(rs):
         return {(r.get("noise_group"), r["rollout"]): (np.nan if r["failed"] else float(r[metric])) for r in rs}
 
     groups: dict[tuple, dict[str, list[dict]]] = {}
     for r in rows:
-        groups.setdefault(group_key(r["condition"]), {}).setdefault(r["estimator"], []).append(r)
+        groups.setdefault(group_key(r["condition"]), {}).setdefault(label_of(r["condition"], r), []).append(r)
     out = []
     for key, by_variant in groups.items():
         if reference not in by_variant:

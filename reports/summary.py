@@ -36,7 +36,8 @@ def json_view(rs: stats.RunStats, scenario: str | None = None, every_condition: 
     """`harness run --json` and summary.json: the overall group's flat keys at
     the top, ``conditions`` (a list of flat groups) when there are several
     (summary.json: always), ``variant_factors`` when the design compares
-    estimators."""
+    estimators, ``gains_factors`` when it compares gain sets (harness tune's
+    comparison)."""
     obj = dict(flat(rs.overall))
     if scenario is not None:
         obj["scenario"] = scenario
@@ -44,6 +45,8 @@ def json_view(rs: stats.RunStats, scenario: str | None = None, every_condition: 
         obj["conditions"] = [flat(c) for c in rs.conditions]
     if rs.factors:
         obj["variant_factors"] = rs.factors
+    if rs.gains_factors:
+        obj["gains_factors"] = rs.gains_factors
     return obj
 
 
@@ -117,7 +120,14 @@ def markdown_report(name: str, description: str, rs: stats.RunStats) -> str:
         + factor_lines(rs.factors))
 
 
-def factor_lines(factors: list[dict[str, Any]]) -> list[str]:
+def gains_factor_lines(factors: list[dict[str, Any]]) -> list[str]:
+    """harness tune's comparison: each gain set against the reference set."""
+    return factor_lines(factors, " gains")
+
+
+def factor_lines(factors: list[dict[str, Any]], what: str = "") -> list[str]:
+    """One line per factor: "A / B metric: ratio (CI); failed ..."; `what`
+    names what A and B are (" gains" for gain sets, "" for estimator variants)."""
     lines = []
     for f in factors:
         if f["factor"] is None:
@@ -125,6 +135,6 @@ def factor_lines(factors: list[dict[str, Any]]) -> list[str]:
         ci = f" (95% CI {f['ci95'][0]:.2f} to {f['ci95'][1]:.2f})" if f["ci95"] else ""
         cond = ", ".join(f"{k}={v}" for k, v in f["condition"].items())
         ci = ci and (ci[:-1] + ", paired)" if f.get("paired") else ci)
-        lines.append(f"{f['variant']} / {f['reference']} {f['metric']}: {f['factor']:.2f}x{ci}; failed "
+        lines.append(f"{f['variant']} / {f['reference']}{what} {f['metric']}: {f['factor']:.2f}x{ci}; failed "
                      f"{f['failed'][0]}/{f['n'][0]} vs {f['failed'][1]}/{f['n'][1]}" + (f" [{cond}]" if cond else ""))
     return lines

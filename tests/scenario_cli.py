@@ -9,8 +9,8 @@ from harness import config
 HARNESS = Path(sys.executable).parent / "harness"   # the console script, wherever the CLI's module lives
 
 
-def harness(*args, cwd):
-    return subprocess.run([str(HARNESS), *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+def harness(*args, cwd, timeout=120):
+    return subprocess.run([str(HARNESS), *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
 
 
 def write(tmp_path, text, name="s.toml"):

@@ -32,6 +32,7 @@ def _top(mods: set[str]) -> set[str]:
     ("estimators", {"harness", "reports", "harness_cli", "mujoco", "pyarrow", "plotly", "cv2", "matplotlib"}),
     ("harness", {"reports", "harness_cli", "plotly"}),
     ("reports", {"harness_cli", "mujoco"}),
+    ("tuning", {"harness", "reports", "harness_cli", "estimators", "mujoco", "plotly"}),
 ])
 def test_layer_imports(pkg, forbidden):
     mods = _modules_after_import([pkg])
@@ -44,7 +45,7 @@ def test_layer_imports(pkg, forbidden):
 # Inside harness/: the simulated world and the flight software it flies
 # (ARCHITECTURE.md "Layers") below the shell that plans, runs and stores it.
 WORLD = ("vehicle", "wind", "sensors", "camera", "textures", "metrics", "control", "sim")
-SHELL = ("config", "params", "runner", "reference", "sweep", "rundir", "ray_backend")
+SHELL = ("config", "params", "runner", "reference", "sweep", "rundir", "ray_backend", "tune")
 
 
 def _harness_imports(path) -> set[str]:

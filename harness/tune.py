@@ -1,0 +1,649 @@
+"""``harness tune``: identification flights, loop design and noise fit.
+
+The shell around :mod:`tuning` (the numerics):
+
+1. **Fly** the scenario's conditions (``tune.cases``, or all) with an
+   excitation added to the loops (``tune.excitation`` as ``flight.excitation``,
+   after a quiet hover of ``tune.quiet_s``), every rollout traced at the
+   camera rate (the position-loop rate without a camera).  Failed rollouts
+   are classified and counted, never fitted.
+2. **Identify** per condition, on the first ``rollouts - holdout_rollouts``
+   rollouts, with the fit figure on the held-out ones (tuning.sysid):
+   attitude (tilt setpoint -> estimated tilt), vertical (thrust command ->
+   estimated climb rate: thrust gain, hover throttle, damping) and horizontal
+   (acceleration command -> estimated velocity, through the attitude model,
+   so the flow pipeline's lag is in the plant).
+3. **Design** the altitude and horizontal cascades (P on position, PI on
+   velocity) by convex-concave optimisation, every identified plant at once,
+   from the current gains (tuning.pid); margins per plant with python-control.
+4. **Fit noises** of the sonar altitude filter and the flow filter by ALS on
+   the quiet window (tuning.als).
+5. **Write** a gains file of the shape of scenarios/gains/default.toml (label
+   "tuned"), validated by loading it, a ``tune.json`` with everything the
+   report shows, and a comparison scenario flying both gain sets on the same
+   rollouts.
+
+Errors the user can act on are :class:`TuneError` (one line; exit 2) and no
+gains file is written then.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime as dt
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness import config, rundir, runner
+
+GRAVITY = 9.81
+
+
+class TuneError(Exception):
+    """A tune that cannot give trusted gains (one line, for the CLI: exit 2)."""
+
+
+@dataclasses.dataclass
+class Record:
+    """One rollout's identification data at the position-loop rate."""
+    cond: int
+    rollout: int
+    name: str                 # "case/rNN"
+    dt_s: float
+    t_s: np.ndarray           # (n,) s
+    excite: np.ndarray        # (n,) bool, inside the excitation window
+    r_mps2: np.ndarray        # (n, 3) the excitation added: [vertical, world x, world y] m/s^2
+    quiet: np.ndarray         # (n,) bool, the quiet hover window
+    tilt_sp: np.ndarray       # (n, 2) rad roll, pitch setpoints (with any attitude excitation)
+    tilt_est: np.ndarray      # (n, 2) rad estimated roll, pitch
+    thrust_cmd: np.ndarray    # (n,) N collective
+    h_dot_est: np.ndarray     # (n,) m/s
+    a_cmd_w: np.ndarray       # (n, 2) m/s^2 horizontal acceleration command, world (from the tilt setpoints)
+    vel_est_w: np.ndarray     # (n, 2) m/s
+    saturated: np.ndarray     # (n,) bool: a rotor command at a limit or the tilt setpoint at tilt_max
+    sonar_z: np.ndarray       # (m,) m height measurements at the sonar rate (NaN: no echo)
+    flow_px: np.ndarray       # (f, 2) px/frame at the frame rate (NaN: below quality_min or outside the gate)
+    sonar_dt_s: float
+
+
+# ---------------------------------------------------------------- flights
+
+def id_scenario(sc: config.Scenario, raw: dict, source: str) -> tuple[config.Scenario, dict]:
+    """The identification flights: the scenario's (tune.cases) conditions,
+    tune.rollouts each, the quiet window then the excitation, every rollout
+    traced at the camera rate."""
+    t = sc.tune
+    quiet0 = sc.flight.hold_start_s
+    ex0 = quiet0 + t.quiet_s
+    r = copy.deepcopy(raw)
+    r["rollouts"] = t.rollouts
+    r.setdefault("sim", {})["duration_s"] = ex0 + t.excitation.duration_s + 0.5
+    r.setdefault("flight", {})["excitation"] = {**t.excitation.model_dump(), "start_s": ex0}
+    cam = sc.camera.rate_hz
+    r.setdefault("output", {})["trace_rollouts"] = list(range(t.rollouts))
+    camera = any(_camera(c) for _, c in config.conditions(sc, raw, source))
+    r["output"]["trace_hz"] = max(cam, sc.control.position_hz) if camera else sc.control.position_hz
+    if t.cases:
+        names = [c.name for c in sc.design.cases]
+        missing = [c for c in t.cases if c not in names]
+        if missing:
+            raise TuneError(f"{source}: tune.cases: no design case {missing[0]!r} (cases: {', '.join(names) or 'none'})")
+        r["design"] = dict(r.get("design", {}))
+        r["design"]["cases"] = [c for c in r["design"].get("cases", []) if c.get("name") in t.cases]
+    try:
+        return config.Scenario.model_validate(r), r
+    except Exception as e:  # a tune section that makes an invalid flight (e.g. too long)
+        from pydantic import ValidationError
+        if isinstance(e, ValidationError):
+            raise TuneError(config._one_line(f"{source} (identification flights)", e)) from None
+        raise
+
+
+def _camera(sc: config.Scenario) -> bool:
+    from estimators.variants import VARIANTS
+    return VARIANTS[sc.estimator.variant].horizontal != "oracle"
+
+
+def records(res: runner.RunResult, conds: list[tuple[dict, config.Scenario]]) -> tuple[list[Record], list[dict]]:
+    """Identification records of the rollouts that flew to the end, and the
+    failed ones (classified: condition, rollout, cause, time)."""
+    out, failed = [], []
+    for row in res.rows:
+        ci, r = row["condition"], row["rollout"]
+        values, csc = conds[ci]
+        name = f"{values.get('case', 'c%d' % ci)}/r{r}"
+        if row["failed"]:
+            failed.append({"condition": ci, "rollout": r, "name": name, "cause": row.get("failure_cause"),
+                           "t_fail_s": row.get("t_fail_s")})
+            continue
+        out.append(_record(res.traces[(ci, r)], ci, r, name, csc))
+    return out, failed
+
+
+def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: config.Scenario) -> Record:
+    trace_hz = sc.output.trace_hz
+    pos_hz = sc.control.position_hz
+    dec = trace_hz // pos_hz
+    # Trace sample k is taken after tick (k+1)*every_trace - 1; with dec samples per
+    # position-loop period, the last of each period is just before the next loop update.
+    sl = slice(dec - 1, None, dec)
+    t = np.asarray(tr["t_s"], np.float64)
+    ex = sc.flight.excitation
+    quiet0, ex0 = sc.flight.hold_start_s, ex.start_s
+    tp = t[sl]
+    tilt_sp = np.asarray(tr["tilt_sp_rad"], np.float64)[sl] + np.asarray(tr["excite_tilt_rad"], np.float64)[sl, None]
+    rpy = np.asarray(tr["est_rpy_rad"], np.float64)[sl]
+    yaw = rpy[:, 2]
+    a_h = np.stack([GRAVITY * np.tan(tilt_sp[:, 1]), -GRAVITY * np.tan(tilt_sp[:, 0])], 1)
+    c, s = np.cos(yaw), np.sin(yaw)
+    a_w = np.stack([c * a_h[:, 0] - s * a_h[:, 1], s * a_h[:, 0] + c * a_h[:, 1]], 1)
+    motor = np.asarray(tr["motor_cmd_n"], np.float64)[sl]
+    t_max = sc.vehicle.thrust_max_n if sc.vehicle.thrust_max_n is not None else _nominal_thrust_max()
+    tilt_max = math.radians(sc.gains.horizontal_loop.tilt_max_deg)
+    sat = (np.any(motor <= 1e-6, 1) | np.any(motor >= 0.999 * t_max, 1)
+           | (np.linalg.norm(np.asarray(tr["tilt_sp_rad"], np.float64)[sl], axis=1) >= 0.999 * tilt_max))
+    # The sonar at its own rate: trace samples carry the last sample held.
+    son_dec = trace_hz // sc.sonar.rate_hz if trace_hz >= sc.sonar.rate_hz else 1
+    ssl = slice(son_dec - 1, None, son_dec)
+    ts = t[ssl]
+    z = np.asarray(tr["sonar_range_m"], np.float64)[ssl] + sc.sonar.mount_offset_m
+    z = np.where(np.asarray(tr["sonar_valid"])[ssl] & (ts >= quiet0) & (ts < ex0), z, np.nan)
+    flow = np.asarray(tr["flow_px"], np.float64)
+    q = np.asarray(tr["flow_quality"], np.float64)
+    h = np.asarray(tr["est_h_m"], np.float64)
+    g = sc.gains.flow
+    use = (q >= g.quality_min) & (h >= g.gate_h_min_m) & (h <= g.gate_h_max_m) & (t >= quiet0) & (t < ex0)
+    if trace_hz != sc.camera.rate_hz or not _camera(sc):
+        use &= False
+    return Record(
+        cond=ci, rollout=r, name=name, dt_s=1.0 / pos_hz, t_s=tp,
+        excite=(tp >= ex0) & (tp < ex0 + ex.duration_s), r_mps2=np.asarray(tr["excite_mps2"], np.float64)[sl],
+        quiet=(tp >= quiet0) & (tp < ex0),
+        tilt_sp=tilt_sp[:, :2], tilt_est=rpy[:, :2], thrust_cmd=np.asarray(tr["thrust_cmd_n"], np.float64)[sl],
+        h_dot_est=np.asarray(tr["est_h_dot_mps"], np.float64)[sl], a_cmd_w=a_w,
+        vel_est_w=np.asarray(tr["est_vel_xy_mps"], np.float64)[sl], saturated=sat,
+        sonar_z=z, flow_px=np.where(use[:, None], flow, np.nan), sonar_dt_s=1.0 / sc.sonar.rate_hz)
+
+
+def _nominal_thrust_max() -> float:
+    from harness import vehicle
+    return float(vehicle.geometry(vehicle.load_mjmodel(500)).nominal_thrust_max_n)
+
+
+# ---------------------------------------------------------------- identification
+
+def _window(rec: Record, pad_s: float = 1.0) -> slice:
+    """The excitation window and pad_s after it (the response to its end)."""
+    idx = np.flatnonzero(rec.excite)
+    n_pad = int(round(pad_s / rec.dt_s))
+    return slice(idx[0], min(len(rec.t_s), idx[-1] + 1 + n_pad))
+
+
+FIR_S = 2.5     # length of the excitation -> input projection (the closed loop's input sensitivity settles)
+
+
+def project_on_excitation(train: list[tuple[np.ndarray, np.ndarray]], dt_s: float, n_lag: int | None = None):
+    """The two-stage method's first stage (Van den Hof and Schrama, 1993): an
+    FIR fit u[k] ~ sum_j h_j r[k-j] + c, pooled over the training records
+    [(u, r)], returns a function r -> the part of u the excitation explains.
+    In closed loop u also carries the feedback of the measurement noise,
+    which correlates with the output and biases a direct fit (the horizontal
+    loop's beta came out at 0.08-0.17 instead of about 0.8 on oracle-velocity
+    flights); the projected input does not."""
+    n_lag = n_lag or int(round(FIR_S / dt_s))
+
+    def design(r):
+        X = np.zeros((len(r), n_lag + 1))
+        X[:, -1] = 1.0
+        for j in range(n_lag):
+            X[j:, j] = r[:len(r) - j]
+        return X
+    X = np.concatenate([design(r) for _, r in train])
+    U = np.concatenate([u for u, _ in train])
+    h = np.linalg.lstsq(X, U, rcond=None)[0]
+    return lambda r: design(r) @ h
+
+
+def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> dict[str, Any]:
+    """Per condition: the attitude, vertical and horizontal fits (tuning.sysid),
+    fitted on all but the last `holdout` surviving rollouts.  The vertical and
+    horizontal fits use the two-stage method (the input projected on the
+    excitation: :func:`project_on_excitation`); every fit figure is the NRMSE
+    of 1 s predictions driven by the input the loop really received, on the
+    fitted and on the held-out rollouts."""
+    from tuning import sysid
+    t = sc.tune
+    out: dict[str, Any] = {"attitude": [], "vertical": [], "horizontal": []}
+    by_cond: dict[int, list[Record]] = {}
+    for rec in recs:
+        by_cond.setdefault(rec.cond, []).append(rec)
+    for ci in sorted(by_cond):
+        rs = sorted(by_cond[ci], key=lambda x: x.rollout)
+        cname = conds[ci][0].get("case", f"c{ci}")
+        if len(rs) < 2:
+            raise TuneError(f"tune: condition {cname}: {len(rs)} identification rollout(s) flew to the end; "
+                            "need 2 (one fitted, one held out): raise tune.rollouts or lower the excitation")
+        n_hold = min(holdout, len(rs) - 1)
+        train, hold = rs[:-n_hold], rs[-n_hold:]
+        sat = float(np.mean(np.concatenate([r.saturated[r.excite] for r in rs])))
+        if sat > t.saturation_max:
+            raise TuneError(f"tune: condition {cname}: the excitation saturates the actuators in {sat:.1%} of its "
+                            f"samples (allowed {t.saturation_max:.0%}); lower tune.excitation's amplitudes")
+        dt_s = rs[0].dt_s
+        nd = max(1, int(round(t.max_delay_s / dt_s)))
+
+        def series(rr, u_of, y_of, r_col):
+            """[(u, y, r)] per record and axis over the excitation window (and 1 s after)."""
+            out = []
+            for r in rr:
+                w = _window(r)
+                u, y = u_of(r)[w], y_of(r)[w]
+                cols = range(u.shape[1]) if u.ndim > 1 else [None]
+                for ax in cols:
+                    rc = r_col if ax is None else r_col + ax
+                    out.append((u if ax is None else u[:, ax], y if ax is None else y[:, ax], r.r_mps2[w, rc]))
+            return out
+
+        def fit(loop, u_of, y_of, r_col=None, **kw):
+            tr_s, ho_s = series(train, u_of, y_of, r_col or 0), series(hold, u_of, y_of, r_col or 0)
+            if r_col is None:      # attitude: the input is hardly driven by measurement noise; direct fit
+                fit_on = [(u, y) for u, y, _ in tr_s]
+            else:
+                if not any(np.std(r) > 0 for _, _, r in tr_s):
+                    raise TuneError(f"tune: {loop} {cname}: tune.excitation gives this loop no excitation "
+                                    "(its amplitude is 0)")
+                proj = project_on_excitation([(u, r) for u, _, r in tr_s], dt_s)
+                fit_on = [(proj(r), y) for _, y, r in tr_s]
+            try:
+                f = sysid.fit_first_order(fit_on, dt_s, nd, name=f"{loop} {cname}", **kw)
+            except sysid.IdentificationError as e:
+                raise TuneError(f"tune: {e}") from None
+            n_tr, k_tr = f.nrmse([(u, y) for u, y, _ in tr_s])
+            n_ho, k_ho = f.nrmse([(u, y) for u, y, _ in ho_s])
+            f = dataclasses.replace(f, nrmse_train=n_tr, nrmse_holdout=n_ho, n_train=k_tr, n_holdout=k_ho)
+            if not n_ho <= t.nrmse_max:
+                raise TuneError(f"tune: {loop} {cname}: held-out NRMSE {n_ho:.2f} above the threshold "
+                                f"tune.nrmse_max = {t.nrmse_max} (1 s predictions on {len(hold)} held-out rollouts)")
+            return f
+
+        att = fit("attitude", lambda r: r.tilt_sp, lambda r: r.tilt_est)
+        ver = fit("vertical", lambda r: r.thrust_cmd, lambda r: r.h_dot_est, r_col=0)
+        hor = fit("horizontal", lambda r: r.a_cmd_w, lambda r: r.vel_est_w, r_col=1,
+                  prefilter=att.plant(f"attitude {cname}"))
+        ex_rec = hold[0]
+        w = _window(ex_rec)
+        for key, f, u, y in (("attitude", att, ex_rec.tilt_sp[w, 0], ex_rec.tilt_est[w, 0]),
+                             ("vertical", ver, ex_rec.thrust_cmd[w], ex_rec.h_dot_est[w]),
+                             ("horizontal", hor, ex_rec.a_cmd_w[w, 0], ex_rec.vel_est_w[w, 0])):
+            yhat = f.predict(u, y, int(round(1.0 / dt_s)))
+            out[key].append({"condition": ci, "case": cname, "fit": f, "n_train": len(train), "n_holdout": len(hold),
+                             "example": {"record": ex_rec.name, "t_s": ex_rec.t_s[w], "u": u, "y": y, "yhat": yhat}})
+    return out
+
+
+def design_plants(fits: dict[str, Any], sc: config.Scenario) -> dict[str, list]:
+    """The velocity plants the cascades are designed on, one per condition:
+    command (m/s^2) -> estimated velocity (m/s), with the controller's
+    half-sample hold delay added (a continuous design of a sampled loop)."""
+    from harness import vehicle
+    from tuning.lti import Plant
+    h = 1.0 / sc.control.position_hz
+    m_nom = float(vehicle.geometry(vehicle.load_mjmodel(500)).nominal_mass_kg)
+    out: dict[str, list] = {"altitude": [], "horizontal": []}
+    for item in fits["vertical"]:
+        f = item["fit"]
+        # the controller commands thrust = m_nom (g + a_z) (level): d thrust / d a_z = m_nom
+        out["altitude"].append(Plant(f"altitude {item['case']}", (m_nom * f.beta,), (1.0, f.lam_per_s), f.delay_s + h / 2))
+    for item in fits["horizontal"]:
+        out["horizontal"].append(item["fit"].plant(f"horizontal {item['case']}", extra_delay_s=h / 2))
+    return out
+
+
+# ---------------------------------------------------------------- design
+
+LOOP_KEYS = {"altitude": "altitude_loop", "horizontal": "horizontal_loop"}
+
+
+def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
+    from tuning import pid
+    d = sc.tune.design
+    out = {}
+    for loop in sc.tune.loops:
+        g = getattr(sc.gains, LOOP_KEYS[loop])
+        start = {"kp_pos": g.kp_pos, "kp_vel": g.kp_vel, "ki_vel": g.ki_vel}
+        ps = plants[loop]
+        spec = pid.Spec(ms_max=d.ms_max, mt_max=d.mt_max, mks_max=d.mks_max, w_rps=pid.default_grid(ps))
+        x0, scale = _feasible_start(loop, ps, start, d.ms_max)
+        try:
+            res = pid.design_cascade(ps, spec, x0, max_iter=d.max_iter)
+        except pid.DesignError as e:
+            raise TuneError(f"tune: {loop} loop: {e}") from None
+        tuned = dict(zip(res.names, (float(x) for x in res.theta)))
+        before = [_margins(p, start) for p in ps]
+        after = [_margins(p, tuned) for p in ps]
+        bad = [(p.name, m["ms"]) for p, m in zip(ps, after) if not m["stable"] or m["ms"] > d.ms_max * (1 + 1e-3)]
+        if bad:
+            raise TuneError(f"tune: {loop} loop: the design's Ms {bad[0][1]:.3f} exceeds {d.ms_max} on plant "
+                            f"{bad[0][0]} on the check grid (no gains written)")
+        out[loop] = {"start": start, "design_start": x0, "start_scales": scale, "tuned": tuned, "status": res.status, "iterations": res.iterations,
+                     "history": list(map(float, res.history)), "binding": res.binding,
+                     "plants": [p.to_dict() for p in ps], "margins_start": before, "margins_tuned": after,
+                     "spec": {"ms_max": d.ms_max, "mt_max": d.mt_max, "mks_max": d.mks_max},
+                     "curves": _curves(ps, start, tuned, spec.w_rps)}
+    return out
+
+
+def _feasible_start(loop: str, plants, start: dict, ms_max: float) -> tuple[dict, dict]:
+    """The convex-concave iteration needs a start that meets the bounds.  The
+    scenario's gains are used when they do; otherwise (phase 1) the scaled
+    versions of them, kp_pos x {1 .. 0.3}, the velocity PI x {1.5 .. 0.4},
+    ki_vel x {1 .. 0.1} further, are searched for the one with the largest
+    load-rejection gain ki_vel * kp_pos that is stable with Ms <= ms_max on
+    every plant.  Returns (start, the scales used)."""
+    from tuning import pid
+    w = np.logspace(-3, 3, 3000)
+    P = np.stack([p.freq(w) for p in plants])
+    s = 1j * w
+
+    def ms_of(g):
+        C = (g["kp_vel"] + g["ki_vel"] / s) * (1 + g["kp_pos"] / s)
+        return float(np.max(1 / np.abs(1 + P * C)))
+
+    def stable(g):
+        num, den = pid.cascade_tf(g["kp_pos"], g["kp_vel"], g["ki_vel"])
+        return all(pid.margins(p, num, den)["stable"] for p in plants)
+
+    one = {"kp_pos": 1.0, "pi": 1.0, "ki": 1.0}
+    if ms_of(start) <= ms_max * (1 - 1e-3) and stable(start):
+        return start, one
+    cands = []
+    for a in (1.0, 0.8, 0.6, 0.45, 0.3):
+        for b in (1.5, 1.25, 1.0, 0.8, 0.6, 0.4):
+            for c in (1.0, 0.5, 0.25, 0.1):
+                g = {"kp_pos": start["kp_pos"] * a, "kp_vel": start["kp_vel"] * b, "ki_vel": start["ki_vel"] * b * c}
+                if ms_of(g) <= ms_max * (1 - 1e-3):
+                    cands.append((g["kp_pos"] * g["ki_vel"], g, {"kp_pos": a, "pi": b, "ki": c}))
+    for _, g, sc in sorted(cands, key=lambda x: -x[0]):
+        if stable(g):
+            return g, sc
+    worst = max(plants, key=lambda p: ms_of_one(p, start))
+    raise TuneError(f"tune: {loop} loop: the start (the scenario's gains) has Ms {ms_of_one(worst, start):.2f} > {ms_max} "
+                    f"on plant {worst.name}, and no scaled version of it (kp_pos down to 0.3x, the PI 0.4x to 1.5x) is "
+                    f"stable with Ms <= {ms_max} on every plant: the bound cannot be met from this start")
+
+
+def ms_of_one(p, g) -> float:
+    w = np.logspace(-3, 3, 3000)
+    s = 1j * w
+    C = (g["kp_vel"] + g["ki_vel"] / s) * (1 + g["kp_pos"] / s)
+    return float(np.max(1 / np.abs(1 + p.freq(w) * C)))
+
+
+def _margins(plant, gains: dict) -> dict:
+    from tuning import pid
+    num, den = pid.cascade_tf(gains["kp_pos"], gains["kp_vel"], gains["ki_vel"])
+    m = pid.margins(plant, num, den)
+    return {k: (float(v) if isinstance(v, (int, float, np.floating)) and not isinstance(v, bool) else v)
+            for k, v in m.items()}
+
+
+def _curves(plants, start: dict, tuned: dict, w: np.ndarray) -> dict:
+    """Frequency responses of the loop at the plant input and step /
+    disturbance responses, both gain sets, for the report (no simulation)."""
+    from tuning import pid
+    import control
+    out = {"w_rps": np.asarray(w).tolist(), "plants": []}
+    tt = np.linspace(0, 8.0, 401)
+    for p in plants:
+        item = {"name": p.name}
+        for label, gset in (("start", start), ("tuned", tuned)):
+            num, den = pid.cascade_tf(gset["kp_pos"], gset["kp_vel"], gset["ki_vel"])
+            L = p.freq(w) * np.polyval(num, 1j * w) / np.polyval(den, 1j * w)
+            item[f"L_{label}"] = {"re": L.real.tolist(), "im": L.imag.tolist()}
+            # position-setpoint step and input (load) step, Pade delay; cascade with
+            # the P acting on position and the PI on velocity (velocity = s * position)
+            G = p.tf()
+            s = control.tf("s")
+            kpp, kpv, kiv = gset["kp_pos"], gset["kp_vel"], gset["ki_vel"]
+            Cv = kpv + kiv / s
+            Gx = G / s                                    # command -> position
+            r_to_x = control.minreal(Cv * kpp * Gx / (1 + Cv * (1 + kpp / s) * G), verbose=False)
+            d_to_x = control.minreal(Gx / (1 + Cv * (1 + kpp / s) * G), verbose=False)
+            try:
+                _, yr = control.step_response(r_to_x, tt)
+                _, yd = control.step_response(d_to_x, tt)
+                item[f"step_{label}"] = np.asarray(yr).ravel().tolist()
+                item[f"load_{label}"] = np.asarray(yd).ravel().tolist()
+            except Exception:   # an unstable start has no finite response to draw
+                item[f"step_{label}"] = item[f"load_{label}"] = None
+        out["plants"].append(item)
+    out["t_s"] = tt.tolist()
+    return out
+
+
+# ---------------------------------------------------------------- noise fit
+
+def fit_noises(recs: list[Record], sc: config.Scenario) -> dict[str, Any]:
+    """ALS on the quiet window: the sonar altitude filter (accel_psd, r_m) and
+    the flow filter (q_px, r_px).  Records are cut at dropouts and spikes."""
+    from tuning import als
+    out: dict[str, Any] = {}
+    g = sc.gains
+    segs = [p for r in recs for p in als.split_segments(r.sonar_z, min_len=100, spike_sigma=5.0)]
+    try:
+        out["altitude_kf"] = als.fit_altitude_kf(segs, recs[0].sonar_dt_s, g.altitude_kf.accel_psd,
+                                                 g.altitude_kf.r_m).as_dict()
+    except als.AlsError as e:
+        out["altitude_kf"] = {"error": str(e)}
+    fsegs = [p for r in recs for p in als.split_segments(r.flow_px, min_len=100)]
+    if not fsegs:
+        out["flow"] = {"error": "no flow samples in the quiet window (no camera, or every frame gated)"}
+        return out
+    try:
+        out["flow"] = als.fit_flow_kf(fsegs, g.flow.q_px, g.flow.r_px).as_dict()
+    except als.AlsError as e:
+        out["flow"] = {"error": str(e)}
+    return out
+
+
+# ---------------------------------------------------------------- output
+
+def gains_tree(sc: config.Scenario, designs: dict, noises: dict) -> dict:
+    """The scenario's gains with the designed loops and fitted noises in, label 'tuned'."""
+    g = sc.gains.model_dump(mode="json")
+    g["label"] = "tuned"
+    for loop, d in designs.items():
+        g[LOOP_KEYS[loop]].update({k: round(v, 4) for k, v in d["tuned"].items()})
+    kf = noises.get("altitude_kf", {})
+    if "values" in kf:
+        vals = kf["values"]
+        g["altitude_kf"]["accel_psd"] = _sig(vals["accel_psd"])
+        g["altitude_kf"]["r_m"] = _sig(vals["r_m"])
+    fl = noises.get("flow", {})
+    if "values" in fl:
+        vals = fl["values"]
+        g["flow"]["q_px"] = _sig(vals["q_px"])
+        g["flow"]["r_px"] = _sig(vals["r_px"])
+    return g
+
+
+def _g(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
+
+
+def _sig(x: float, n: int = 3) -> float:
+    return float(f"{x:.{n}g}")
+
+
+def gains_toml(tree: dict, header: list[str]) -> str:
+    import tomli_w
+    body = tomli_w.dumps({"gains": tree})
+    return "\n".join("# " + ln if ln else "#" for ln in header) + "\n\n" + body
+
+
+def header_lines(sc: config.Scenario, source: str, info: dict) -> list[str]:
+    """The gains file's header: what it was fitted on, the models, margins, solver."""
+    lines = [f"Written by `harness tune {source}` at commit {info['commit']} on {info['date']}.",
+             f"Scenario {sc.name!r}: {info['n_records']} identification rollouts flew to the end, "
+             f"{len(info['failed'])} failed; tune.cases = {sc.tune.cases or 'all'}.",
+             "Include it from a scenario (include = [\"gains/tuned.toml\"]); `harness tune` validated it by loading it.", "",
+             "Identified models (held-out NRMSE over 1 s prediction windows; fit = 1 - NRMSE):",
+             "model y' = -lam y + beta u(t - delay) + gamma; offset = -gamma/beta, the input that holds y (hover thrust N)",
+             "| loop | condition | beta | lam 1/s | delay s | offset | NRMSE train | NRMSE held out |"]
+    for key in ("attitude", "vertical", "horizontal"):
+        for item in info["fits"][key]:
+            f = item["fit"]
+            lines.append(f"| {key} | {item['case']} | {_g(f['beta'])} | {_g(f['lam_per_s'])} | {f['delay_s']:.3f} | "
+                         f"{_g(f['offset_u'])} | {f['nrmse_train']:.3f} | {f['nrmse_holdout']:.3f} |")
+    lines += ["", "Margins per plant (loop broken at the plant input), start -> tuned:",
+              "| loop | plant | Ms | Mt | gain margin | phase margin deg | delay margin s |"]
+    for loop, d in info["designs"].items():
+        for p, a, b in zip(d["plants"], d["margins_start"], d["margins_tuned"]):
+            lines.append(f"| {loop} | {p['name']} | {a['ms']:.2f} -> {b['ms']:.2f} | {a['mt']:.2f} -> {b['mt']:.2f} | "
+                         f"{a['gm']:.2f} -> {b['gm']:.2f} | {a['pm_deg']:.1f} -> {b['pm_deg']:.1f} | "
+                         f"{a['dm_s']:.3f} -> {b['dm_s']:.3f} |")
+    lines += ["", "Design (maximise the load-rejection gain ki_vel * kp_pos subject to Ms <= "
+              f"{sc.tune.design.ms_max} on every plant):"]
+    for loop, d in info["designs"].items():
+        b = d["binding"]
+        lines.append(f"  {loop}: {d['status']} after {d['iterations']} iterations; "
+                     + ", ".join(f"{k} {d['start'][k]:.3g} -> {d['tuned'][k]:.3g}" for k in d["tuned"])
+                     + f"; binding: {b.get('constraint')} on {b.get('plant')} at {b.get('w_rps', float('nan')):.3g} rad/s")
+    lines += ["", "Noise fit (ALS on the quiet hover window):"]
+    for k, v in info["noises"].items():
+        if "values" in v:
+            lines.append(f"  {k}: " + ", ".join(f"{n} = {x:.4g}" for n, x in v["values"].items())
+                         + f" ({v['n_samples']} samples, {v['n_segments']} segments; {v['note']})")
+        else:
+            lines.append(f"  {k}: not fitted ({v['error']}); the scenario's values are kept")
+    lines.append("Not designed here: the rate and attitude loops, the EKF's and the barometer filter's noises.")
+    return lines
+
+
+def compare_raw(source: str, sc: config.Scenario, raw: dict, gains: dict, where: Path) -> dict:
+    """A scenario flying the default and the tuned gains on the same rollouts:
+    every design case (or the plain condition) twice, as cases differing only
+    in gains.* (one noise group: common random numbers)."""
+    flat = {}
+
+    def walk(prefix, node):
+        for k, v in node.items():
+            if isinstance(v, dict):
+                walk(f"{prefix}{k}.", v)
+            else:
+                flat[f"gains.{prefix}{k}"] = v
+    walk("", gains)
+    base = sc.gains.model_dump(mode="json")
+    base_flat = {}
+
+    def walk_b(prefix, node):
+        for k, v in node.items():
+            if isinstance(v, dict):
+                walk_b(f"{prefix}{k}.", v)
+            else:
+                base_flat[f"gains.{prefix}{k}"] = v
+    walk_b("", base)
+    changed = {k: v for k, v in flat.items() if base_flat.get(k) != v}
+    orig_cases = [c.model_dump() for c in sc.design.cases] or [{"name": "all", "set": {}}]
+    cases = []
+    for c in orig_cases:
+        cases.append({"name": f"{c['name']}/{base['label']}", "set": {**c["set"], "gains.label": base["label"]}})
+        cases.append({"name": f"{c['name']}/tuned", "set": {**c["set"], **changed}})
+    import os
+    src = Path(source) if Path(source).exists() else config.SCENARIO_DIR / source
+    inc = os.path.relpath(src.resolve(), where.resolve().parent)   # relative: the tree can move
+    return {"include": [inc], "name": f"{sc.name}_tuned_vs_{base['label']}",
+            "description": f"{sc.name}: the {base['label']} gains against harness tune's, paired (same rollouts)",
+            "design": {**{k: v for k, v in raw.get("design", {}).items() if k != "cases"}, "cases": cases}}
+
+
+def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path,
+        progress=print, compare_path: Path | None = None) -> dict[str, Any]:
+    """The whole tune (flights, fits, design, noise fit) into out_gains and
+    work/ (tune.json; the comparison scenario at compare_path, default
+    work/compare.toml).  Returns the info written to tune.json."""
+    compare_path = compare_path or work / "compare.toml"
+    from tuning import sysid  # noqa: F401  (import errors before flying)
+    t0 = time.perf_counter()
+    isc, iraw = id_scenario(sc, raw, source)
+    conds = config.conditions(isc, iraw, source)
+    progress(f"tune: flying {len(conds)} condition(s) x {isc.rollouts} identification rollouts x "
+             f"{isc.sim.duration_s:g} s (quiet {sc.tune.quiet_s:g} s, then {isc.flight.excitation.signal} "
+             f"{isc.flight.excitation.duration_s:g} s)")
+    res = runner.run(isc, iraw, source)
+    t1 = time.perf_counter()
+    recs, failed = records(res, conds)
+    if not recs:
+        raise TuneError(f"tune: all {len(res.rows)} identification rollouts failed "
+                        f"({', '.join(sorted({str(f['cause']) for f in failed}))}); no model can be fitted")
+    fits = identify(recs, isc, sc.tune.holdout_rollouts, conds)
+    plants = design_plants(fits, isc)
+    t2 = time.perf_counter()
+    designs = design(plants, sc)
+    t3 = time.perf_counter()
+    noises = fit_noises(recs, isc) if sc.tune.noise_fit else {}
+    t4 = time.perf_counter()
+    info = {
+        "scenario": sc.name, "source": source, "commit": rundir.git_commit(),
+        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "n_records": len(recs), "failed": failed, "conditions": [c[0] for c in conds],
+        "fits": {k: [{**{kk: vv for kk, vv in item.items() if kk not in ("fit", "example")},
+                      "fit": item["fit"].to_dict(), "example": {kk: np.asarray(vv).tolist() if kk != "record" else vv
+                                                              for kk, vv in item["example"].items()}}
+                     for item in v] for k, v in fits.items()},
+        "designs": designs, "noises": noises,
+        "timing_s": {"flights": t1 - t0, "identification": t2 - t1, "design": t3 - t2, "noise_fit": t4 - t3},
+        "tune": sc.tune.model_dump(mode="json"), "start_gains": sc.gains.model_dump(mode="json"),
+    }
+    tree = gains_tree(sc, designs, noises)
+    text = gains_toml(tree, header_lines(sc, source, info))
+    # tune validates its own output: the scenario with this gains table must load
+    try:
+        config.Scenario.model_validate({**raw, "gains": tree})
+    except Exception as e:
+        raise RuntimeError(f"harness tune wrote gains that fail the schema (a bug): {e}") from e
+    work.mkdir(parents=True, exist_ok=True)
+    info["gains"] = tree
+    info["gains_file"] = str(out_gains)
+    rundir.write_json(work / "tune.json", _jsonable(info))
+    cmp = compare_raw(source, sc, raw, tree, compare_path)
+    import tomli_w
+    compare_path.parent.mkdir(parents=True, exist_ok=True)
+    rundir.write_text(compare_path, f"# The {sc.gains.label} gains against harness tune's on the same rollouts, written by "
+                      f"`harness tune {source}` (tune.json: {work / 'tune.json'}).\n" + tomli_w.dumps(cmp))
+    info["compare_scenario"] = str(compare_path)
+    out_gains.parent.mkdir(parents=True, exist_ok=True)
+    rundir.write_text(out_gains, text)
+    config.load(compare_path)              # and the comparison that includes it
+    _check_loads(out_gains)
+    info["timing_s"]["total"] = time.perf_counter() - t0
+    rundir.write_json(work / "tune.json", _jsonable(info))
+    return info
+
+
+def _check_loads(path: Path) -> None:
+    """The gains file on its own must validate as a scenario's gains."""
+    import tomllib
+    with open(path, "rb") as f:
+        tree = tomllib.load(f)
+    config.Gains.model_validate(tree["gains"])
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x

@@ -1,0 +1,142 @@
+"""harness tune end to end: the excitation in the engine, the identification
+flights, design, noise fit, the gains file it writes (loaded back), the
+comparison scenario (one noise group), the paired gains factor, and the
+refusals (exit 2, one line, no gains file)."""
+import json
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from harness import config, control, runner, tune
+from reports import stats
+from tests.scenario_cli import harness, write
+
+# A hover on the oracle velocity (no camera: seconds on a CPU) that tune can identify.
+ORACLE = """
+name = "tune_oracle"
+seed = 3
+rollouts = 2
+[sim]
+duration_s = 6.0
+[flight]
+takeoff_at_s = 0.5
+climb_rate_mps = 0.8
+hold_start_s = 3.0
+[tune]
+rollouts = 3
+quiet_s = 2.0
+[tune.excitation]
+duration_s = 8.0
+"""
+
+
+def test_excitation_signal_is_the_chirp_and_zero_amplitude_changes_nothing(tmp_path):
+    base = write(tmp_path, ORACLE + "\n[output]\ntrace_rollouts = [0]\ntrace_hz = 50\n")
+    sc0, raw0 = config.load(base)
+    on = ["flight.excitation.signal=chirp", "flight.excitation.start_s=3.0", "flight.excitation.duration_s=2.5",
+          "flight.excitation.f0_hz=0.5", "flight.excitation.f1_hz=2.0"]
+    sc1, raw1 = config.load(base, on)                                   # amplitudes 0
+    sc2, raw2 = config.load(base, on + ["flight.excitation.altitude_mps2=1.5", "flight.excitation.horizontal_mps2=0.4"])
+    r0, r1, r2 = (runner.run(s, r) for s, r in ((sc0, raw0), (sc1, raw1), (sc2, raw2)))
+    for a, b in zip(r0.rows, r1.rows):
+        assert a["avg_pos_err_m"] == b["avg_pos_err_m"] and a["alt_std_m"] == b["alt_std_m"]
+    assert r2.rows[0]["alt_std_m"] > 3 * r0.rows[0]["alt_std_m"]
+    tr = r2.traces[(0, 0)]
+    t = tr["t_s"].astype(np.float64)
+    # The trace holds the setpoint of the last tick before its sample (1/500 s earlier).
+    tk = t - 1.0 / 500
+    tp = tk - 3.0
+    ph = 2 * math.pi * (0.5 * tp + 1.5 * tp * tp / (2 * 2.5))
+    want = np.where((tp >= 0) & (tp < 2.5), np.sin(ph), 0.0)
+    np.testing.assert_allclose(tr["excite_mps2"][:, 0], 1.5 * want, atol=2e-4)
+    np.testing.assert_allclose(tr["excite_mps2"][:, 1], 0.4 * want, atol=2e-4)
+    e = control.ExcitationParams(kind=np.int32(2), start_s=np.float32(1.0), duration_s=np.float32(2.0),
+                                 f0_hz=np.float32(1), f1_hz=np.float32(1), amp_mps2=np.zeros(3, np.float32),
+                                 amp_tilt_rad=np.float32(0))
+    assert [float(control.excitation(np.float32(x), e)) for x in (0.5, 1.5, 2.5, 3.5)] == [0.0, 1.0, -1.0, 0.0]
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune")
+    p = write(d, ORACLE)
+    out = d / "gains" / "tuned.toml"
+    r = harness("tune", str(p), "--out", str(out), "--work", str(d / "work"), cwd=d, timeout=600)
+    return d, p, out, r
+
+
+def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
+    d, p, out, r = tuned
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads((d / "work" / "tune.json").read_text())
+    for loop in ("altitude", "horizontal"):
+        dd = info["designs"][loop]
+        assert dd["plants"], loop
+        for m in dd["margins_tuned"]:
+            assert m["stable"] and m["ms"] <= 1.5 + 1e-6, (loop, m)
+        # the design improved the load-rejection gain ki_vel * kp_pos from its (feasible) start
+        ki = lambda g: g["ki_vel"] * g["kp_pos"]
+        assert ki(dd["tuned"]) >= ki(dd["design_start"]) * (1 - 1e-9), dd
+    # the identified vertical model: thrust gain ~ 1/mass, hover throttle ~ m g (MJCF mass 1.4 kg)
+    for item in info["fits"]["vertical"]:
+        f = item["fit"]
+        assert f["beta"] == pytest.approx(1 / 1.4, rel=0.1), f
+        assert f["offset_u"] == pytest.approx(1.4 * 9.81, rel=0.03), f
+        assert f["nrmse_holdout"] < 0.5
+    # the attitude model: unit gain
+    for item in info["fits"]["attitude"]:
+        assert item["fit"]["gain"] == pytest.approx(1.0, abs=0.15), item["fit"]
+    text = out.read_text()
+    assert text.startswith("# Written by `harness tune") and "| altitude |" in text and "Ms" in text
+    g = tomllib.loads(text)["gains"]
+    config.Gains.model_validate(g)
+    assert g["label"] == "tuned"
+    assert g["altitude_loop"]["ki_vel"] == pytest.approx(info["designs"]["altitude"]["tuned"]["ki_vel"], rel=1e-3)
+    # a scenario includes it
+    s2 = d / "uses_tuned.toml"
+    s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 4.0\n')
+    sc, _ = config.load(s2)
+    assert sc.gains.label == "tuned"
+
+
+def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned):
+    d, p, out, r = tuned
+    assert r.returncode == 0, r.stderr[-3000:]
+    sc, raw = config.load(d / "work" / "compare.toml", ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])
+    conds = config.conditions(sc, raw)
+    assert [c[0]["gains.label"] for c in conds] == ["default", "tuned"]
+    from harness import params
+    assert len(set(params.noise_groups([c[0] for c in conds]))) == 1
+    res = runner.run(sc, raw)
+    fs = stats.gains_factors(res.rows, res.conditions)
+    assert len(fs) == 1 and fs[0]["paired"] and fs[0]["variant"] == "tuned"
+    x = np.array([rw["avg_pos_err_m"] for rw in res.rows if rw["condition"] == 1])
+    y = np.array([rw["avg_pos_err_m"] for rw in res.rows if rw["condition"] == 0])
+    assert fs[0]["factor"] == pytest.approx(x.mean() / y.mean(), rel=1e-12)
+
+
+@pytest.mark.parametrize("sets, needle", [
+    (["tune.design.ms_max=1.05"], "Ms"),
+    (["tune.excitation.altitude_mps2=15.0"], "saturates"),
+    (["tune.nrmse_max=0.001"], "NRMSE"),
+])
+def test_tune_refuses_with_one_line_and_writes_no_gains(tmp_path, sets, needle):
+    p = write(tmp_path, ORACLE)
+    out = tmp_path / "g.toml"
+    args = ["tune", str(p), "--out", str(out), "--work", str(tmp_path / "w")]
+    for s in sets:
+        args += ["--set", s]
+    r = harness(*args, cwd=tmp_path, timeout=600)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    err = [ln for ln in r.stderr.splitlines() if ln.startswith("harness: error:")]
+    assert len(err) == 1 and needle in err[0], r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_bad_loops_flag_is_one_line(tmp_path):
+    p = write(tmp_path, ORACLE)
+    r = harness("tune", str(p), "--loops", "altitude,yaw", cwd=tmp_path)
+    assert r.returncode == 2 and "--loops: 'yaw' is not a loop" in r.stderr and "Traceback" not in r.stderr
