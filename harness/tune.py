@@ -208,13 +208,26 @@ def project_on_excitation(train: list[tuple[np.ndarray, np.ndarray]], dt_s: floa
     return lambda r: design(r) @ h
 
 
+def _persistence_nrmse(ys: list[np.ndarray], n: int) -> float:
+    """NRMSE of predicting each window of n samples by its first value."""
+    err, dev = [], []
+    for y in ys:
+        for s0 in range(0, len(y) - n + 1, n):
+            err.append(y[s0:s0 + n] - y[s0])
+            dev.append(y[s0:s0 + n] - np.mean(y))
+    return float(np.linalg.norm(np.concatenate(err)) / np.linalg.norm(np.concatenate(dev)))
+
+
 def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> dict[str, Any]:
     """Per condition: the attitude, vertical and horizontal fits (tuning.sysid),
     fitted on all but the last `holdout` surviving rollouts.  The vertical and
     horizontal fits use the two-stage method (the input projected on the
-    excitation: :func:`project_on_excitation`); every fit figure is the NRMSE
-    of 1 s predictions driven by the input the loop really received, on the
-    fitted and on the held-out rollouts."""
+    excitation: :func:`project_on_excitation`); the attitude fit is direct.
+    Every fit is scored by the NRMSE of 1 s predictions driven by the input
+    the loop received, on the fitted and on the held-out rollouts, beside the
+    NRMSE of holding the window's first value (``nrmse_holdout_persistence``:
+    what a model that explains nothing scores; gusts and sensor noise keep a
+    right model's figure above 0)."""
     from tuning import sysid
     t = sc.tune
     out: dict[str, Any] = {"attitude": [], "vertical": [], "horizontal": []}
@@ -235,6 +248,7 @@ def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> di
                             f"samples (allowed {t.saturation_max:.0%}); lower tune.excitation's amplitudes")
         dt_s = rs[0].dt_s
         nd = max(1, int(round(t.max_delay_s / dt_s)))
+        persistence: dict[str, float] = {}
 
         def series(rr, u_of, y_of, r_col):
             """[(u, y, r)] per record and axis over the excitation window (and 1 s after)."""
@@ -252,22 +266,25 @@ def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> di
             tr_s, ho_s = series(train, u_of, y_of, r_col or 0), series(hold, u_of, y_of, r_col or 0)
             if r_col is None:      # attitude: the input is hardly driven by measurement noise; direct fit
                 fit_on = [(u, y) for u, y, _ in tr_s]
+                score_tr, score_ho = fit_on, [(u, y) for u, y, _ in ho_s]
             else:
                 if not any(np.std(r) > 0 for _, _, r in tr_s):
                     raise TuneError(f"tune: {loop} {cname}: tune.excitation gives this loop no excitation "
                                     "(its amplitude is 0)")
                 proj = project_on_excitation([(u, r) for u, _, r in tr_s], dt_s)
                 fit_on = [(proj(r), y) for _, y, r in tr_s]
+                score_tr, score_ho = [(u, y) for u, y, _ in tr_s], [(u, y) for u, y, _ in ho_s]
             try:
                 f = sysid.fit_first_order(fit_on, dt_s, nd, name=f"{loop} {cname}", **kw)
             except sysid.IdentificationError as e:
                 raise TuneError(f"tune: {e}") from None
-            n_tr, k_tr = f.nrmse([(u, y) for u, y, _ in tr_s])
-            n_ho, k_ho = f.nrmse([(u, y) for u, y, _ in ho_s])
+            n_tr, k_tr = f.nrmse(score_tr)
+            n_ho, k_ho = f.nrmse(score_ho)
             f = dataclasses.replace(f, nrmse_train=n_tr, nrmse_holdout=n_ho, n_train=k_tr, n_holdout=k_ho)
             if not n_ho <= t.nrmse_max:
                 raise TuneError(f"tune: {loop} {cname}: held-out NRMSE {n_ho:.2f} above the threshold "
                                 f"tune.nrmse_max = {t.nrmse_max} (1 s predictions on {len(hold)} held-out rollouts)")
+            persistence[loop] = _persistence_nrmse([y for _, y, _ in ho_s], int(round(1.0 / dt_s)))
             return f
 
         att = fit("attitude", lambda r: r.tilt_sp, lambda r: r.tilt_est)
@@ -281,6 +298,7 @@ def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> di
                              ("horizontal", hor, ex_rec.a_cmd_w[w, 0], ex_rec.vel_est_w[w, 0])):
             yhat = f.predict(u, y, int(round(1.0 / dt_s)))
             out[key].append({"condition": ci, "case": cname, "fit": f, "n_train": len(train), "n_holdout": len(hold),
+                             "nrmse_holdout_persistence": persistence[key],
                              "example": {"record": ex_rec.name, "t_s": ex_rec.t_s[w], "u": u, "y": y, "yhat": yhat}})
     return out
 
@@ -306,6 +324,7 @@ def design_plants(fits: dict[str, Any], sc: config.Scenario) -> dict[str, list]:
 # ---------------------------------------------------------------- design
 
 LOOP_KEYS = {"altitude": "altitude_loop", "horizontal": "horizontal_loop"}
+GRID_SPARE = 1e-3   # the design grid's bounds are this much tighter than the stated ones
 
 
 def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
@@ -316,7 +335,10 @@ def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
         g = getattr(sc.gains, LOOP_KEYS[loop])
         start = {"kp_pos": g.kp_pos, "kp_vel": g.kp_vel, "ki_vel": g.ki_vel}
         ps = plants[loop]
-        spec = pid.Spec(ms_max=d.ms_max, mt_max=d.mt_max, mks_max=d.mks_max, w_rps=pid.default_grid(ps))
+        # designed on the grid with 0.1% to spare, so that Ms <= ms_max also holds between its points
+        # (checked below on margins' finer grid)
+        spec = pid.Spec(ms_max=d.ms_max * (1 - GRID_SPARE), mt_max=d.mt_max and d.mt_max * (1 - GRID_SPARE),
+                        mks_max=d.mks_max, w_rps=pid.default_grid(ps))
         x0, scale = _feasible_start(loop, ps, start, d.ms_max)
         try:
             res = pid.design_cascade(ps, spec, x0, max_iter=d.max_iter)
@@ -325,7 +347,7 @@ def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
         tuned = dict(zip(res.names, (float(x) for x in res.theta)))
         before = [_margins(p, start) for p in ps]
         after = [_margins(p, tuned) for p in ps]
-        bad = [(p.name, m["ms"]) for p, m in zip(ps, after) if not m["stable"] or m["ms"] > d.ms_max * (1 + 1e-3)]
+        bad = [(p.name, m["ms"]) for p, m in zip(ps, after) if not m["stable"] or m["ms"] > d.ms_max]
         if bad:
             raise TuneError(f"tune: {loop} loop: the design's Ms {bad[0][1]:.3f} exceeds {d.ms_max} on plant "
                             f"{bad[0][0]} on the check grid (no gains written)")
@@ -433,7 +455,7 @@ def fit_noises(recs: list[Record], sc: config.Scenario) -> dict[str, Any]:
     from tuning import als
     out: dict[str, Any] = {}
     g = sc.gains
-    segs = [p for r in recs for p in als.split_segments(r.sonar_z, min_len=100, spike_sigma=5.0)]
+    segs = [p for r in recs for p in als.split_segments(r.sonar_z, min_len=50, spike_sigma=5.0)]
     try:
         out["altitude_kf"] = als.fit_altitude_kf(segs, recs[0].sonar_dt_s, g.altitude_kf.accel_psd,
                                                  g.altitude_kf.r_m).as_dict()
@@ -452,22 +474,30 @@ def fit_noises(recs: list[Record], sc: config.Scenario) -> dict[str, Any]:
 
 # ---------------------------------------------------------------- output
 
+def usable(fit: dict, start: dict) -> str | None:
+    """Why an ALS fit is not written into the gains (None: it is): one that
+    did not converge, or that put a noise at the PSD constraint's boundary
+    (below 1e-3 of the start: the data do not tell it from zero, and a Kalman
+    filter with no measurement or process noise is degenerate)."""
+    if "values" not in fit:
+        return fit.get("error", "not fitted")
+    if "NOT converged" in fit.get("note", ""):
+        return "ALS did not converge"
+    low = [n for n, v in fit["values"].items() if v < 1e-3 * start[n]]
+    if low:
+        return f"{', '.join(low)} at the PSD boundary (below 1e-3 of the start)"
+    return None
+
+
 def gains_tree(sc: config.Scenario, designs: dict, noises: dict) -> dict:
     """The scenario's gains with the designed loops and fitted noises in, label 'tuned'."""
     g = sc.gains.model_dump(mode="json")
     g["label"] = "tuned"
     for loop, d in designs.items():
         g[LOOP_KEYS[loop]].update({k: round(v, 4) for k, v in d["tuned"].items()})
-    kf = noises.get("altitude_kf", {})
-    if "values" in kf:
-        vals = kf["values"]
-        g["altitude_kf"]["accel_psd"] = _sig(vals["accel_psd"])
-        g["altitude_kf"]["r_m"] = _sig(vals["r_m"])
-    fl = noises.get("flow", {})
-    if "values" in fl:
-        vals = fl["values"]
-        g["flow"]["q_px"] = _sig(vals["q_px"])
-        g["flow"]["r_px"] = _sig(vals["r_px"])
+    for sec, fit in noises.items():
+        if usable(fit, g[sec]) is None:
+            g[sec].update({n: _sig(v) for n, v in fit["values"].items()})
     return g
 
 
@@ -515,9 +545,11 @@ def header_lines(sc: config.Scenario, source: str, info: dict) -> list[str]:
                      + f"; binding: {b.get('constraint')} on {b.get('plant')} at {b.get('w_rps', float('nan')):.3g} rad/s")
     lines += ["", "Noise fit (ALS on the quiet hover window):"]
     for k, v in info["noises"].items():
+        why = usable(v, info["start_gains"][k])
         if "values" in v:
             lines.append(f"  {k}: " + ", ".join(f"{n} = {x:.4g}" for n, x in v["values"].items())
-                         + f" ({v['n_samples']} samples, {v['n_segments']} segments; {v['note']})")
+                         + f" ({v['n_samples']} samples, {v['n_segments']} segments; {v['note']})"
+                         + (f"; NOT written: {why}, the scenario's values are kept" if why else "; written"))
         else:
             lines.append(f"  {k}: not fitted ({v['error']}); the scenario's values are kept")
     lines.append("Not designed here: the rate and attitude loops, the EKF's and the barometer filter's noises.")
@@ -586,6 +618,9 @@ def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path
     designs = design(plants, sc)
     t3 = time.perf_counter()
     noises = fit_noises(recs, isc) if sc.tune.noise_fit else {}
+    start_g = sc.gains.model_dump(mode="json")
+    for k, v in noises.items():
+        v["not_written"] = usable(v, start_g[k])
     t4 = time.perf_counter()
     info = {
         "scenario": sc.name, "source": source, "commit": rundir.git_commit(),

@@ -186,7 +186,8 @@ def cmd_tune(a) -> int:
               + f"; max Ms over {len(d['plants'])} plants {worst:.3f} ({d['status']}, {d['iterations']} iterations)")
     for k, v in info["noises"].items():
         print(f"{k}: " + (", ".join(f"{n} {x:.4g}" for n, x in v["values"].items()) if "values" in v
-                          else f"not fitted ({v['error']})"))
+                          else f"not fitted ({v['error']})")
+              + (f"; not written ({v['not_written']})" if v.get("not_written") and "values" in v else ""))
     print(f"time: flights {tm['flights']:.1f} s, identification {tm['identification']:.1f} s, design {tm['design']:.1f} s, "
           f"noise fit {tm['noise_fit']:.1f} s, total {tm['total']:.1f} s")
     print(f"gains:   {out}")

@@ -69,7 +69,7 @@ def _one(pg, e, esc) -> None:
         for k in d["tuned"]:
             body.append([esc(loop), esc(k), _fmt(d["start"][k], 4), _fmt(d["tuned"][k], 4)])
     for sec, v in t.get("noises", {}).items():
-        if "values" in v:
+        if "values" in v and not v.get("not_written"):
             for n, x in v["values"].items():
                 body.append([esc(sec), esc(n), _fmt(_start_noise(t, sec, n), 4), _fmt(x, 4)])
     pg.table(["section", "key", "start", "tuned"], body, tid=_aid("gains-values", e.label))
@@ -122,7 +122,8 @@ def _one(pg, e, esc) -> None:
     for sec, v in t.get("noises", {}).items():
         if "values" in v:
             body.append([esc(sec), esc(", ".join(f"{n} = {_fmt(x, 4)}" for n, x in v["values"].items())),
-                         str(v.get("n_samples")), esc(v.get("note", ""))])
+                         str(v.get("n_samples")), esc(("NOT written: " + v["not_written"] + ". ") if v.get("not_written") else "written. ")
+                         + esc(v.get("note", ""))])
         else:
             body.append([esc(sec), "not fitted", "-", esc(v.get("error", ""))])
     if body:

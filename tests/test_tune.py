@@ -96,7 +96,7 @@ def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
     assert g["altitude_loop"]["ki_vel"] == pytest.approx(info["designs"]["altitude"]["tuned"]["ki_vel"], rel=1e-3)
     # a scenario includes it
     s2 = d / "uses_tuned.toml"
-    s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 4.0\n')
+    s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 10.0\n')
     sc, _ = config.load(s2)
     assert sc.gains.label == "tuned"
 
