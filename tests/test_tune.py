@@ -119,7 +119,8 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned):
 
 @pytest.mark.parametrize("sets, needle", [
     (["tune.design.ms_max=1.05"], "Ms"),
-    (["tune.excitation.altitude_mps2=15.0"], "saturates"),
+    (["tune.excitation.horizontal_mps2=4.0"], "saturates"),      # tilt setpoints at tilt_max
+    (["tune.excitation.altitude_mps2=15.0"], "identification rollouts failed"),   # every rollout crashes
     (["tune.nrmse_max=0.001"], "NRMSE"),
 ])
 def test_tune_refuses_with_one_line_and_writes_no_gains(tmp_path, sets, needle):
