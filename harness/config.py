@@ -492,8 +492,8 @@ class Tune(Section):
     quiet_s: float = F(10.0, gt=0, hi=600, unit="s", doc="hover without excitation after flight.hold_start_s (the noise fit's data)")
     excitation: TuneExcitation = TuneExcitation()
     max_delay_s: float = F(0.5, gt=0, hi=2, unit="s", doc="delays searched in the loop fits (the flow pipeline's is about 0.2 s)")
-    nrmse_max: float = F(0.9, gt=0, hi=10, doc="held-out NRMSE of 1 s predictions above which a fit is refused "
-                                               "(holding the last value scores about 1.0 horizontally and 1.5 vertically)")
+    nrmse_max: float = F(0.9, gt=0, hi=10, doc="a fit is refused when its held-out NRMSE of 1 s predictions is above this "
+                                               "fraction of holding the last value's (the model must explain the response)")
     saturation_max: float = F(0.05, 0, 1, doc="fraction of excitation samples at a rotor or tilt limit above which it is refused")
     noise_fit: bool = Field(True, description="fit the sonar and flow filters' noises by ALS")
     design: TuneDesign = TuneDesign()

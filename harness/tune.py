@@ -281,10 +281,12 @@ def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> di
             n_tr, k_tr = f.nrmse(score_tr)
             n_ho, k_ho = f.nrmse(score_ho)
             f = dataclasses.replace(f, nrmse_train=n_tr, nrmse_holdout=n_ho, n_train=k_tr, n_holdout=k_ho)
-            if not n_ho <= t.nrmse_max:
-                raise TuneError(f"tune: {loop} {cname}: held-out NRMSE {n_ho:.2f} above the threshold "
-                                f"tune.nrmse_max = {t.nrmse_max} (1 s predictions on {len(hold)} held-out rollouts)")
-            persistence[loop] = _persistence_nrmse([y for _, y, _ in ho_s], int(round(1.0 / dt_s)))
+            pers = _persistence_nrmse([y for _, y, _ in ho_s], int(round(1.0 / dt_s)))
+            persistence[loop] = pers
+            if not n_ho <= t.nrmse_max * pers:
+                raise TuneError(f"tune: {loop} {cname}: held-out NRMSE {n_ho:.2f} is {n_ho / pers:.2f} of holding the "
+                                f"last value's {pers:.2f}, above tune.nrmse_max = {t.nrmse_max} (1 s predictions on "
+                                f"{len(hold)} held-out rollouts): the model does not explain the response")
             return f
 
         att = fit("attitude", lambda r: r.tilt_sp, lambda r: r.tilt_est)
@@ -521,14 +523,15 @@ def header_lines(sc: config.Scenario, source: str, info: dict) -> list[str]:
              f"Scenario {sc.name!r}: {info['n_records']} identification rollouts flew to the end, "
              f"{len(info['failed'])} failed; tune.cases = {sc.tune.cases or 'all'}.",
              "Include it from a scenario (include = [\"gains/tuned.toml\"]); `harness tune` validated it by loading it.", "",
-             "Identified models (held-out NRMSE over 1 s prediction windows; fit = 1 - NRMSE):",
+             "Identified models (NRMSE of 1 s predictions; 'hold' = holding the last value, on the held-out rollouts):",
              "model y' = -lam y + beta u(t - delay) + gamma; offset = -gamma/beta, the input that holds y (hover thrust N)",
-             "| loop | condition | beta | lam 1/s | delay s | offset | NRMSE train | NRMSE held out |"]
+             "| loop | condition | beta | lam 1/s | delay s | offset | NRMSE train | NRMSE held out | hold |"]
     for key in ("attitude", "vertical", "horizontal"):
         for item in info["fits"][key]:
             f = item["fit"]
             lines.append(f"| {key} | {item['case']} | {_g(f['beta'])} | {_g(f['lam_per_s'])} | {f['delay_s']:.3f} | "
-                         f"{_g(f['offset_u'])} | {f['nrmse_train']:.3f} | {f['nrmse_holdout']:.3f} |")
+                         f"{_g(f['offset_u'])} | {f['nrmse_train']:.3f} | {f['nrmse_holdout']:.3f} | "
+                         f"{item['nrmse_holdout_persistence']:.3f} |")
     lines += ["", "Margins per plant (loop broken at the plant input), start -> tuned:",
               "| loop | plant | Ms | Mt | gain margin | phase margin deg | delay margin s |"]
     for loop, d in info["designs"].items():

@@ -81,12 +81,14 @@ def _one(pg, e, esc) -> None:
             f = it["fit"]
             body.append([esc(key), esc(it["case"]), _fmt(_num(f.get("beta")), 4), _fmt(_num(f.get("lam_per_s")), 4),
                          _fmt(f["delay_s"], 3), _fmt(_num(f.get("offset_u")), 4), _fmt(f["nrmse_train"], 3),
-                         _fmt(f.get("nrmse_holdout"), 3), f"{it['n_train']} + {it['n_holdout']}"])
+                         _fmt(f.get("nrmse_holdout"), 3), _fmt(it.get("nrmse_holdout_persistence"), 3),
+                         f"{it['n_train']} + {it['n_holdout']}"])
     pg.p("Identified models: first order with dead time, y' = -lam y + beta u(t - delay) + gamma (offset: the "
          "input that holds y still, e.g. the hover thrust), fitted by least squares in cvxpy, the vertical and "
          "horizontal ones on the input projected on the excitation (two-stage method); NRMSE of 1 s predictions "
          "driven by the input the loop received, on the fitted and on the held-out rollouts.")
-    pg.table(["model", "condition", "beta", "lam 1/s", "delay s", "offset", "NRMSE fit", "NRMSE held out", "rollouts fit + held out"],
+    pg.table(["model", "condition", "beta", "lam 1/s", "delay s", "offset", "NRMSE fit", "NRMSE held out",
+              "NRMSE of holding the last value", "rollouts fit + held out"],
              body, tid=_aid("gains-models", e.label))
     for key, items in t["fits"].items():
         data = []
