@@ -559,29 +559,20 @@ def header_lines(sc: config.Scenario, source: str, info: dict) -> list[str]:
     return lines
 
 
+def _dotted(tree: dict, prefix: str = "") -> dict:
+    """A nested table as dotted keys (a case's ``set``)."""
+    out = {}
+    for k, v in tree.items():
+        out.update(_dotted(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 def compare_raw(source: str, sc: config.Scenario, raw: dict, gains: dict, where: Path) -> dict:
     """A scenario flying the default and the tuned gains on the same rollouts:
     every design case (or the plain condition) twice, as cases differing only
     in gains.* (one noise group: common random numbers)."""
-    flat = {}
-
-    def walk(prefix, node):
-        for k, v in node.items():
-            if isinstance(v, dict):
-                walk(f"{prefix}{k}.", v)
-            else:
-                flat[f"gains.{prefix}{k}"] = v
-    walk("", gains)
     base = sc.gains.model_dump(mode="json")
-    base_flat = {}
-
-    def walk_b(prefix, node):
-        for k, v in node.items():
-            if isinstance(v, dict):
-                walk_b(f"{prefix}{k}.", v)
-            else:
-                base_flat[f"gains.{prefix}{k}"] = v
-    walk_b("", base)
+    flat, base_flat = _dotted(gains, "gains."), _dotted(base, "gains.")
     changed = {k: v for k, v in flat.items() if base_flat.get(k) != v}
     orig_cases = [c.model_dump() for c in sc.design.cases] or [{"name": "all", "set": {}}]
     cases = []

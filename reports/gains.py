@@ -149,8 +149,12 @@ def _verdict(f: dict, t: dict) -> str:
     for loop, d in t["designs"].items():
         worst = max(range(len(d["margins_tuned"])), key=lambda i: d["margins_tuned"][i]["ms"])
         b = d["binding"]
+        w0 = max(range(len(d["margins_start"])), key=lambda i: d["margins_start"][i]["ms"])
+        m0, m1 = d["margins_start"][w0], d["margins_tuned"][w0]
         why.append(f"{loop}: {b.get('constraint')} binds on {b.get('plant')} at {b.get('w_rps', float('nan')):.3g} rad/s; "
-                   f"the largest Ms is {d['margins_tuned'][worst]['ms']:.2f} on {d['plants'][worst]['name']}")
+                   f"the tuned gains' largest Ms is {d['margins_tuned'][worst]['ms']:.2f} (on {d['plants'][worst]['name']}), "
+                   f"the {t['start_gains'].get('label', 'default')} gains' {m0['ms']:.2f} (on {d['plants'][w0]['name']}, "
+                   f"delay margin {m0['dm_s']:.3f} s against the tuned {m1['dm_s']:.3f} s)")
     verdict = "not better" if not ci or ci[0] > 1 or fac >= 1 else "not shown better (the interval includes 1)"
     if ci and ci[0] > 1:
         verdict = "worse"

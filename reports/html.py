@@ -520,6 +520,8 @@ def exports(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | 
             law = stats.variance_law(run.rows, run.conditions)
             out[f"{e.label}.variance_law"] = {k: v for k, v in law.items() if k != "points"}
         out[f"{e.label}.variant_factors"] = e.stats.factors
+        if e.stats.gains_factors:
+            out[f"{e.label}.gains_factors"] = e.stats.gains_factors
     return out
 
 
@@ -537,7 +539,7 @@ def _csv_rows(name: str, table: Any) -> tuple[list[str], list[list]] | None:
         body = [[r["row"], r["n"], r["n_failed"], c["column"], c["value"], *(c["ci95"] or [None, None]), c["median"],
                  c["bound"], c["verdict"]] for r in table for c in r["cells"]]
         return head, body
-    if name.endswith(".variant_factors"):
+    if name.endswith((".variant_factors", ".gains_factors")):
         head = ["variant", "reference", "metric", "condition", "factor", "ci95_low", "ci95_high", "paired"]
         body = [[f["variant"], f["reference"], f["metric"], json.dumps(f["condition"]), f["factor"],
                  *(f["ci95"] or [None, None]), f.get("paired")] for f in table]

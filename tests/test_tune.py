@@ -2,6 +2,7 @@
 flights, design, noise fit, the gains file it writes (loaded back), the
 comparison scenario (one noise group), the paired gains factor, and the
 refusals (exit 2, one line, no gains file)."""
+import dataclasses
 import json
 import math
 import tomllib
@@ -117,11 +118,41 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned):
     assert fs[0]["factor"] == pytest.approx(x.mean() / y.mean(), rel=1e-12)
 
 
+@pytest.fixture(scope="module")
+def id_flights(tmp_path_factory):
+    """The identification flights of ORACLE, in this process: (scenario, id scenario, records, conditions)."""
+    d = tmp_path_factory.mktemp("idf")
+    sc, raw = config.load(write(d, ORACLE))
+    isc, iraw = tune.id_scenario(sc, raw, "oracle")
+    conds = config.conditions(isc, iraw)
+    recs, failed = tune.records(runner.run(isc, iraw), conds)
+    assert not failed
+    return sc, isc, recs, conds
+
+
+def test_margins_that_cannot_be_met_name_the_plant(id_flights):
+    sc, isc, recs, conds = id_flights
+    fits = tune.identify(recs, isc, 1, conds)
+    plants = tune.design_plants(fits, isc)
+    tight = sc.model_copy(update={"tune": sc.tune.model_copy(update={"design": sc.tune.design.model_copy(update={"ms_max": 1.05})})})
+    with pytest.raises(tune.TuneError, match=r"altitude loop: .*Ms .* on plant altitude c0.*cannot be met"):
+        tune.design(plants, tight)
+
+
+def test_a_fit_that_explains_nothing_is_refused(id_flights):
+    sc, isc, recs, conds = id_flights
+    strict = isc.model_copy(update={"tune": isc.tune.model_copy(update={"nrmse_max": 0.001})})
+    with pytest.raises(tune.TuneError, match=r"attitude c0: held-out NRMSE .* of holding the last value"):
+        tune.identify(recs, strict, 1, conds)
+    # a record of another loop's signals (the thrust command against the tilt) explains nothing
+    bad = [dataclasses.replace(r, tilt_sp=np.stack([r.thrust_cmd, r.thrust_cmd], 1)) for r in recs]
+    with pytest.raises(tune.TuneError, match="attitude c0"):
+        tune.identify(bad, isc, 1, conds)
+
+
 @pytest.mark.parametrize("sets, needle", [
-    (["tune.design.ms_max=1.05"], "Ms"),
     (["tune.excitation.horizontal_mps2=4.0"], "saturates"),      # tilt setpoints at tilt_max
     (["tune.excitation.altitude_mps2=15.0"], "identification rollouts failed"),   # every rollout crashes
-    (["tune.nrmse_max=0.001"], "NRMSE"),
 ])
 def test_tune_refuses_with_one_line_and_writes_no_gains(tmp_path, sets, needle):
     p = write(tmp_path, ORACLE)
