@@ -30,7 +30,8 @@ def est(pos=(0.0, 0.0), vel=(0.0, 0.0), h=1.0, h_dot=0.0, rpy=(0.0, 0.0, 0.0), r
 
 
 def sp(h=1.0, pos=(0.0, 0.0), yaw=0.0):
-    return control.Setpoint(h_m=f32(h), vz_ff_mps=f32(0.0), pos_xy_m=f32(pos), yaw_rad=f32(yaw))
+    return control.Setpoint(h_m=f32(h), vz_ff_mps=f32(0.0), pos_xy_m=f32(pos), yaw_rad=f32(yaw),
+                            excite_mps2=f32([0.0, 0.0, 0.0]), excite_tilt_rad=f32(0.0))
 
 
 _pos = jax.jit(control.position_loop)
