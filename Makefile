@@ -30,8 +30,11 @@ sweep: $(STAMP)
 docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
 
+# Two workers, one test file each at a time (the 2-core CI machine: XLA compiles one
+# program per core); `make test PYTEST_ARGS=` runs it in one process.
+PYTEST_ARGS ?= -n 2 --dist loadfile
 test: $(STAMP) browser
-	$(PY) -m pytest -q --durations=12
+	$(PY) -m pytest -q --durations=12 $(PYTEST_ARGS)
 
 # The report's browser test drives Debian's Chromium (tests/test_report.py): installed here when
 # this is root on Debian (as CI is), otherwise one line says how to get it.

@@ -326,7 +326,8 @@ def design_plants(fits: dict[str, Any], sc: config.Scenario) -> dict[str, list]:
 # ---------------------------------------------------------------- design
 
 LOOP_KEYS = {"altitude": "altitude_loop", "horizontal": "horizontal_loop"}
-GRID_SPARE = 1e-3   # the design grid's bounds are this much tighter than the stated ones
+# (spare, points): the design grid's bounds this much tighter than the stated ones, tried in turn
+GRID_SPARES = ((1e-3, 200), (4e-3, 400), (1.6e-2, 800))
 
 
 def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
@@ -337,22 +338,25 @@ def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
         g = getattr(sc.gains, LOOP_KEYS[loop])
         start = {"kp_pos": g.kp_pos, "kp_vel": g.kp_vel, "ki_vel": g.ki_vel}
         ps = plants[loop]
-        # designed on the grid with 0.1% to spare, so that Ms <= ms_max also holds between its points
-        # (checked below on margins' finer grid)
-        spec = pid.Spec(ms_max=d.ms_max * (1 - GRID_SPARE), mt_max=d.mt_max and d.mt_max * (1 - GRID_SPARE),
-                        mks_max=d.mks_max, w_rps=pid.default_grid(ps))
-        x0, scale = _feasible_start(loop, ps, start, d.ms_max)
-        try:
-            res = pid.design_cascade(ps, spec, x0, max_iter=d.max_iter)
-        except pid.DesignError as e:
-            raise TuneError(f"tune: {loop} loop: {e}") from None
-        tuned = dict(zip(res.names, (float(x) for x in res.theta)))
+        # Designed on a grid with a little to spare, so that Ms <= ms_max also holds between its points;
+        # checked on margins' finer grid, and designed again denser and tighter if it does not.
+        for spare, n_w in GRID_SPARES:
+            spec = pid.Spec(ms_max=d.ms_max * (1 - spare), mt_max=d.mt_max and d.mt_max * (1 - spare),
+                            mks_max=d.mks_max, w_rps=pid.default_grid(ps, n=n_w))
+            x0, scale = _feasible_start(loop, ps, start, spec.ms_max)
+            try:
+                res = pid.design_cascade(ps, spec, x0, max_iter=d.max_iter)
+            except pid.DesignError as e:
+                raise TuneError(f"tune: {loop} loop: {e}") from None
+            tuned = dict(zip(res.names, (float(x) for x in res.theta)))
+            after = [_margins(p, tuned) for p in ps]
+            bad = [(p.name, m["ms"]) for p, m in zip(ps, after) if not m["stable"] or m["ms"] > d.ms_max]
+            if not bad:
+                break
+        else:
+            raise TuneError(f"tune: {loop} loop: the design's Ms {bad[0][1]:.4f} exceeds {d.ms_max} on plant "
+                            f"{bad[0][0]} on the check grid, with the design grid's bound {GRID_SPARES[-1][0]:.1%} tighter")
         before = [_margins(p, start) for p in ps]
-        after = [_margins(p, tuned) for p in ps]
-        bad = [(p.name, m["ms"]) for p, m in zip(ps, after) if not m["stable"] or m["ms"] > d.ms_max]
-        if bad:
-            raise TuneError(f"tune: {loop} loop: the design's Ms {bad[0][1]:.3f} exceeds {d.ms_max} on plant "
-                            f"{bad[0][0]} on the check grid (no gains written)")
         out[loop] = {"start": start, "design_start": x0, "start_scales": scale, "tuned": tuned, "status": res.status, "iterations": res.iterations,
                      "history": list(map(float, res.history)), "binding": res.binding,
                      "plants": [p.to_dict() for p in ps], "margins_start": before, "margins_tuned": after,
@@ -382,14 +386,14 @@ def _feasible_start(loop: str, plants, start: dict, ms_max: float) -> tuple[dict
         return all(pid.margins(p, num, den)["stable"] for p in plants)
 
     one = {"kp_pos": 1.0, "pi": 1.0, "ki": 1.0}
-    if ms_of(start) <= ms_max * (1 - 1e-3) and stable(start):
+    if ms_of(start) <= ms_max and stable(start):
         return start, one
     cands = []
     for a in (1.0, 0.8, 0.6, 0.45, 0.3):
         for b in (1.5, 1.25, 1.0, 0.8, 0.6, 0.4):
             for c in (1.0, 0.5, 0.25, 0.1):
                 g = {"kp_pos": start["kp_pos"] * a, "kp_vel": start["kp_vel"] * b, "ki_vel": start["ki_vel"] * b * c}
-                if ms_of(g) <= ms_max * (1 - 1e-3):
+                if ms_of(g) <= ms_max:
                     cands.append((g["kp_pos"] * g["ki_vel"], g, {"kp_pos": a, "pi": b, "ki": c}))
     for _, g, sc in sorted(cands, key=lambda x: -x[0]):
         if stable(g):
