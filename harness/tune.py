@@ -597,7 +597,6 @@ def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path
     work/ (tune.json; the comparison scenario at compare_path, default
     work/compare.toml).  Returns the info written to tune.json."""
     compare_path = compare_path or work / "compare.toml"
-    from tuning import sysid  # noqa: F401  (import errors before flying)
     t0 = time.perf_counter()
     isc, iraw = id_scenario(sc, raw, source)
     conds = config.conditions(isc, iraw, source)

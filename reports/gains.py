@@ -6,7 +6,7 @@ statistics by reports.stats; nothing here simulates."""
 from __future__ import annotations
 
 import math
-from typing import Any
+
 
 import numpy as np
 
