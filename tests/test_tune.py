@@ -102,20 +102,35 @@ def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
     assert sc.gains.label == "tuned"
 
 
-def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned):
+def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned, tmp_path):
+    """The comparison flies both gain sets in one noise group; the paired factor
+    is the rows' ratio, and the report's gain-fitting section states it (and
+    tune.json's models and margins) from the run it describes."""
     d, p, out, r = tuned
     assert r.returncode == 0, r.stderr[-3000:]
-    sc, raw = config.load(d / "work" / "compare.toml", ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])
+    from harness import params, rundir, sweep
+    from reports import html
+    src = d / "work" / "compare.toml"
+    sc, raw = config.load(src, ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])
     conds = config.conditions(sc, raw)
     assert [c[0]["gains.label"] for c in conds] == ["default", "tuned"]
-    from harness import params
     assert len(set(params.noise_groups([c[0] for c in conds]))) == 1
-    res = runner.run(sc, raw)
-    fs = stats.gains_factors(res.rows, res.conditions)
+    res = sweep.sweep(sc, raw, str(src), tmp_path / "run", display=False)
+    fs = stats.gains_factors(res.result.rows, res.result.conditions)
     assert len(fs) == 1 and fs[0]["paired"] and fs[0]["variant"] == "tuned"
-    x = np.array([rw["avg_pos_err_m"] for rw in res.rows if rw["condition"] == 1])
-    y = np.array([rw["avg_pos_err_m"] for rw in res.rows if rw["condition"] == 0])
+    x = np.array([rw["avg_pos_err_m"] for rw in res.result.rows if rw["condition"] == 1])
+    y = np.array([rw["avg_pos_err_m"] for rw in res.result.rows if rw["condition"] == 0])
     assert fs[0]["factor"] == pytest.approx(x.mean() / y.mean(), rel=1e-12)
+    (tmp_path / "run" / rundir.TUNE_FILE).write_text((d / "work" / "tune.json").read_text())
+    page = html.build([rundir.read_run(tmp_path / "run")])
+    sec = page[page.index('id="gains"'):page.index('id="provenance"')]
+    assert f"ratio {fs[0]['factor']:.3f}" in sec
+    info = json.loads((d / "work" / "tune.json").read_text())
+    b = info["designs"]["horizontal"]["binding"]
+    assert f"{b['constraint']} binds on {b['plant']}" in sec or fs[0]["ci95"][1] < 1
+    assert "Ms = 1.5 circle" in page and "Nyquist" in page
+    ms = info["designs"]["altitude"]["margins_tuned"][0]["ms"]
+    assert f"&rarr; {ms:.3f}" in sec
 
 
 @pytest.fixture(scope="module")
