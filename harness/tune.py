@@ -31,6 +31,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import datetime as dt
+import functools
 import math
 import time
 from pathlib import Path
@@ -142,7 +143,7 @@ def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: config.Sc
     c, s = np.cos(yaw), np.sin(yaw)
     a_w = np.stack([c * a_h[:, 0] - s * a_h[:, 1], s * a_h[:, 0] + c * a_h[:, 1]], 1)
     motor = np.asarray(tr["motor_cmd_n"], np.float64)[sl]
-    t_max = sc.vehicle.thrust_max_n if sc.vehicle.thrust_max_n is not None else _nominal_thrust_max()
+    t_max = sc.vehicle.thrust_max_n if sc.vehicle.thrust_max_n is not None else float(_nominal().nominal_thrust_max_n)
     tilt_max = math.radians(sc.gains.horizontal_loop.tilt_max_deg)
     sat = (np.any(motor <= 1e-6, 1) | np.any(motor >= 0.999 * t_max, 1)
            | (np.linalg.norm(np.asarray(tr["tilt_sp_rad"], np.float64)[sl], axis=1) >= 0.999 * tilt_max))
@@ -169,9 +170,11 @@ def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: config.Sc
         sonar_z=z, flow_px=np.where(use[:, None], flow, np.nan), sonar_dt_s=1.0 / sc.sonar.rate_hz)
 
 
-def _nominal_thrust_max() -> float:
+@functools.lru_cache(maxsize=1)
+def _nominal():
+    """The MJCF airframe's geometry (nominal mass and thrust limit), read once."""
     from harness import vehicle
-    return float(vehicle.geometry(vehicle.load_mjmodel(500)).nominal_thrust_max_n)
+    return vehicle.geometry(vehicle.load_mjmodel(500))
 
 
 # ---------------------------------------------------------------- identification
@@ -309,10 +312,9 @@ def design_plants(fits: dict[str, Any], sc: config.Scenario) -> dict[str, list]:
     """The velocity plants the cascades are designed on, one per condition:
     command (m/s^2) -> estimated velocity (m/s), with the controller's
     half-sample hold delay added (a continuous design of a sampled loop)."""
-    from harness import vehicle
     from tuning.lti import Plant
     h = 1.0 / sc.control.position_hz
-    m_nom = float(vehicle.geometry(vehicle.load_mjmodel(500)).nominal_mass_kg)
+    m_nom = float(_nominal().nominal_mass_kg)
     out: dict[str, list] = {"altitude": [], "horizontal": []}
     for item in fits["vertical"]:
         f = item["fit"]
@@ -373,13 +375,10 @@ def _feasible_start(loop: str, plants, start: dict, ms_max: float) -> tuple[dict
     load-rejection gain ki_vel * kp_pos that is stable with Ms <= ms_max on
     every plant.  Returns (start, the scales used)."""
     from tuning import pid
-    w = np.logspace(-3, 3, 3000)
-    P = np.stack([p.freq(w) for p in plants])
-    s = 1j * w
+    P = np.stack([p.freq(MS_GRID_RPS) for p in plants])
 
     def ms_of(g):
-        C = (g["kp_vel"] + g["ki_vel"] / s) * (1 + g["kp_pos"] / s)
-        return float(np.max(1 / np.abs(1 + P * C)))
+        return float(np.max(_ms_peaks(P, g)))
 
     def stable(g):
         num, den = pid.cascade_tf(g["kp_pos"], g["kp_vel"], g["ki_vel"])
@@ -398,17 +397,22 @@ def _feasible_start(loop: str, plants, start: dict, ms_max: float) -> tuple[dict
     for _, g, sc in sorted(cands, key=lambda x: -x[0]):
         if stable(g):
             return g, sc
-    worst = max(plants, key=lambda p: ms_of_one(p, start))
-    raise TuneError(f"tune: {loop} loop: the start (the scenario's gains) has Ms {ms_of_one(worst, start):.2f} > {ms_max} "
-                    f"on plant {worst.name}, and no scaled version of it (kp_pos down to 0.3x, the PI 0.4x to 1.5x) is "
+    peaks = _ms_peaks(P, start)
+    worst = int(np.argmax(peaks))
+    raise TuneError(f"tune: {loop} loop: the start (the scenario's gains) has Ms {peaks[worst]:.2f} > {ms_max} "
+                    f"on plant {plants[worst].name}, and no scaled version of it (kp_pos down to 0.3x, the PI 0.4x to 1.5x) is "
                     f"stable with Ms <= {ms_max} on every plant: the bound cannot be met from this start")
 
 
-def ms_of_one(p, g) -> float:
-    w = np.logspace(-3, 3, 3000)
-    s = 1j * w
+MS_GRID_RPS = np.logspace(-3, 3, 3000)   # phase 1's search grid
+
+
+def _ms_peaks(P: np.ndarray, g: dict) -> np.ndarray:
+    """Each plant's peak |S| of the cascade g at the plant input; P: (n_plants,
+    n_w) plant responses on MS_GRID_RPS."""
+    s = 1j * MS_GRID_RPS
     C = (g["kp_vel"] + g["ki_vel"] / s) * (1 + g["kp_pos"] / s)
-    return float(np.max(1 / np.abs(1 + p.freq(w) * C)))
+    return np.max(1 / np.abs(1 + P * C), axis=-1)
 
 
 def _margins(plant, gains: dict) -> dict:
@@ -641,19 +645,19 @@ def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path
     work.mkdir(parents=True, exist_ok=True)
     info["gains"] = tree
     info["gains_file"] = str(out_gains)
-    rundir.write_json(work / "tune.json", _jsonable(info))
+    rundir.write_json(work / rundir.TUNE_FILE, _jsonable(info))
     cmp = compare_raw(source, sc, raw, tree, compare_path)
     import tomli_w
     compare_path.parent.mkdir(parents=True, exist_ok=True)
     rundir.write_text(compare_path, f"# The {sc.gains.label} gains against harness tune's on the same rollouts, written by "
-                      f"`harness tune {source}` (tune.json: {work / 'tune.json'}).\n" + tomli_w.dumps(cmp))
+                      f"`harness tune {source}` (tune.json: {work / rundir.TUNE_FILE}).\n" + tomli_w.dumps(cmp))
     info["compare_scenario"] = str(compare_path)
     out_gains.parent.mkdir(parents=True, exist_ok=True)
     rundir.write_text(out_gains, text)
     config.load(compare_path)              # and the comparison that includes it
     _check_loads(out_gains)
     info["timing_s"]["total"] = time.perf_counter() - t0
-    rundir.write_json(work / "tune.json", _jsonable(info))
+    rundir.write_json(work / rundir.TUNE_FILE, _jsonable(info))
     return info
 
 

@@ -83,7 +83,7 @@ def cmd_run(a) -> int:
         print(summary.text_table(rs))
         if rs.overall["n_failed"]:
             print(f"failures: {summary.failure_text(rs.overall)}, excluded from the values")
-        for line in summary.factor_lines(rs.factors) + summary.gains_factor_lines(rs.gains_factors):
+        for line in summary.all_factor_lines(rs):
             print(line)
     return 0
 
@@ -102,7 +102,7 @@ def cmd_sweep(a) -> int:
     res, written, rs = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
                                                 backend=backend, engine=a.engine)
     print(summary.text_table(rs))
-    for line in summary.factor_lines(rs.factors) + summary.gains_factor_lines(rs.gains_factors):
+    for line in summary.all_factor_lines(rs):
         print(line)
     print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
     print(f"results: {res.out / 'results'}")
@@ -160,8 +160,8 @@ def cmd_regress(a) -> int:
 
 
 def cmd_tune(a) -> int:
+    from harness import rundir, tune
     from harness_cli import outputs
-    from harness import tune
     sets = list(a.set)
     if a.loops is not None:
         loops = [x.strip() for x in a.loops.split(",") if x.strip()]
@@ -191,22 +191,17 @@ def cmd_tune(a) -> int:
     print(f"time: flights {tm['flights']:.1f} s, identification {tm['identification']:.1f} s, design {tm['design']:.1f} s, "
           f"noise fit {tm['noise_fit']:.1f} s, total {tm['total']:.1f} s")
     print(f"gains:   {out}")
-    print(f"details: {work / 'tune.json'}")
+    print(f"details: {work / rundir.TUNE_FILE}")
     cmp_path = Path(info["compare_scenario"])
     print(f"compare: {cmp_path}")
     if not a.compare:
         return 0
-    import shutil
     import time
-    csc, craw = config.load(cmp_path, a.compare_set)
-    t0 = time.perf_counter()
-    from harness import sweep
-    res = sweep.sweep(csc, craw, str(cmp_path), None)
-    shutil.copy(work / "tune.json", res.out / "tune.json")
-    written, rs = outputs.write(res, csc)
     from reports import summary
+    t0 = time.perf_counter()
+    res, written, rs = outputs.fly_comparison(cmp_path, a.compare_set, work / rundir.TUNE_FILE)
     print(summary.text_table(rs))
-    for line in summary.factor_lines(rs.factors) + summary.gains_factor_lines(rs.gains_factors):
+    for line in summary.all_factor_lines(rs):
         print(line)
     print(f"comparison: {time.perf_counter() - t0:.1f} s; results: {res.out / 'results'}")
     if res.out / "report.html" in written:

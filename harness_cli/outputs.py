@@ -45,3 +45,16 @@ def sweep_and_report(sc: config.Scenario, raw: dict, source: str, out: Path | No
     res = sweep.sweep(sc, raw, source, out, **kw)
     written, rs = write(res, sc)
     return res, written, rs
+
+
+def fly_comparison(cmp_path: Path, sets: list[str], tune_json: Path):
+    """harness tune --compare: fly the comparison scenario (both gain sets on
+    the same rollouts), put tune's tune.json beside its rows so the report's
+    gain-fitting section can draw it, then :func:`write`.  Returns
+    (SweepResult, paths written, RunStats)."""
+    import shutil
+    csc, craw = config.load(cmp_path, sets)
+    res = sweep.sweep(csc, craw, str(cmp_path), None)
+    shutil.copy(tune_json, res.out / rundir.TUNE_FILE)
+    written, rs = write(res, csc)
+    return res, written, rs

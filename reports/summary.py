@@ -120,9 +120,9 @@ def markdown_report(name: str, description: str, rs: stats.RunStats) -> str:
         + factor_lines(rs.factors))
 
 
-def gains_factor_lines(factors: list[dict[str, Any]]) -> list[str]:
-    """harness tune's comparison: each gain set against the reference set."""
-    return factor_lines(factors, " gains")
+def all_factor_lines(rs: stats.RunStats) -> list[str]:
+    """The run's estimator-variant factors, then its gain-set factors (harness tune's comparison)."""
+    return factor_lines(rs.factors) + factor_lines(rs.gains_factors, " gains")
 
 
 def factor_lines(factors: list[dict[str, Any]], what: str = "") -> list[str]:
