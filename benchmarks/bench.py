@@ -73,7 +73,7 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3) -> dict:
     runs = []
     for _ in range(n_runs):
         t1 = time.perf_counter()
-        st, _ = compiled(p, bank, idx)
+        st, *_ = compiled(p, bank, idx)
         jax.block_until_ready(st)
         runs.append(time.perf_counter() - t1)
     failed = int(jax.device_get(st.status.failed).sum())

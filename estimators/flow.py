@@ -209,6 +209,18 @@ def _weighted_median(x, w):
     return jnp.where(cnt > 0, 0.5 * (lo + hi), 0.0)
 
 
+def lb_box(d, valid, p: FlowParams):
+    """The Liang-Barsky filter's bounds (u_min, u_max, v_min, v_max) px/frame
+    for region vectors d (n, 2) and their validity (n,): median +- k * 1.4826
+    * MAD of the valid vectors per axis (``robust``), or the fixed box."""
+    w = valid.astype(d.dtype)
+    med = jnp.stack([_weighted_median(d[:, 0], w), _weighted_median(d[:, 1], w)])
+    mad = jnp.stack([_weighted_median(jnp.abs(d[:, 0] - med[0]), w), _weighted_median(jnp.abs(d[:, 1] - med[1]), w)])
+    half = jnp.maximum(p.lb_k * 1.4826 * mad, p.lb_min_halfwidth_px)
+    robust = jnp.stack([med[0] - half[0], med[0] + half[0], med[1] - half[1], med[1] + half[1]])
+    return jnp.where(p.lb_bounds == LB_BOUNDS.index("robust"), robust, p.lb_fixed)
+
+
 def lb_filter(d, valid, p: FlowParams):
     """The seed's spatial filter.  Bounds: median +- k * 1.4826 * MAD of the
     valid vectors per axis (``robust``) or fixed.  Each vector is treated as
@@ -217,12 +229,7 @@ def lb_filter(d, valid, p: FlowParams):
     that leave the box, ``off`` keeps all.  The mode and bounds are data
     (p.lb_mode, p.lb_bounds codes): every mode is computed and one selected.
     Returns (vectors (n, 2), kept (n,))."""
-    w = valid.astype(d.dtype)
-    med = jnp.stack([_weighted_median(d[:, 0], w), _weighted_median(d[:, 1], w)])
-    mad = jnp.stack([_weighted_median(jnp.abs(d[:, 0] - med[0]), w), _weighted_median(jnp.abs(d[:, 1] - med[1]), w)])
-    half = jnp.maximum(p.lb_k * 1.4826 * mad, p.lb_min_halfwidth_px)
-    robust = jnp.stack([med[0] - half[0], med[0] + half[0], med[1] - half[1], med[1] + half[1]])
-    box = jnp.where(p.lb_bounds == LB_BOUNDS.index("robust"), robust, p.lb_fixed)
+    box = lb_box(d, valid, p)
     centre = jnp.stack([0.5 * (box[0] + box[1]), 0.5 * (box[2] + box[3])])
     p0 = jnp.broadcast_to(centre, d.shape)
     _, t1, vis = liang_barsky(p0, d, box)

@@ -502,6 +502,12 @@ class Tune(Section):
 class Output(Section):
     trace_rollouts: list[Annotated[int, at.Ge(0)]] = Field(default_factory=list, description="rollout indices (per condition) whose time series are kept")
     trace_hz: int = Field(50, ge=1, le=2000, description="time-series sample rate [Hz]")
+    record_rollouts: list[Annotated[int, at.Ge(0)]] = Field(
+        default_factory=list, description="rollout indices (per condition) written as MCAP flight logs to "
+        "RUN_DIR/mcap/ by `harness sweep` (docs/flight-logs.md); `--record K` sets the first K")
+    record_image_every: int = Field(
+        5, ge=0, le=1000, description="a recorded log's /camera/image keeps every Nth camera frame (1: every "
+        "frame, which `harness replay --flow image` needs; 0: none)")
 
 
 class Scenario(Section):
@@ -558,10 +564,11 @@ class Scenario(Section):
         if self.tune.holdout_rollouts >= self.tune.rollouts:
             raise CrossFieldError("tune.holdout_rollouts", f"must be below tune.rollouts={self.tune.rollouts} "
                                   "(at least one rollout per condition is fitted on)", ("tune.rollouts",))
-        bad = [i for i in self.output.trace_rollouts if i >= self.rollouts]
-        if bad:
-            raise CrossFieldError("output.trace_rollouts", f"indices must be below rollouts={self.rollouts} (got {bad})",
-                                  ("rollouts",))
+        for key in ("trace_rollouts", "record_rollouts"):
+            bad = [i for i in getattr(self.output, key) if i >= self.rollouts]
+            if bad:
+                raise CrossFieldError(f"output.{key}", f"indices must be below rollouts={self.rollouts} (got {bad})",
+                                      ("rollouts",))
         return self
 
 
@@ -831,8 +838,12 @@ def load(path: str | Path, overrides: list[str] = ()) -> tuple[Scenario, dict]:
     p = Path(path)
     if not p.exists() and (SCENARIO_DIR / p).exists():
         p = SCENARIO_DIR / p
-    raw = _read_toml(p)
-    source = str(path)
+    return load_raw(_read_toml(p), str(path), overrides)
+
+
+def load_raw(raw: dict, source: str, overrides: list[str] = ()) -> tuple[Scenario, dict]:
+    """:func:`load` of a scenario already read (a resolved scenario carries no
+    includes): override and validate; errors name `source`."""
     for item in overrides:
         if "=" not in item:
             raise ScenarioError(f"--set {item}: expected key.path=value")

@@ -125,6 +125,19 @@ def _excitation(e) -> control.ExcitationParams:
         amp_mps2=f32([e.altitude_mps2, e.horizontal_mps2, e.horizontal_mps2]), amp_tilt_rad=f32(math.radians(e.attitude_deg)))
 
 
+def flow_nav_camera(f_px: float, width: int, height: int, cam_pos_b_m, frame_dt_s: float) -> dict:
+    """The flow chain's camera fields of horizontal.FlowNavParams: focal length
+    (px), the seed's pixels per radian from the field of view, the camera's
+    position from the CG (m, body FLU) and the frame period (s).  The closed
+    loop takes them from the scenario, replay from the log's camera metadata."""
+    f32 = lambda x: np.asarray(x, np.float32)
+    fov_a = 2 * math.atan(width / 2 / f_px)    # horizontal (along u) field of view, rad
+    fov_b = 2 * math.atan(height / 2 / f_px)   # vertical (along v)
+    return {"f_px": f32(f_px), "ppr_seed": f32([height / fov_a, width / fov_b]),
+            "ppr_axis": f32([width / fov_a, height / fov_b]), "cam_pos_b": f32(cam_pos_b_m),
+            "frame_dt_s": f32(frame_dt_s)}
+
+
 def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Params:
     """Numpy leaves of :class:`sim.Params` for one condition (no key, no batch axis)."""
     st = static_of(sc)
@@ -144,8 +157,6 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
     cam_pos = cam.mount_offset_m if cam.mount_offset_m is not None else np.asarray(geo.camera_pos_b).tolist()
     z_rest = float(rest_height_m(geo, mass))
     H_img, W_img = image_shape(sc)
-    fov_a = 2 * math.atan(W_img / 2 / f_px)   # horizontal (along u) field of view, rad
-    fov_b = 2 * math.atan(H_img / 2 / f_px)   # vertical (along v)
     w = wind.params(sc.wind.mean_speed_mps, math.radians(sc.wind.direction_deg), sc.wind.turbulence == "dryden",
                     sc.wind.w20_mps if sc.wind.w20_mps is not None else sc.wind.mean_speed_mps,
                     sc.flight.altitude_setpoint_m, dt)
@@ -201,9 +212,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             altitude=_altitude_params(g.altitude_kf, sc.sonar.mount_offset_m),
             flow=horizontal.FlowNavParams(
                 q_px=f32(g.flow.q_px), r_px=f32(g.flow.r_px), quality_min=f32(g.flow.quality_min),
-                gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m), f_px=f32(f_px),
-                ppr_seed=f32([H_img / fov_a, W_img / fov_b]), ppr_axis=f32([W_img / fov_a, H_img / fov_b]),
-                cam_pos_b=f32(cam_pos), frame_dt_s=f32(1.0 / cam.rate_hz)),
+                gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m),
+                **flow_nav_camera(f_px, W_img, H_img, cam_pos, 1.0 / cam.rate_hz)),
             ekf=ekf.EkfParams(
                 accel_psd=f32(g.ekf.accel_psd), r_range_m=f32(g.ekf.r_range_m), flow_noise_px=f32(g.ekf.flow_noise_px),
                 gate_sigma=f32(g.ekf.gate_sigma), gate_chi2_flow=f32(g.ekf.gate_chi2_flow),

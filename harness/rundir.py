@@ -181,6 +181,11 @@ def trace_path(out: Path, i: int) -> Path:
     return Path(out) / "traces" / f"batch-{i:05d}.npz"
 
 
+def mcap_path(out: Path, cond: int, rollout: int) -> Path:
+    """The flight log of a recorded rollout (output.record_rollouts; harness/flightlog.py)."""
+    return Path(out) / "mcap" / f"{cond:03d}-{rollout:04d}.mcap"
+
+
 def read_batches(out: Path, indices) -> tuple[list[dict[str, Any]], dict[tuple[int, int], dict[str, np.ndarray]]]:
     """The rows of the batches `indices`, sorted by (condition, rollout), and
     their traces.  A missing batch file raises RunDirError."""

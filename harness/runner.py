@@ -72,6 +72,7 @@ class Plan:
     seed: int
     trace_rollouts: tuple[int, ...]
     engine: str = "mjx"                              # one of ENGINES
+    record_rollouts: tuple[int, ...] = ()            # rollouts recorded for a flight log (harness/flightlog.py)
     # Each group's texture bank, made on first use (not pickled: a Ray worker makes its own).
     _banks: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
@@ -118,7 +119,8 @@ def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollout
     units = [[(ci, r) for ci in members for r in range(n)] for members in keys.values()]
     sizes = [_round_to_devices(min(cap, len(u))) for u in units]
     pl = Plan(conditions=conds, noise=params.noise_groups([c[0] for c in conds]), batches=_cut(units, sizes),
-              rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine)
+              rollouts=n, seed=sc.seed, trace_rollouts=tuple(sc.output.trace_rollouts), engine=engine,
+              record_rollouts=tuple(sc.output.record_rollouts))
     if engine == "mjx":
         _fit_batches(pl, units, sizes)
     return pl
@@ -178,8 +180,8 @@ def _fit_batches(pl: Plan, units: list[list[tuple[int, int]]], sizes: list[int])
         measured: list[tuple[int, float]] = []
         while sizes[g] > MIN_FITTED_ROLLOUTS and len(measured) < MAX_FIT_TRIES:
             b = next(bb for bb in pl.batches if bb.group == g)
-            eng, p, bank, idx, *_ = _inputs(pl, b)
-            mem = _executable(eng, b.size, p, bank, idx).memory_analysis()
+            eng, p, bank, idx, ridx, *_ = _inputs(pl, b)
+            mem = _executable(eng, b.size, p, bank, idx, ridx).memory_analysis()
             need = float(mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes)
             measured.append((b.size, need))
             if need <= budget:
@@ -238,28 +240,33 @@ class BatchResult:
     traces: dict[tuple[int, int], dict[str, np.ndarray]]
     compile_s: float    # lowering + compiling (about 0 when cached in this process)
     run_s: float        # the jitted call itself
+    # (condition, rollout) -> the flight log's arrays (sim.Engine.run's records, one rollout)
+    records: dict[tuple[int, int], dict[str, Any]] = dataclasses.field(default_factory=dict)
 
 
 def _inputs(pl: Plan, b: Batch):
     """What a batch's compiled run takes: (engine, padded and sharded Params,
-    texture bank, trace indices, [(condition, rollout)] of its rows, the traced
-    [(row, (condition, rollout))])."""
+    texture bank, trace indices, record indices, [(condition, rollout)] of its
+    rows, the traced [(row, (condition, rollout))], the recorded ones)."""
     eng = engine_of(pl, b)
     p, bank = _batch_inputs(pl, b, eng.static.camera)
     p, bank = _shard(_pad(p, b.size), bank)
     where = [(s.cond, r) for s in b.slices for r in range(s.r0, s.r1)]
     traced = [(i, cr) for i, cr in enumerate(where) if cr[1] in pl.trace_rollouts]
-    idx = np.zeros(_trace_slots(pl, b.group), np.int32)
+    idx = np.zeros(_trace_slots(pl, b.group, pl.trace_rollouts), np.int32)
     idx[:len(traced)] = [i for i, _ in traced]
-    return eng, p, bank, jnp.asarray(idx), where, traced
+    recorded = [(i, cr) for i, cr in enumerate(where) if cr[1] in pl.record_rollouts]
+    ridx = np.zeros(_trace_slots(pl, b.group, pl.record_rollouts), np.int32)
+    ridx[:len(recorded)] = [i for i, _ in recorded]
+    return eng, p, bank, jnp.asarray(idx), jnp.asarray(ridx), where, traced, recorded
 
 
-def _executable(eng: sim.Engine, size: int, p: sim.Params, bank, idx):
+def _executable(eng: sim.Engine, size: int, p: sim.Params, bank, idx, ridx):
     """The AOT-compiled Engine.run for these input shapes, compiled once per process."""
-    ckey = (eng.static, size, int(idx.shape[0]), tuple(np.shape(bank)), jax.tree_util.tree_structure(p),
-            tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)))
+    ckey = (eng.static, size, int(idx.shape[0]), int(ridx.shape[0]), tuple(np.shape(bank)),
+            jax.tree_util.tree_structure(p), tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)))
     if ckey not in _COMPILED:
-        _COMPILED[ckey] = sim.Engine.run.lower(eng, p, bank, idx).compile()
+        _COMPILED[ckey] = sim.Engine.run.lower(eng, p, bank, idx, ridx).compile()
     return _COMPILED[ckey]
 
 
@@ -267,11 +274,11 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
     """Fly one batch on the plan's engine and turn its final state into rows."""
     if pl.engine == "reference":
         return _run_batch_reference(pl, b)
-    eng, p, bank, idx, where, traced = _inputs(pl, b)
+    eng, p, bank, idx, ridx, where, traced, recorded = _inputs(pl, b)
     t0 = time.perf_counter()
-    exe = _executable(eng, b.size, p, bank, idx)
+    exe = _executable(eng, b.size, p, bank, idx, ridx)
     t1 = time.perf_counter()
-    state, tr = exe(p, bank, idx)
+    state, tr, rec = exe(p, bank, idx, ridx)
     state = jax.block_until_ready(jax.device_get(state))
     t2 = time.perf_counter()
     rows = _rows(pl, where, _columns(state, p, eng.static))
@@ -286,7 +293,14 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
             first.setdefault(cr[0], (i, cr))
         for i, cr in first.values():
             traces[cr].update(example_frames(eng, state, p, bank, i))
-    return BatchResult(rows=rows, traces=traces, compile_s=t1 - t0, run_s=t2 - t1)
+    records = {}
+    if rec is not None:
+        rec = jax.device_get(rec)
+        for j, (i, cr) in enumerate(recorded):
+            one = {k: jax.tree_util.tree_map(lambda x: np.asarray(x)[j] if k == "init" else np.asarray(x)[:, j], v)
+                   for k, v in rec.items() if v is not None}
+            records[cr] = {**one, "row": rows[i]}
+    return BatchResult(rows=rows, traces=traces, compile_s=t1 - t0, run_s=t2 - t1, records=records)
 
 
 def engine_of(pl: Plan, b: Batch) -> sim.Engine:
@@ -360,9 +374,9 @@ def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[
             "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
 
 
-def _trace_slots(pl: Plan, group: int) -> int:
-    """Trace positions compiled into the group's batches (the most any batch needs)."""
-    return max((sum(1 for s in b.slices for r in range(s.r0, s.r1) if r in pl.trace_rollouts)
+def _trace_slots(pl: Plan, group: int, rollouts: tuple[int, ...]) -> int:
+    """Trace (or record) positions compiled into the group's batches (the most any batch needs)."""
+    return max((sum(1 for s in b.slices for r in range(s.r0, s.r1) if r in rollouts)
                 for b in pl.batches if b.group == group), default=0)
 
 

@@ -164,12 +164,13 @@ class Engine:
         """CG height at rest on the landing gear (the take-off point)."""
         return rest_height_m(self.geo.gear_pos_b[0, 2], p.vehicle.mass_kg)
 
-    def init(self, p: Params) -> SimState:
+    def initial_measurements(self, p: Params):
+        """The samples the estimator is initialised from, on the ground before
+        tick 0: (qpos (7,), IMU state, Measurements, wind key, barometer drift key)."""
         st, geo = self.static, self.geo
         ks = _keys(p)
         q0 = frames.euler_to_quat_wxyz(jnp.stack([0.0, 0.0, p.flight.yaw0_rad]))
         qpos = jnp.concatenate([jnp.stack([0.0, 0.0, self._z0(p)]), q0])
-        data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
         k_imu, k_mag, k_son, k_w, k_b, k_b2 = jax.random.split(ks["init"], 6)
         imu = sensors.imu_init(k_b, p.imu)
         imu, gyro, acc = sensors.imu_sample(imu, k_imu, jnp.zeros(3), jnp.zeros(3), q0, st.dt_s, p.imu)
@@ -180,6 +181,12 @@ class Engine:
                                        baro_alt_m=jnp.zeros(()), baro_valid=jnp.array(False),
                                        vel_mps=jnp.zeros(3), vel_valid=jnp.array(False),
                                        flow_px=jnp.zeros(2), flow_quality=jnp.zeros(()), flow_valid=jnp.array(False))
+        return qpos, imu, m0, k_w, k_b2
+
+    def init(self, p: Params) -> SimState:
+        qpos, imu, m0, k_w, k_b2 = self.initial_measurements(p)
+        data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
+        mag, rng, valid = m0.mag, m0.sonar_range_m, m0.sonar_valid
         h0 = jnp.where(valid, rng + p.est.altitude.offset_m, p.est.baro.offset_m)
         est = est_pipeline.init(m0, h0, p.flight.pos_xy_sp_m * 0.0, p.est)
         _, estimate = est_pipeline.step(est, m0, p.est)
@@ -208,10 +215,15 @@ class Engine:
 
     def camera_update(self, s: SimState, prev, frame_idx, p: Params, bank):
         """Render frame number frame_idx, run the flow sensor against the previous frame and
-        hand its output to the estimator.  Returns (state, frame)."""
+        hand its output to the estimator.  Returns (state, frame, the flow sensor's
+        internals: :func:`flow_details`)."""
         cur = self.frame(s, frame_idx, p, bank)
-        flow_px, quality, _, _, _ = est_flow.frame_flow(prev, cur, p.flow)
-        return self.take_flow(s, flow_px, quality, frame_idx, p), cur
+        d, valid = est_flow.region_flow(prev, cur, p.flow)
+        flow_px, quality, _, vec, kept = est_flow.sensor_output(d, valid, p.flow)
+        details = {"region_d_px": d, "region_valid": valid, "region_vec_px": vec, "region_kept": kept,
+                   "lb_box_px": est_flow.lb_box(d, valid, p.flow), "frame_flow_px": flow_px,
+                   "frame_quality": quality}
+        return self.take_flow(s, flow_px, quality, frame_idx, p), cur, details
 
     def take_flow(self, s: SimState, flow_px, quality, frame_idx, p: Params) -> SimState:
         """Hold the flow sensor output of frame number frame_idx (flow_px (2,) px/frame, quality
@@ -230,12 +242,17 @@ class Engine:
 
     def step(self, s: SimState, k, p: Params) -> SimState:
         """One physics tick of one rollout; k is the (unbatched) tick index."""
-        mid, motor_cmd_n, xfrc = self.before_physics(s, k, p)
+        return self.step_measured(s, k, p)[0]
+
+    def step_measured(self, s: SimState, k, p: Params):
+        """:meth:`step`, also returning the tick's ``Measurements`` (what the
+        estimator was given: the flight log's sensor topics)."""
+        mid, motor_cmd_n, xfrc, meas = self._before_physics(s, k, p)
         d = s.data
         model = vehicle.model_with(self.mx, p.vehicle, self.geo.body_id)
         with jax.numpy_dtype_promotion("standard"):  # MJX itself is not strict-promotion clean
             d_new = mjx.step(model, d.replace(ctrl=motor_cmd_n, xfrc_applied=xfrc))
-        return self.after_physics(s, mid, d_new, k, p)
+        return self.after_physics(s, mid, d_new, k, p), meas
 
     def before_physics(self, s: SimState, k, p: Params):
         """Sensors, estimation, control, wind and the external wrench of tick k.
@@ -243,6 +260,9 @@ class Engine:
         (4,) N, xfrc_applied (nbody, 6) world).  The MJX step and the
         reference engine's mujoco.mj_step both run between this and
         :meth:`after_physics`."""
+        return self._before_physics(s, k, p)[:3]
+
+    def _before_physics(self, s: SimState, k, p: Params):
         st, geo = self.static, self.geo
         dt = st.dt_s
         t = k.astype(jnp.float32) * dt
@@ -300,7 +320,7 @@ class Engine:
                                             baro_alt_m=baro_alt, baro_drift_m=baro_drift),
                         n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
                         n_sonar=s.n_sonar + do_son.astype(jnp.int32))
-        return mid, c.motor_cmd_n, xfrc
+        return mid, c.motor_cmd_n, xfrc, meas
 
     def after_physics(self, s: SimState, mid: SimState, d_new, k, p: Params) -> SimState:
         """Failure check and metrics after the body moved to d_new (qpos,
@@ -350,52 +370,85 @@ class Engine:
 
     # ------------------------------------------------------------ the batch
     @functools.partial(jax.jit, static_argnums=(0,))
-    def run(self, params: Params, bank, trace_idx):
+    def run(self, params: Params, bank, trace_idx, record_idx=None):
         """Fly a batch. params leaves have a leading axis B; bank is the flat
         texture atlas bank shared by all rollouts (not batched); trace_idx:
-        (n,) int32 batch positions whose time series are kept (n may be 0;
-        only n is compiled in, not the positions).
+        (n,) int32 batch positions whose time series are kept; record_idx:
+        (m,) int32 batch positions recorded for a flight log (n and m may be
+        0; only n and m are compiled in, not the positions).
 
         Scans: trace samples > camera frames > physics ticks.  Returns
-        (final SimState (B, ...), traces): traces is a dict of (T, n, ...)
-        arrays, or None when n is 0."""
+        (final SimState (B, ...), traces, records): traces is a dict of
+        (T, n, ...) arrays, or None when n is 0; records (None when m is 0)
+        is {"init": the initial Measurements (m, ...); "tick": every tick's Measurements and failure flag, (n_steps, m,
+        ...); "frame": per camera period, the state as :func:`_trace` samples
+        it and the flow sensor's internals, (n_frames, m, ...); "image":
+        frames as uint8 DN, (n_frames + 1, m, H, W), the first the one before
+        take-off, frame -1}."""
         st = self.static
         state = jax.vmap(self.init)(params)
-        vstep = jax.vmap(self.step, in_axes=(0, None, 0))
+        vstep = jax.vmap(self.step_measured, in_axes=(0, None, 0))
         vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None))
         idx = jnp.asarray(trace_idx, jnp.int32)
         traced = idx.shape[0] > 0
+        ridx = jnp.zeros(0, jnp.int32) if record_idx is None else jnp.asarray(record_idx, jnp.int32)
+        rec = ridx.shape[0] > 0
         if st.camera:
             frame0 = jax.vmap(self.frame, in_axes=(0, None, 0, None))(state, jnp.int32(-1), params, bank)
         else:
             frame0 = jnp.zeros((state.n_sonar.shape[0], 0), jnp.float32)
+        pick = lambda tree: jax.tree_util.tree_map(lambda x: x[ridx], tree)
 
         def tick(s, k):
-            return vstep(s, k, params), None
+            s, meas = vstep(s, k, params)
+            return s, (pick({"meas": meas, "failed": s.status.failed}) if rec else None)
 
         def period(carry, frame_idx):  # one camera period of ticks, then the frame
             s, fr = carry
-            s, _ = jax.lax.scan(tick, s, frame_idx * st.every_cam + jnp.arange(st.every_cam))
+            s, ticks = jax.lax.scan(tick, s, frame_idx * st.every_cam + jnp.arange(st.every_cam))
+            out = None
             if st.camera:
-                s, fr = vcam(s, fr, frame_idx, params, bank)
-            return (s, fr), None
+                s, fr, det = vcam(s, fr, frame_idx, params, bank)
+            if rec:
+                t = (frame_idx + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
+                frame = {**_trace(s, ridx, t), **(pick(det) if st.camera else {})}
+                out = {"tick": ticks, "frame": frame, "image": _dn_u8(fr[ridx]) if st.camera else None}
+            return (s, fr), out
 
         frames_per_trace = st.every_trace // st.every_cam
         n_frames, rem_ticks = divmod(st.n_steps, st.every_cam)
         n_outer, rem_frames = divmod(n_frames, frames_per_trace)
 
         def outer(carry, kt):
-            carry, _ = jax.lax.scan(period, carry, kt * frames_per_trace + jnp.arange(frames_per_trace))
+            carry, per = jax.lax.scan(period, carry, kt * frames_per_trace + jnp.arange(frames_per_trace))
             t = (kt + 1).astype(jnp.float32) * (st.every_trace * st.dt_s)
-            return carry, (_trace(carry[0], idx, t) if traced else None)
+            return carry, ((_trace(carry[0], idx, t) if traced else None), per)
 
-        carry, traces = jax.lax.scan(outer, (state, frame0), jnp.arange(n_outer))
+        carry, (traces, per) = jax.lax.scan(outer, (state, frame0), jnp.arange(n_outer))
+        parts = [jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), per)] if rec else []
         if rem_frames:
-            carry, _ = jax.lax.scan(period, carry, n_outer * frames_per_trace + jnp.arange(rem_frames))
+            carry, per2 = jax.lax.scan(period, carry, n_outer * frames_per_trace + jnp.arange(rem_frames))
+            parts.append(per2)
         state = carry[0]
         if rem_ticks:
-            state, _ = jax.lax.scan(tick, state, n_frames * st.every_cam + jnp.arange(rem_ticks))
-        return state, traces
+            state, ticks2 = jax.lax.scan(tick, state, n_frames * st.every_cam + jnp.arange(rem_ticks))
+        if not rec:
+            return state, traces, None
+        cat = lambda *xs: jnp.concatenate(xs, 0)
+        per = jax.tree_util.tree_map(cat, *parts) if len(parts) > 1 else parts[0]
+        ticks = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), per["tick"])
+        if rem_ticks:
+            ticks = jax.tree_util.tree_map(cat, ticks, ticks2)
+        image = None
+        if st.camera:
+            image = jnp.concatenate([_dn_u8(frame0[ridx])[None], per["image"]], 0)
+        init = pick(jax.vmap(self.initial_measurements)(params)[2])
+        return state, traces, {"init": init, "tick": ticks, "frame": per["frame"], "image": image}
+
+
+def _dn_u8(frames):
+    """Frames in DN (float) as uint8: the ADC's output is whole DN in 0..255."""
+    return jnp.clip(jnp.round(frames), 0, 255).astype(jnp.uint8)
 
 
 def _trace(s: SimState, idx, t):
@@ -414,4 +467,9 @@ def _trace(s: SimState, idx, t):
         "sonar_valid": g(s.held.sonar_valid), "est_h_dot_mps": g(s.estimate.h_dot_mps),
         "thrust_cmd_n": g(s.ctrl.thrust_n), "tilt_sp_rad": g(s.ctrl.tilt_sp), "motor_cmd_n": g(s.ctrl.motor_cmd_n),
         "excite_mps2": g(s.sp.excite_mps2), "excite_tilt_rad": g(s.sp.excite_tilt_rad),
+        # for the flight log (harness/flightlog.py)
+        "quat_wxyz": q[:, 3:7], "est_quat_wxyz": g(s.estimate.quat_wxyz), "est_rate_rps": g(s.estimate.rate_rps),
+        "flow_filtered_px": g(s.est.flow.flow_x), "alt_kf_x": g(s.est.altitude.x),
+        "alt_kf_rejected": g(s.est.altitude.n_rejected_total), "fail_cause": g(s.status.cause),
+        "t_fail_s": g(s.status.t_fail_s),
     }

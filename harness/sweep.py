@@ -21,6 +21,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Callable, Iterator
 
+import jax
+import numpy as np
+
 from harness import config, rundir, runner
 from harness.rundir import RunDirError, batch_path, trace_path  # the run directory's format lives in rundir
 
@@ -194,6 +197,8 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
     try:
         for b, res in backend(pl, todo):
             try:
+                if res.records:        # before the rows: a batch's rows are its commit marker
+                    write_logs(out, pl, res.records, sc, key)
                 if res.traces:
                     trace_path(out, b.index).parent.mkdir(exist_ok=True)
                     rundir.write_traces(trace_path(out, b.index), res.traces)
@@ -221,6 +226,39 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
     except OSError as e:
         raise RunDirError(f"{out}: cannot write the provenance: {e.strerror or e}; every batch is kept") from None
     return SweepResult(out=out, result=result, computed=computed, reused=reused, progress=pr)
+
+
+def write_logs(out: Path, pl: runner.Plan, records: dict, sc: config.Scenario, key: str) -> list[Path]:
+    """A batch's recorded rollouts as MCAP flight logs, RUN_DIR/mcap/CCC-RRRR.mcap."""
+    from harness import flightlog, metrics, params
+    paths = []
+    prov = rundir.provenance(sc, dt.datetime.now(dt.timezone.utc), dt.datetime.now(dt.timezone.utc),
+                             [str(d) for d in jax.devices()])
+    for (ci, r), rec in sorted(records.items()):
+        values, csc = pl.conditions[ci]
+        st = params.static_of(csc)
+        eng = runner.engine(st)
+        cam_pos = csc.camera.mount_offset_m if csc.camera.mount_offset_m is not None else eng.geo.camera_pos_b
+        g = flightlog.Geometry(
+            physics_hz=st.physics_hz, every_cam=st.every_cam, every_sonar=st.every_sonar, n_steps=st.n_steps,
+            image_hw=st.cam_shape, f_px=params.focal_px(csc),
+            gate_h_m=(csc.gains.flow.gate_h_min_m, csc.gains.flow.gate_h_max_m),
+            cam_pos_b_m=tuple(float(v) for v in np.asarray(cam_pos)), region_px=csc.flow.region_px,
+            floor_size_m=metrics.FLYAWAY_M, camera=st.camera,
+            boxes=[(list(b.center_m), list(b.size_m), float(b.height_m)) for b in csc.world.boxes])
+        meta = {"scenario": {"toml": rundir.resolved_toml(csc)},
+                "rollout": {"run_key": key, "scenario": csc.name, "condition_index": str(ci),
+                            "condition": json.dumps(values, default=str), "rollout": str(r), "seed": str(pl.seed),
+                            "noise_group": str(pl.noise[ci]), "variant": csc.estimator.variant,
+                            "hold_start_s": json.dumps(csc.flight.hold_start_s),
+                            "time_offset_ns": json.dumps(1_000_000_000 // st.physics_hz)},
+                "provenance": {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in prov.items()}}
+        path = rundir.mcap_path(out, ci, r)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        flightlog.write_rollout(path, rec, g, meta, csc.output.record_image_every,
+                                tuple(metrics.FAIL_CAUSES[i] or "none" for i in sorted(metrics.FAIL_CAUSES)))
+        paths.append(path)
+    return paths
 
 
 def gather(out: Path, pl: runner.Plan) -> runner.RunResult:

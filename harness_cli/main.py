@@ -27,6 +27,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="rollouts per batch (default: 256 on a CPU, sized to memory on an accelerator)")
     s.add_argument("--engine", default="mjx", choices=("mjx", "reference"),
                    help="mjx: the vectorised engine; reference: one rollout at a time, MuJoCo C + OpenCV")
+    s.add_argument("--record", type=int, default=None, metavar="K",
+                   help="write rollouts 0..K-1 of every condition as MCAP flight logs to RUN_DIR/mcap/ "
+                        "(sets output.record_rollouts)")
     v = sub.add_parser("validate", help="check a scenario file without running it")
     v.add_argument("scenario")
     v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -41,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--ray", default=None)
     rd.add_argument("--batch-rollouts", type=int, default=None)
     rd.add_argument("--engine", default="mjx", choices=("mjx", "reference"))
+    rd.add_argument("--record", type=int, default=None)
     g = sub.add_parser("regress", help="the regression gate: fly the regression scenario and compare with the baselines")
     g.add_argument("scenario", nargs="?", default=None, help="default: scenarios/regression.toml")
     g.add_argument("--baseline", type=Path, default=None, help="default: tests/baselines/regression.json")
@@ -63,6 +67,23 @@ def _parser() -> argparse.ArgumentParser:
                    help="then fly the comparison scenario (both gain sets, same rollouts) into a run directory with its report")
     t.add_argument("--compare-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of the comparison (e.g. rollouts=1024)")
+    rl = sub.add_parser("replay", help="run an estimator open-loop on MCAP flight logs and score it (docs/flight-logs.md)")
+    rl.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="flight logs, or folders of them")
+    rl.add_argument("--estimator", default=None, metavar="VARIANT",
+                    help="estimator variant (default: the recording's, else the scenario's)")
+    rl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario value (gains.*, estimator.*, sonar.mount_offset_m, flow.* with --flow image)")
+    rl.add_argument("--scenario", type=Path, default=None, metavar="FILE.toml",
+                    help="parameters the log does not carry (default: the recording's embedded scenario, else "
+                         "scenarios/hover.toml)")
+    rl.add_argument("--flow", default="auto", choices=("auto", "flow", "image"),
+                    help="flow input: the /flow topic, or the flow sensor run on /camera/image (auto: /flow if present)")
+    rl.add_argument("--from-s", type=float, default=None, metavar="S",
+                    help="score from this log time (default: the recording's hold start, else 0)")
+    rl.add_argument("--out", type=Path, default=None, metavar="OUT.mcap",
+                    help="write the estimates as MCAP (a folder when several logs are given)")
+    rl.add_argument("--csv", type=Path, default=None, metavar="FILE", help="write the estimates as CSV (a folder for several logs)")
+    rl.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
     ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
@@ -88,11 +109,20 @@ def cmd_run(a) -> int:
     return 0
 
 
+def _record_set(a) -> list[str]:
+    """--record K as the scenario override it stands for."""
+    if getattr(a, "record", None) is None:
+        return list(a.set)
+    if a.record < 0:
+        raise config.ScenarioError(f"--record: must be >= 0 (got {a.record})")
+    return list(a.set) + [f"output.record_rollouts={list(range(a.record))}"]
+
+
 def cmd_sweep(a) -> int:
     from harness import sweep
     from harness_cli import outputs
     from reports import summary
-    sc, raw = config.load(a.scenario, a.set)
+    sc, raw = config.load(a.scenario, _record_set(a))
     if a.batch_rollouts is not None and a.batch_rollouts < 1:
         raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
     backend = sweep.local_backend
@@ -106,6 +136,9 @@ def cmd_sweep(a) -> int:
         print(line)
     print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
     print(f"results: {res.out / 'results'}")
+    if sc.output.record_rollouts:
+        logs = sorted((res.out / "mcap").glob("*.mcap"))
+        print(f"flight logs: {res.out / 'mcap'} ({len(logs)} MCAP files; `harness replay` reads them)")
     if res.out / "report.html" in written:      # only what was written (no plotly: no report)
         print(f"report:  {res.out / 'report.html'}")
     return 0
@@ -142,7 +175,7 @@ def cmd_report(a) -> int:
 
 def cmd_rundir(a) -> int:
     from harness import runner, sweep
-    sc, raw = config.load(a.scenario, a.set)
+    sc, raw = config.load(a.scenario, _record_set(a))
     if a.batch_rollouts is not None and a.batch_rollouts < 1:
         raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
     # What `sweep` with these options refuses, this refuses too (before naming a directory).
@@ -209,6 +242,51 @@ def cmd_tune(a) -> int:
     return 0
 
 
+def cmd_replay(a) -> int:
+    from harness import flightlog, replay
+    from reports import summary
+    logs = replay.logs_in(a.logs)
+    many = len(logs) > 1
+    for dest in (a.out, a.csv):
+        if dest is not None and many:
+            dest.mkdir(parents=True, exist_ok=True)
+    results, failed = [], 0
+    for path in logs:
+        res: dict = {"log": str(path), "estimator": a.estimator}
+        try:
+            log = flightlog.read(path, replay.READ_TOPICS)
+            rp = replay.prepare(log, a.set, a.estimator, a.scenario, a.flow)
+            est = replay.run(rp)
+            res.update(estimator=rp.scenario.estimator.variant, scenario=rp.scenario_source, flow=rp.flow_source,
+                       steps=len(rp.t_ns), messages=rp.counts, skipped=log.skipped, notes=rp.notes,
+                       metrics=replay.score(rp, est, a.from_s))
+            if a.csv is not None:
+                replay.write_csv(a.csv / f"{path.stem}.csv" if many else a.csv, rp, est)
+            if a.out is not None:
+                replay.write_mcap(a.out / f"{path.stem}.replay.mcap" if many else a.out, rp, est,
+                                  {"log": str(path), "estimator": rp.scenario.estimator.variant,
+                                   "set": json.dumps(a.set), "flow": rp.flow_source})
+        except (flightlog.LogError, config.ScenarioError) as e:
+            failed += 1
+            res["error"] = str(e)
+            print(f"harness: error: {e}", file=sys.stderr)
+        results.append(res)
+    if a.json:
+        json.dump({"logs": results}, sys.stdout, default=float)
+        sys.stdout.write("\n")
+    else:
+        for r in results:
+            if r.get("error"):
+                continue
+            skipped = "; ".join(f"{t}: " + ", ".join(f"{n} {why}" for why, n in rs.items()) for t, rs in r["skipped"].items())
+            print(f"{r['log']}: {r['estimator']}, {r['steps']} steps, flow from "
+                  f"{ {'flow': '/flow', 'image': '/camera/image'}.get(r['flow'], 'none (oracle)')}; messages skipped: {skipped or 'none'}")
+            for n in r["notes"]:
+                print(f"  note: {n}")
+        print(summary.replay_table(results))
+    return 2 if failed else 0
+
+
 def cmd_reference(a) -> int:
     text = config.reference_markdown() + "\n"
     if a.out:
@@ -223,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
                 "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
-                "regress": cmd_regress, "tune": cmd_tune}[a.cmd](a)
+                "regress": cmd_regress, "tune": cmd_tune, "replay": cmd_replay}[a.cmd](a)
     except config.ScenarioError as e:
         print(f"harness: error: {e}", file=sys.stderr)
         return 2

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from typing import Any, Iterable
+from pathlib import Path
 
 from reports import stats
 
@@ -138,3 +139,30 @@ def factor_lines(factors: list[dict[str, Any]], what: str = "") -> list[str]:
         lines.append(f"{f['variant']} / {f['reference']}{what} {f['metric']}: {f['factor']:.2f}x{ci}; failed "
                      f"{f['failed'][0]}/{f['n'][0]} vs {f['failed'][1]}/{f['n'][1]}" + (f" [{cond}]" if cond else ""))
     return lines
+
+
+REPLAY_ERRORS = (("vel_err_mps", "vel err m/s"), ("pos_err_m", "pos err m"), ("alt_err_m", "alt err m"),
+                 ("rollpitch_err_deg", "roll/pitch err deg"))
+
+
+def replay_table(results: list[dict[str, Any]]) -> str:
+    """`harness replay`'s text: one row per log and error, the statistics as
+    columns (results as replay's --json lists them under "logs")."""
+    head = ["log", "estimator", "error", "rmse", "mean", "median", "std", "min", "max"]
+    body = []
+    for r in results:
+        name = Path(r["log"]).name
+        if r.get("error"):
+            body.append([name, r.get("estimator") or "-", "not replayed (error above)"] + [""] * 6)
+            continue
+        if not r.get("metrics"):
+            body.append([name, r["estimator"], "no truth in the log"] + [""] * 6)
+            continue
+        for key, label in REPLAY_ERRORS:
+            s = r["metrics"].get(key)
+            if s is not None:
+                body.append([name, r["estimator"], label] + [_fmt(s[k], 4) for k in
+                                                              ("rmse", "mean", "median", "std", "min", "max")])
+    w = [max(len(h), *(len(row[i]) for row in body)) if body else len(h) for i, h in enumerate(head)]
+    line = lambda cells: "  ".join(c.rjust(w[i]) if i > 2 else c.ljust(w[i]) for i, c in enumerate(cells)).rstrip()
+    return "\n".join([line(head), line(["-" * x for x in w])] + [line(row) for row in body])

@@ -45,7 +45,7 @@ def test_layer_imports(pkg, forbidden):
 # Inside harness/: the simulated world and the flight software it flies
 # (ARCHITECTURE.md "Layers") below the shell that plans, runs and stores it.
 WORLD = ("vehicle", "wind", "sensors", "camera", "textures", "metrics", "control", "sim")
-SHELL = ("config", "params", "runner", "reference", "sweep", "rundir", "ray_backend", "tune")
+SHELL = ("config", "params", "runner", "reference", "sweep", "rundir", "ray_backend", "tune", "flightlog", "replay")
 
 
 def _harness_imports(path) -> set[str]:
