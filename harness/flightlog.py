@@ -566,7 +566,8 @@ def read(path: Path, topics: tuple[str, ...] = INPUT_TOPICS) -> Log:
     of `topics` and apply the skip rule: a message that is not valid JSON, has
     a NaN, a wrong-length array or a missing field, or whose log time is
     earlier than the previous message's on its topic (non-monotonic) is
-    counted under its reason and left out.  Equal times are kept."""
+    counted under its reason and left out.  Equal times are kept, except on
+    /imu (each /imu message is one estimator step: its dt would be 0)."""
     from mcap.records import Channel, Message, Metadata, Schema
     recs = records(path)
     schemas = {r.id: r for r in recs if isinstance(r, Schema)}
@@ -599,6 +600,8 @@ def read(path: Path, topics: tuple[str, ...] = INPUT_TOPICS) -> Log:
         why = check_message(topic, msg)
         if why is None and r.log_time < last.get(topic, -1):
             why = "log time earlier than the previous message's"
+        if why is None and topic == "/imu" and r.log_time == last.get(topic, -1):
+            why = "log time equal to the previous message's (each /imu message is one step)"
         if why is not None:
             skip[why] = skip.get(why, 0) + 1
             continue

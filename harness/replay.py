@@ -188,9 +188,6 @@ def prepare(log: flightlog.Log, overrides: list[str] = (), estimator: str | None
     gaps = int(np.sum(np.diff(t_imu) > 1.5 * med))
     if gaps:
         notes.append(f"/imu: {gaps} gap(s) longer than 1.5 x the median period {med / 1e6:.3f} ms (integrated over)")
-    if np.any(np.diff(t_imu) == 0):
-        raise LogError(f"{log.path}: /imu: two messages share a log time at {int(t_imu[1:][np.diff(t_imu) == 0][0])} ns "
-                       "(each /imu message is one step; its dt would be 0)")
     counts = {"/imu": len(t_imu)}
 
     def sensor(topic: str, values: np.ndarray, initial, times=None):
@@ -321,7 +318,7 @@ def truth(log: flightlog.Log, t_ns: np.ndarray) -> dict[str, np.ndarray] | None:
 
 def score(rp: Prepared, est: dict[str, np.ndarray], from_s: float | None = None) -> dict[str, Any] | None:
     """Errors of the estimate against the log's truth over the steps at or after
-    `from_s` (log time, s; default: the recording's hold start, else 0):
+    `from_s` (s from the first /imu message; default: the recording's hold start, else 0):
     rmse, mean, median, std, min and max of the horizontal velocity error
     norm (m/s), the horizontal position error norm (m), the height error
     (m, against the true z: a flat floor) and the roll/pitch error (deg)."""
@@ -332,7 +329,7 @@ def score(rp: Prepared, est: dict[str, np.ndarray], from_s: float | None = None)
         meta = rp.log.metadata.get("rollout", {})
         off = json.loads(meta.get("time_offset_ns", "0")) / 1e9
         from_s = json.loads(meta["hold_start_s"]) + off if "hold_start_s" in meta else 0.0
-    sel = tr["inside"] & (rp.t_ns >= from_s * 1e9)
+    sel = tr["inside"] & (rp.t_ns - rp.t0_ns >= round(from_s * 1e9))
     out: dict[str, Any] = {"from_s": from_s, "n_steps": int(sel.sum())}
     if "vel" in tr:
         out["vel_err_mps"] = _stats(np.linalg.norm(est["vel_xy_mps"][sel] - tr["vel"][sel, :2], axis=-1))
@@ -343,14 +340,15 @@ def score(rp: Prepared, est: dict[str, np.ndarray], from_s: float | None = None)
     return out
 
 
-CSV_COLUMNS = ("t_s", "vel_x_mps", "vel_y_mps", "vel_body_x_mps", "vel_body_y_mps", "pos_x_m", "pos_y_m", "h_m",
+CSV_COLUMNS = ("t_s", "log_time_ns", "vel_x_mps", "vel_y_mps", "vel_body_x_mps", "vel_body_y_mps", "pos_x_m", "pos_y_m", "h_m",
                "h_dot_mps", "roll_rad", "pitch_rad", "yaw_rad")
 
 
 def rows(rp: Prepared, est: dict[str, np.ndarray]) -> np.ndarray:
-    """(T, len(CSV_COLUMNS)) float64: the estimate per step, world ENU unless named body."""
+    """(T, len(CSV_COLUMNS)) float64: the estimate per step, world ENU unless named
+    body; t_s from the first /imu message (the initial sample), log_time_ns absolute."""
     vb = flightlog.velocity_body(est["vel_xy_mps"].astype(np.float64), est["rpy_rad"][:, 2].astype(np.float64))
-    return np.column_stack([rp.t_ns / 1e9, est["vel_xy_mps"], vb, est["pos_xy_m"], est["h_m"], est["h_dot_mps"],
+    return np.column_stack([(rp.t_ns - rp.t0_ns) / 1e9, rp.t_ns.astype(np.float64), est["vel_xy_mps"], vb, est["pos_xy_m"], est["h_m"], est["h_dot_mps"],
                             est["rpy_rad"]]).astype(np.float64)
 
 
@@ -360,7 +358,7 @@ def write_csv(path: Path, rp: Prepared, est: dict[str, np.ndarray]) -> None:
         w = csv.writer(f)
         w.writerow(CSV_COLUMNS)
         for r in rows(rp, est):
-            w.writerow([f"{r[0]:.9f}", *(f"{x:.9g}" for x in r[1:])])
+            w.writerow([f"{r[0]:.9f}", f"{int(r[1])}", *(f"{x:.9g}" for x in r[2:])])
     tmp.replace(path)
 
 

@@ -79,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
     rl.add_argument("--flow", default="auto", choices=("auto", "flow", "image"),
                     help="flow input: the /flow topic, or the flow sensor run on /camera/image (auto: /flow if present)")
     rl.add_argument("--from-s", type=float, default=None, metavar="S",
-                    help="score from this log time (default: the recording's hold start, else 0)")
+                    help="score from this time, s after the first /imu message (default: the recording's hold start, else 0)")
     rl.add_argument("--out", type=Path, default=None, metavar="OUT.mcap",
                     help="write the estimates as MCAP (a folder when several logs are given)")
     rl.add_argument("--csv", type=Path, default=None, metavar="FILE", help="write the estimates as CSV (a folder for several logs)")
@@ -309,11 +309,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"harness: error: {getattr(e, 'filename', '') or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except Exception as e:  # a texture file that exists but is not an image
+        from harness.flightlog import LogError
         from harness.rundir import RunDirError
         from harness.textures import TextureError
         from harness_cli.gate import BaselineError
         from harness_cli.outputs import ReportError
-        if isinstance(e, (RunDirError, BaselineError, ReportError)):
+        if isinstance(e, (RunDirError, BaselineError, ReportError, LogError)):
             print(f"harness: error: {e}", file=sys.stderr)
             return 2
         if not isinstance(e, TextureError):
