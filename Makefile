@@ -26,9 +26,11 @@ sweep: $(STAMP)
 	  dirs="$$dirs $$($(VENV)/bin/harness rundir scenarios/$$s.toml $(SWEEP_ARGS))"; done; \
 	$(VENV)/bin/harness report $$dirs --out runs/default-set/report.html
 
-# The scenario reference page, generated from the schema (a test checks it is current).
+# The scenario reference page, generated from the schema, and the flight-log topic table,
+# generated from harness/flightlog.py (tests check both are current).
 docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
+	$(PY) -c "from harness import flightlog; flightlog.update_doc('docs/flight-logs.md')"
 
 # Two workers, one test file each at a time (the 2-core CI machine: XLA compiles one
 # program per core); `make test PYTEST_ARGS=` runs it in one process.
@@ -46,8 +48,10 @@ browser:
 	  else echo "make test: the report's browser test needs Chromium on PATH: sudo apt-get install chromium" >&2; exit 2; fi; }
 
 # Throughput of the closed loop, MJX against the per-rollout reference engine; writes BENCHMARKS.md.
+# Then what recording two flight logs per condition adds to a sweep (benchmarks/record_overhead.py).
 bench: $(STAMP)
 	$(PY) benchmarks/bench.py
+	$(PY) benchmarks/record_overhead.py --rollouts 16 --pairs 2
 
 # The CI regression gate: scenarios/regression.toml against tests/baselines/regression.json.
 regress: $(STAMP)

@@ -174,9 +174,13 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
           "last range, its validity, the altitude Kalman filter's state and its count of rejected ranges",
           {"range": _num("m"), "valid": _B, "h": _num("m"), "hdot": _num("m/s"), "rejected": {"type": "integer"}}),
     Topic("/control", "harness.Control", "camera.rate_hz", "body FLU / world", "N; rad; m",
-          "altitude setpoint, collective thrust command, tilt setpoints, motor commands and thrusts, excitation",
-          {"h_sp": _num("m"), "thrust_cmd": _num("N"), "tilt_sp": _vec(2, "rad"), "motor_cmd": _vec(4, "N"),
-           "motor_thrust": _vec(4, "N"), "excite": _vec(3, "m/s^2"), "excite_tilt": _num("rad")}),
+          "the loops: altitude setpoint, collective thrust command, tilt setpoints, body-rate setpoints, the "
+          "integrators (altitude and horizontal velocity loops, m/s^2; rate loop, rad/s^2), motor commands and thrusts, "
+          "excitation",
+          {"h_sp": _num("m"), "thrust_cmd": _num("N"), "tilt_sp": _vec(2, "rad"), "rate_sp": _vec(3, "rad/s"),
+           "alt_int": _num("m/s^2"), "hor_int": _vec(2, "m/s^2"), "rate_int": _vec(3, "rad/s^2"),
+           "motor_cmd": _vec(4, "N"), "motor_thrust": _vec(4, "N"), "excite": _vec(3, "m/s^2"),
+           "excite_tilt": _num("rad")}),
     Topic("/wind", "harness.Velocity", "camera.rate_hz", "world ENU", "m/s", "air velocity at the vehicle",
           {"v": _vec(3, "m/s")}),
     Topic("/status", "harness.Status", "at failure and at the end", "", "s",
@@ -400,7 +404,9 @@ def write_rollout(path: Path, rec: dict[str, Any], geo: Geometry, metadata: dict
                                  "h": float(fr["alt_kf_x"][f][0]), "hdot": float(fr["alt_kf_x"][f][1]),
                                  "rejected": int(fr["alt_kf_rejected"][f])})
         put("/control", t, {"h_sp": float(fr["h_sp_m"][f]), "thrust_cmd": float(fr["thrust_cmd_n"][f]),
-                            "tilt_sp": _list(fr["tilt_sp_rad"][f]), "motor_cmd": _list(fr["motor_cmd_n"][f]),
+                            "tilt_sp": _list(fr["tilt_sp_rad"][f]), "rate_sp": _list(fr["rate_sp_rps"][f]),
+                            "alt_int": float(fr["alt_int"][f]), "hor_int": _list(fr["hor_int"][f]),
+                            "rate_int": _list(fr["rate_int"][f]), "motor_cmd": _list(fr["motor_cmd_n"][f]),
                             "motor_thrust": _list(fr["thrust_n"][f]), "excite": _list(fr["excite_mps2"][f]),
                             "excite_tilt": float(fr["excite_tilt_rad"][f])})
         put("/wind", t, {"v": _list(fr["wind_mps"][f])})
@@ -648,3 +654,32 @@ def quat_wxyz_of_pose(msg: dict) -> np.ndarray:
     o = msg["pose"]["orientation"]
     return np.asarray([o["w"], o["x"], o["y"], o["z"]], np.float64)
 
+
+
+# ----------------------------------------------------------------- the topic page
+
+DOC_BEGIN, DOC_END = "<!-- topics:begin (make docs) -->", "<!-- topics:end -->"
+
+
+def topics_markdown() -> str:
+    """The topic table of docs/flight-logs.md, from :data:`TOPICS`."""
+    head = "| topic | schema | rate | frame | unit | replay | content |\n|---|---|---|---|---|---|---|\n"
+    rows = []
+    for t in TOPICS.values():
+        fields = ""
+        if t.fields:
+            fields = " Fields: " + ", ".join(f"`{k}`" for k in t.fields) + "."
+        rows.append(f"| `{t.name}` | `{t.schema}` | {t.rate} | {t.frame or '-'} | {t.unit or '-'} | "
+                    f"{t.replay or '-'} | {t.doc}.{fields} |")
+    return head + "\n".join(rows) + "\n"
+
+
+def update_doc(path: str | Path) -> bool:
+    """Rewrite the generated topic table between the markers; True if it changed."""
+    path = Path(path)
+    text = path.read_text()
+    a, b = text.index(DOC_BEGIN) + len(DOC_BEGIN), text.index(DOC_END)
+    new = text[:a] + "\n" + topics_markdown() + text[b:]
+    if new != text:
+        path.write_text(new)
+    return new != text

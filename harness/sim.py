@@ -471,5 +471,6 @@ def _trace(s: SimState, idx, t):
         "quat_wxyz": q[:, 3:7], "est_quat_wxyz": g(s.estimate.quat_wxyz), "est_rate_rps": g(s.estimate.rate_rps),
         "flow_filtered_px": g(s.est.flow.flow_x), "alt_kf_x": g(s.est.altitude.x),
         "alt_kf_rejected": g(s.est.altitude.n_rejected_total), "fail_cause": g(s.status.cause),
-        "t_fail_s": g(s.status.t_fail_s),
+        "t_fail_s": g(s.status.t_fail_s), "rate_sp_rps": g(s.ctrl.rate_sp), "rate_int": g(s.ctrl.rate_int),
+        "alt_int": g(s.ctrl.alt_int), "hor_int": g(s.ctrl.hor_int),
     }

@@ -32,17 +32,29 @@ def _harness(*args, timeout=900):
                           timeout=timeout)
 
 
+SWEEP = ("sweep", "scenarios/smoke.toml", "--set", "rollouts=2", "--set", "sim.duration_s=3",
+         "--set", "flight.hold_start_s=2", "--set", "estimator.variant=paper")
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """Two recorded rollouts of the paper's estimator (every camera frame kept)."""
     out = tmp_path_factory.mktemp("rec")
-    r = _harness("sweep", "scenarios/smoke.toml", "--set", "rollouts=2", "--set", "sim.duration_s=3",
-                 "--set", "flight.hold_start_s=2", "--set", "estimator.variant=paper",
-                 "--set", "output.record_image_every=1", "--record", "2", "--out", str(out))
+    r = _harness(*SWEEP, "--set", "output.record_image_every=1", "--record", "2", "--out", str(out))
     assert r.returncode == 0, r.stderr
     logs = sorted((out / "mcap").glob("*.mcap"))
     assert [p.name for p in logs] == ["000-0000.mcap", "000-0001.mcap"]
     return logs
+
+
+def test_topic_page_current():
+    """docs/flight-logs.md's topic table is the one flightlog.TOPICS generates (`make docs`)."""
+    text = (ROOT / "docs" / "flight-logs.md").read_text()
+    a = text.index(flightlog.DOC_BEGIN) + len(flightlog.DOC_BEGIN)
+    assert text[a:text.index(flightlog.DOC_END)] == "\n" + flightlog.topics_markdown(), "run `make docs`"
+    for t in flightlog.TOPICS.values():      # every schema is a JSON schema object with its fields
+        sch = flightlog.schema_of(t)
+        assert sch["type"] == "object" and sch["properties"] and sch["title"] == t.schema
 
 
 def test_structure(recorded):
@@ -78,6 +90,19 @@ def test_structure(recorded):
     assert any(isinstance(r, DataEnd) and r.data_section_crc != 0 for r in recs)
     chunks = list(StreamReader(io.BytesIO(data), validate_crcs=True, emit_chunks=True).records)
     assert all(c.uncompressed_crc != 0 for c in chunks if isinstance(c, Chunk))
+
+
+def test_recording_keeps_the_numbers(recorded, tmp_path):
+    """The same sweep without recording gives the same rows, value for value."""
+    from harness import rundir
+    r = _harness(*SWEEP, "--out", str(tmp_path / "plain"))
+    assert r.returncode == 0, r.stderr
+    a, b = rundir.read_run(recorded[0].parent.parent).rows, rundir.read_run(tmp_path / "plain").rows
+    assert len(a) == len(b) == 2
+    for ra, rb in zip(a, b):
+        for k, v in ra.items():
+            same = (v == rb[k]) or (isinstance(v, float) and math.isnan(v) and math.isnan(rb[k]))
+            assert same, (k, v, rb[k])
 
 
 def test_sensor_rates(recorded):
