@@ -29,7 +29,7 @@ class FakeDevice:
 def fake_accelerator(monkeypatch):
     compiled = []
 
-    def executable(eng, size, p, bank, idx):
+    def executable(eng, size, p, bank, idx, ridx):
         compiled.append(size)
         assert jax.tree_util.tree_leaves(p)[0].shape[0] == size   # compiled for the batch it measures
         mem = types.SimpleNamespace(temp_size_in_bytes=FIXED_B + PER_ROLLOUT_B * size,

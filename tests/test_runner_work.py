@@ -60,7 +60,7 @@ def test_a_cut_batch_is_measured_again_so_a_fixed_memory_part_still_fits(monkeyp
     fixed, per, budget = 50e6, 2e6, 600e6
     compiled = []
 
-    def executable(eng, size, p, bank, idx):
+    def executable(eng, size, p, bank, idx, ridx):
         compiled.append(size)
         mem = types.SimpleNamespace(temp_size_in_bytes=fixed + per * size, argument_size_in_bytes=0,
                                     output_size_in_bytes=0)

@@ -193,10 +193,14 @@ def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, refe
     same_rows(res.result.rows, reference[1].result.rows)
 
 
-def test_rollout_axis_sharded_over_two_devices(scen, reference, tmp_path):
-    """Two (forced) CPU devices: each batch of 4 is split 2 + 2.  The flights
-    are the same; XLA vectorises a shard of 2 unlike a batch of 1, so float32
-    round-off differs (as across batch sizes, test_closed_loop)."""
+def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
+    """Two (forced) CPU devices: each batch of 4 is split 2 + 2, and each
+    device flies its shard as one device flies a batch of 2: the rows equal an
+    unsharded sweep in batches of 2, value for value.  (Against other batch
+    sizes the float32 round-off differs, as XLA vectorises each size its own
+    way, and the difference depends on the CPU: measured up to 3.1e-3 relative
+    in alt_est_rmse_m against batches of 1 on an AMD EPYC, under 2e-3 on an
+    Intel Xeon.)"""
     out = tmp_path / "run"
     r = harness_cli("sweep", str(scen), "--out", str(out), "--batch-rollouts", "4",
                     env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, timeout=900)
@@ -204,9 +208,8 @@ def test_rollout_axis_sharded_over_two_devices(scen, reference, tmp_path):
     assert json.loads((out / "provenance.json").read_text())["devices"] == ["cpu:0", "cpu:1"]
     sc, raw = config.load(scen)
     rows = sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), 4)).rows
-    for a, b in zip(rows, reference[1].result.rows):
-        for k in ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "alt_est_rmse_m"):
-            assert a[k] == pytest.approx(b[k], rel=2e-3), k
+    two = sweep.sweep(sc, raw, str(scen), tmp_path / "two", 2, display=False)
+    same_rows(rows, two.result.rows)
 
 
 def _main(capsys, *argv):
