@@ -182,11 +182,15 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
            "motor_cmd": _vec(4, "N"), "motor_thrust": _vec(4, "N"), "excite": _vec(3, "m/s^2"),
            "excite_tilt": _num("rad")}),
     Topic("/wind", "harness.Velocity", "camera.rate_hz", "world ENU", "m/s", "air velocity at the vehicle",
-          {"v": _vec(3, "m/s")}),
+          {"v": _vec(3, "m/s world ENU")}),
     Topic("/status", "harness.Status", "at failure and at the end", "", "s",
           "failure flag, cause (metrics.FAIL_NAMES) and time", {"failed": _B, "cause": {"type": "string"},
                                                               "t_fail": _num("s")}),
 ]}
+_by_schema: dict[str, dict] = {}
+for _t in TOPICS.values():     # topics that share a type share its fields (the file holds one schema per name)
+    if _t.fields is not None and _by_schema.setdefault(_t.schema, _t.fields) != _t.fields:
+        raise AssertionError(f"flightlog: {_t.name} gives {_t.schema} other fields than another topic does")
 REQUIRED_METADATA = {"camera": ("width", "height", "fx", "fy", "cx", "cy", "offset_xyz")}
 
 
@@ -194,7 +198,7 @@ def schema_of(topic: Topic) -> dict:
     if topic.schema in FOXGLOVE:
         return FOXGLOVE[topic.schema]
     req = [k for k in topic.fields if k not in topic.optional_fields]
-    return _obj(topic.fields, req, title=topic.schema, desc=topic.doc)
+    return _obj(topic.fields, req, title=topic.schema)      # a type's schema: the topic's own words are in TOPICS
 
 
 # ----------------------------------------------------------------- writing

@@ -32,8 +32,11 @@ def _harness(*args, timeout=900):
                           timeout=timeout)
 
 
-SWEEP = ("sweep", "scenarios/smoke.toml", "--set", "rollouts=2", "--set", "sim.duration_s=3",
-         "--set", "flight.hold_start_s=2", "--set", "estimator.variant=paper")
+# 3.012 s at 500 Hz with traces at 20 Hz: 1506 ticks, 301 camera frames, 60 trace samples of 5 frames and
+# one frame and one tick left over, so the engine's remainder scans are recorded too.
+SWEEP = ("sweep", "scenarios/smoke.toml", "--set", "rollouts=2", "--set", "sim.duration_s=3.012",
+         "--set", "flight.hold_start_s=2", "--set", "estimator.variant=paper", "--set", "output.trace_hz=20")
+N_TICKS, N_FRAMES = 1506, 301
 
 
 @pytest.fixture(scope="module")
@@ -105,18 +108,37 @@ def test_recording_keeps_the_numbers(recorded, tmp_path):
             assert same, (k, v, rb[k])
 
 
+def test_messages_meet_their_schemas(recorded):
+    """Every message of every topic validates against the JSON schema its
+    channel carries (the one flightlog.schema_of gives)."""
+    import jsonschema
+    with open(recorded[0], "rb") as f:
+        rd = make_reader(f, validate_crcs=True)
+        seen: dict[str, int] = {}
+        for schema, channel, message in rd.iter_messages():
+            sch = json.loads(schema.data)
+            assert sch == flightlog.schema_of(flightlog.TOPICS[channel.topic])
+            if seen.get(channel.topic, 0) < 3 or channel.topic in ("/status", "/scene"):
+                jsonschema.validate(json.loads(message.data), sch, cls=jsonschema.Draft202012Validator)
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert len(seen) == len(flightlog.TOPICS)          # every topic was written
+
+
 def test_sensor_rates(recorded):
-    """Every sensor at its own rate, as the estimator took it: 3 s at 500 Hz
-    (+ the initial sample), the sonar at its rate, flow 100 Hz (the last frame's flow is
-    never taken), one image per frame plus the one before take-off."""
+    """Every sensor at its own rate, as the estimator took it: every tick at
+    500 Hz (+ the initial sample), the sonar at its rate, the flow of every
+    frame on the tick after it, one image per frame plus the one before take-off."""
     log = flightlog.read(recorded[0], tuple(flightlog.TOPICS))
     t = log.times
-    assert len(t["/imu"]) == 1500 + 1 and np.all(np.diff(t["/imu"]) == 2_000_000)
+    assert len(t["/imu"]) == N_TICKS + 1 and np.all(np.diff(t["/imu"]) == 2_000_000)
     from harness import config
     sc, _ = config.load("scenarios/smoke.toml")
     son = sc.sonar.rate_hz
-    assert len(t["/range"]) == 1 + 3 * son and np.all(np.diff(t["/range"][1:]) == 1_000_000_000 // son)
-    assert len(t["/flow"]) == 299 and len(t["/camera/image"]) == 301
+    every = 500 // son
+    assert len(t["/range"]) == 1 + -(-N_TICKS // every) and np.all(np.diff(t["/range"][1:]) == 1_000_000_000 // son)
+    # frame f's flow is taken on tick 5 (f + 1): all 301 here (tick 1505 is the last)
+    assert len(t["/flow"]) == N_FRAMES and len(t["/camera/image"]) == N_FRAMES + 1
+    assert len(t["/truth/pose"]) == N_FRAMES and t["/imu"][-1] == N_TICKS * 2_000_000
     assert np.all(np.diff(t["/flow"]) == 10_000_000)
     q = np.asarray([m["quality"] for m in log.messages["/flow"]])
     assert 0 <= q.min() and q.max() <= 255
@@ -137,7 +159,7 @@ def test_replay_reproduces_closed_loop(recorded, flow):
         rec = replay.recorded_estimates(log)
         idx = np.searchsorted(rp.t_ns, rec["t_ns"])
         assert np.array_equal(rp.t_ns[idx], rec["t_ns"])           # every recorded estimate has its step
-        assert len(rec["t_ns"]) == 300
+        assert len(rec["t_ns"]) == N_FRAMES
         for k in ("vel_xy_mps", "pos_xy_m", "h_m", "h_dot_mps", "rpy_rad"):
             np.testing.assert_allclose(est[k][idx], rec[k], rtol=0, atol=REPRO_ATOL, err_msg=k)
         assert np.abs(rec["vel_xy_mps"]).max() > 0.02                # the test sees motion, not zeros
@@ -166,7 +188,7 @@ def test_replay_cli_folder(recorded, tmp_path):
     for x in res:
         assert x["estimator"] == "paper" and set(replay.STATS) <= set(x["metrics"]["vel_err_mps"])
     rows = (tmp_path / "csv" / "000-0000.csv").read_text().splitlines()
-    assert rows[0].split(",") == list(replay.CSV_COLUMNS) and len(rows) == 1501
+    assert rows[0].split(",") == list(replay.CSV_COLUMNS) and len(rows) == N_TICKS + 1
     with open(tmp_path / "out" / "000-0000.replay.mcap", "rb") as f:
         topics = {c.topic for c in make_reader(f, validate_crcs=True).get_summary().channels.values()}
     assert {"/estimate/velocity_body", "/estimate/position", "/estimate/altitude"} <= topics
