@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import io
 import json
 import math
 import struct
@@ -316,7 +317,6 @@ class Geometry:
     physics_hz: int
     every_cam: int
     every_sonar: int
-    n_steps: int
     image_hw: tuple[int, int]
     f_px: float
     gate_h_m: tuple[float, float]     # the flow chain's altitude gate (min, max)
@@ -499,7 +499,6 @@ def records(path: Path):
         data = path.read_bytes()
     except OSError as e:
         raise LogError(f"{path}: cannot read ({e.strerror or e})") from None
-    import io
     f = io.BytesIO(data)
     out, last_ok = [], 0
     try:

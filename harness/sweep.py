@@ -240,7 +240,7 @@ def write_logs(out: Path, pl: runner.Plan, records: dict, sc: config.Scenario, k
         eng = runner.engine(st)
         cam_pos = csc.camera.mount_offset_m if csc.camera.mount_offset_m is not None else eng.geo.camera_pos_b
         g = flightlog.Geometry(
-            physics_hz=st.physics_hz, every_cam=st.every_cam, every_sonar=st.every_sonar, n_steps=st.n_steps,
+            physics_hz=st.physics_hz, every_cam=st.every_cam, every_sonar=st.every_sonar,
             image_hw=st.cam_shape, f_px=params.focal_px(csc),
             gate_h_m=(csc.gains.flow.gate_h_min_m, csc.gains.flow.gate_h_max_m),
             cam_pos_b_m=tuple(float(v) for v in np.asarray(cam_pos)), region_px=csc.flow.region_px,
