@@ -93,6 +93,13 @@ class Estimate:
     pos_xy_m: jnp.ndarray    # (2,) world ENU, dead-reckoned
 
 
+def initial_height(m0: Measurements, p: EstimatorParams):
+    """The height the filters start from: the first range plus the sonar's
+    offset when it had an echo, else the barometer filter's offset (the CG
+    height at rest).  The closed loop's and replay's one rule."""
+    return jnp.where(m0.sonar_valid, m0.sonar_range_m + p.altitude.offset_m, p.baro.offset_m)
+
+
 def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorState:
     """Initial state from the first IMU/mag sample, an initial height and position."""
     att = attitude.init(m0.accel_mps2, m0.mag, p.attitude)

@@ -52,7 +52,6 @@ class Prepared:
     flow_source: str                         # "flow" (the /flow topic) or "image" (flow computed from /camera/image)
     p: pipeline.EstimatorParams
     m0: pipeline.Measurements                # the initial sample
-    h0_m: float
     t0_ns: int
     t_ns: np.ndarray                         # (T,) log time of each step
     meas: pipeline.Measurements              # leaves (T, ...)
@@ -257,20 +256,15 @@ def prepare(log: flightlog.Log, overrides: list[str] = (), estimator: str | None
         sonar_range_m=f32(r0), sonar_valid=jnp.asarray(bool(r0_ok)), baro_alt_m=f32(0.0),
         baro_valid=jnp.asarray(False), vel_mps=f32(np.zeros(3)), vel_valid=jnp.asarray(False),
         flow_px=f32(np.zeros(2)), flow_quality=f32(0.0), flow_valid=jnp.asarray(False))
-    if bool(r0_ok):
-        h0 = float(np.float32(r0) + est.altitude.offset_m)
-    else:
-        h0 = float(est.baro.offset_m)
+    if not bool(r0_ok):
         notes.append("no valid /range at or before the first /imu message: the height starts at the rest height")
-    return Prepared(log=log, scenario=sc, scenario_source=src, flow_source=flow_source, p=est, m0=m0, h0_m=h0,
+    return Prepared(log=log, scenario=sc, scenario_source=src, flow_source=flow_source, p=est, m0=m0,
                     t0_ns=t0, t_ns=ts, meas=meas, dt_s=dt_s, counts=counts, notes=notes)
 
 
 @jax.jit
-def _scan(m0, h0, meas, dt_s, p):
-    h0 = jnp.asarray(h0, jnp.float32)
-    s = pipeline.init(m0, jnp.where(m0.sonar_valid, m0.sonar_range_m + p.altitude.offset_m, h0),
-                      jnp.zeros(2, jnp.float32), p)
+def _scan(m0, meas, dt_s, p):
+    s = pipeline.init(m0, pipeline.initial_height(m0, p), jnp.zeros(2, jnp.float32), p)
 
     def body(s, x):
         m, dt = x
@@ -283,7 +277,7 @@ def _scan(m0, h0, meas, dt_s, p):
 
 def run(rp: Prepared) -> dict[str, np.ndarray]:
     """The estimator over the stream: per step, the Estimate's fields as numpy (T, ...)."""
-    e = jax.device_get(_scan(rp.m0, rp.h0_m, rp.meas, jnp.asarray(rp.dt_s), rp.p))
+    e = jax.device_get(_scan(rp.m0, rp.meas, jnp.asarray(rp.dt_s), rp.p))
     return {f.name: np.asarray(getattr(e, f.name)) for f in dataclasses.fields(e)}
 
 
@@ -391,6 +385,26 @@ def logs_in(paths: list[Path]) -> list[Path]:
         else:
             out.append(p)
     return out
+
+
+def replay_log(path: Path, overrides: list[str] = (), estimator: str | None = None, scenario: Path | None = None,
+               flow_source: str = "auto", from_s: float | None = None, csv_path: Path | None = None,
+               out_path: Path | None = None) -> dict[str, Any]:
+    """One log, read, replayed, scored and written (CSV and MCAP where asked):
+    `harness replay`'s row for it (the keys its --json lists).  LogError or
+    config.ScenarioError when it cannot be replayed; nothing is written then."""
+    log = flightlog.read(path, READ_TOPICS)
+    rp = prepare(log, overrides, estimator, scenario, flow_source)
+    est = run(rp)
+    res = {"log": str(path), "estimator": rp.scenario.estimator.variant, "scenario": rp.scenario_source,
+           "flow": rp.flow_source, "steps": len(rp.t_ns), "messages": rp.counts, "skipped": log.skipped,
+           "notes": rp.notes, "metrics": score(rp, est, from_s)}
+    if csv_path is not None:
+        write_csv(csv_path, rp, est)
+    if out_path is not None:
+        write_mcap(out_path, rp, est, {"log": str(path), "estimator": rp.scenario.estimator.variant,
+                                       "set": json.dumps(list(overrides)), "flow": rp.flow_source})
+    return res
 
 
 def recorded_estimates(log: flightlog.Log) -> dict[str, np.ndarray] | None:

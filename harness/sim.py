@@ -187,8 +187,7 @@ class Engine:
         qpos, imu, m0, k_w, k_b2 = self.initial_measurements(p)
         data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
         mag, rng, valid = m0.mag, m0.sonar_range_m, m0.sonar_valid
-        h0 = jnp.where(valid, rng + p.est.altitude.offset_m, p.est.baro.offset_m)
-        est = est_pipeline.init(m0, h0, p.flight.pos_xy_sp_m * 0.0, p.est)
+        est = est_pipeline.init(m0, est_pipeline.initial_height(m0, p.est), p.flight.pos_xy_sp_m * 0.0, p.est)
         _, estimate = est_pipeline.step(est, m0, p.est)
         wx = wind.init_state(k_w, p.wind)
         z = jnp.zeros((), jnp.float32)
@@ -216,7 +215,9 @@ class Engine:
     def camera_update(self, s: SimState, prev, frame_idx, p: Params, bank):
         """Render frame number frame_idx, run the flow sensor against the previous frame and
         hand its output to the estimator.  Returns (state, frame, the flow sensor's
-        internals: :func:`flow_details`)."""
+        internals: region_d_px (n, 2) and region_valid (n,) before the Liang-Barsky
+        filter, region_vec_px (n, 2) and region_kept (n,) after it, lb_box_px (4,),
+        frame_flow_px (2,) and frame_quality (), as the flight log records them)."""
         cur = self.frame(s, frame_idx, p, bank)
         d, valid = est_flow.region_flow(prev, cur, p.flow)
         flow_px, quality, _, vec, kept = est_flow.sensor_output(d, valid, p.flow)

@@ -252,38 +252,20 @@ def cmd_replay(a) -> int:
             dest.mkdir(parents=True, exist_ok=True)
     results, failed = [], 0
     for path in logs:
-        res: dict = {"log": str(path), "estimator": a.estimator}
         try:
-            log = flightlog.read(path, replay.READ_TOPICS)
-            rp = replay.prepare(log, a.set, a.estimator, a.scenario, a.flow)
-            est = replay.run(rp)
-            res.update(estimator=rp.scenario.estimator.variant, scenario=rp.scenario_source, flow=rp.flow_source,
-                       steps=len(rp.t_ns), messages=rp.counts, skipped=log.skipped, notes=rp.notes,
-                       metrics=replay.score(rp, est, a.from_s))
-            if a.csv is not None:
-                replay.write_csv(a.csv / f"{path.stem}.csv" if many else a.csv, rp, est)
-            if a.out is not None:
-                replay.write_mcap(a.out / f"{path.stem}.replay.mcap" if many else a.out, rp, est,
-                                  {"log": str(path), "estimator": rp.scenario.estimator.variant,
-                                   "set": json.dumps(a.set), "flow": rp.flow_source})
+            results.append(replay.replay_log(
+                path, a.set, a.estimator, a.scenario, a.flow, a.from_s,
+                csv_path=None if a.csv is None else (a.csv / f"{path.stem}.csv" if many else a.csv),
+                out_path=None if a.out is None else (a.out / f"{path.stem}.replay.mcap" if many else a.out)))
         except (flightlog.LogError, config.ScenarioError) as e:
             failed += 1
-            res["error"] = str(e)
+            results.append({"log": str(path), "estimator": a.estimator, "error": str(e)})
             print(f"harness: error: {e}", file=sys.stderr)
-        results.append(res)
     if a.json:
         json.dump({"logs": results}, sys.stdout, default=float)
         sys.stdout.write("\n")
     else:
-        for r in results:
-            if r.get("error"):
-                continue
-            skipped = "; ".join(f"{t}: " + ", ".join(f"{n} {why}" for why, n in rs.items()) for t, rs in r["skipped"].items())
-            print(f"{r['log']}: {r['estimator']}, {r['steps']} steps, flow from "
-                  f"{ {'flow': '/flow', 'image': '/camera/image'}.get(r['flow'], 'none (oracle)')}; messages skipped: {skipped or 'none'}")
-            for n in r["notes"]:
-                print(f"  note: {n}")
-        print(summary.replay_table(results))
+        print(summary.replay_text(results))
     return 2 if failed else 0
 
 

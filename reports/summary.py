@@ -145,6 +145,22 @@ REPLAY_ERRORS = (("vel_err_mps", "vel err m/s"), ("pos_err_m", "pos err m"), ("a
                  ("rollpitch_err_deg", "roll/pitch err deg"))
 
 
+def replay_text(results: list[dict[str, Any]]) -> str:
+    """`harness replay`'s printout: a line per replayed log (steps, flow source,
+    skipped messages, notes), then :func:`replay_table`."""
+    lines = []
+    for r in results:
+        if r.get("error"):
+            continue
+        skipped = "; ".join(f"{t}: " + ", ".join(f"{n} {why}" for why, n in rs.items())
+                            for t, rs in r["skipped"].items())
+        src = {"flow": "/flow", "image": "/camera/image"}.get(r["flow"], "none (oracle)")
+        lines.append(f"{r['log']}: {r['estimator']}, {r['steps']} steps, flow from {src}; "
+                     f"messages skipped: {skipped or 'none'}")
+        lines += [f"  note: {n}" for n in r["notes"]]
+    return "\n".join(lines + [replay_table(results)])
+
+
 def replay_table(results: list[dict[str, Any]]) -> str:
     """`harness replay`'s text: one row per log and error, the statistics as
     columns (results as replay's --json lists them under "logs")."""
