@@ -34,7 +34,7 @@ SCENARIO = ROOT / "scenarios" / "paper_table.toml"
 # length sweep (at the first batch size), reference rollouts, breakdown batch.
 SIZES = {
     "cpu": dict(duration_s=4.0, batches=[8, 32], lengths=[2.0, 4.0], ref_rollouts=2, stage_batch=32),
-    "gpu": dict(duration_s=5.0, batches=[1024, 4096, 16384], lengths=[2.5, 5.0, 10.0], ref_rollouts=3,
+    "gpu": dict(duration_s=5.0, batches=[4096, 16384, 32768], lengths=[2.5, 5.0], ref_rollouts=3,
                 stage_batch=4096),
 }
 
@@ -111,7 +111,7 @@ def stages(batch: int) -> dict:
     import jax
     import jax.numpy as jnp
     from estimators import flow as est_flow
-    from harness import vehicle
+    from harness import camera, vehicle
     from harness.vehicle import mjx
     sc, _ = _load([f"rollouts={batch}", "sim.duration_s=2.0", "flight.hold_start_s=1.0"])
     eng, p, bank = _inputs(sc, batch)
@@ -119,6 +119,7 @@ def stages(batch: int) -> dict:
     st = eng.static
     s = s.replace(data=s.data.replace(qpos=s.data.qpos.at[:, 2].set(1.0)))   # hovering at 1 m
     n_frames = st.physics_hz // st.every_cam
+    bank = camera.quad_bank(bank)    # as Engine.run does, once
     frames = jax.jit(jax.vmap(eng.frame, in_axes=(0, None, 0, None)))(s, jnp.int32(0), p, bank)
 
     def phys1(d, vp):
@@ -143,17 +144,17 @@ def stages(batch: int) -> dict:
         return jax.lax.scan(body, s.data, None, length=st.physics_hz)[0]
 
     def render(s):
-        def body(s, kf):   # the pose moves with the last frame (a carry XLA cannot hoist)
-            fr = render1(s, kf)
-            q = s.data.qpos.at[:, 0].add(1e-6 * fr[:, 0, 0])
+        def body(s, kf):   # the pose moves with the last frame's mean (a carry XLA cannot hoist
+            fr = render1(s, kf)   # and every pixel is needed: XLA drops pixels nothing reads)
+            q = s.data.qpos.at[:, 0].add(1e-9 * fr.mean((1, 2)))
             return s.replace(data=s.data.replace(qpos=q)), None
         return jax.lax.scan(body, s, jnp.arange(n_frames))[0]
 
     def flow(a):
-        def body(b, _):    # each pair's second frame depends on the last flow
+        def body(b, _):    # each pair's second frame depends on the last flow (frames may be uint8)
             v = flow1(a, b)
-            return b + 1e-6 * v[:, :1, None], None
-        return jax.lax.scan(body, a + 1.0, None, length=n_frames)[0]
+            return b + (v[:, :1, None] > 1e9).astype(b.dtype), None
+        return jax.lax.scan(body, a + jnp.ones((), a.dtype), None, length=n_frames)[0]
 
     def loop(s):
         return jax.lax.scan(lambda s, k: (loop1(s, k), None), s, jnp.arange(st.physics_hz))[0]
@@ -286,39 +287,51 @@ def main(argv=None) -> int:
         RESULTS.mkdir(parents=True, exist_ok=True)
         name = f"bench-{kind}-{res['machine']['device'].replace(' ', '_')}.json"
         runs = 3 if kind == "cpu" else 2
+        # BENCH_PARTS (e.g. "lengths,sweep") runs only those parts and keeps the rest of this
+        # machine's results file: a run cut short by a device's time limit is finished by a second one.
+        parts = set(os.environ.get("BENCH_PARTS", "reference,batches,stages,lengths,sweep").split(","))
+        if parts != {"reference", "batches", "stages", "lengths", "sweep"} and (RESULTS / name).exists():
+            old = json.loads((RESULTS / name).read_text())
+            res = {**old, "machine": res["machine"], "command": res["command"], "scenario": res["scenario"]}
+            t_all -= old.get("bench_wall_s", 0.0)
 
         def save():   # after every step, so a run cut short keeps what it measured
             res["bench_wall_s"] = time.perf_counter() - t_all
             (RESULTS / name).write_text(json.dumps(res, indent=1) + "\n")
 
-        print("reference engine ...", flush=True)
-        res["reference"] = reference(z["ref_rollouts"], z["duration_s"])
-        print(f"  {res['reference']['flight_s_per_s']:.2f} flight-s/s", flush=True)
-        res["batches"] = []
-        for b in z["batches"]:
-            print(f"closed loop batch {b} x {z['duration_s']} s ...", flush=True)
-            res["batches"].append(closed_loop(b, z["duration_s"], runs))
-            print(f"  {res['batches'][-1]['flight_s_per_s']:.1f} flight-s/s", flush=True)
+        if "reference" in parts:
+            print("reference engine ...", flush=True)
+            res["reference"] = reference(z["ref_rollouts"], z["duration_s"])
+            print(f"  {res['reference']['flight_s_per_s']:.2f} flight-s/s", flush=True)
+        if "batches" in parts:
+            res["batches"] = []
+            for b in z["batches"]:
+                print(f"closed loop batch {b} x {z['duration_s']} s ...", flush=True)
+                res["batches"].append(closed_loop(b, z["duration_s"], runs))
+                print(f"  {res['batches'][-1]['flight_s_per_s']:.1f} flight-s/s", flush=True)
+                save()
+        if "stages" in parts:
+            print("stages ...", flush=True)
+            res["stages"] = stages(z["stage_batch"])
+            res["peaks"] = peaks()
+            if kind == "gpu":
+                dev = jax.devices()[0]
+                stats = dev.memory_stats() or {}
+                res["memory"] = {"bytes_limit": stats.get("bytes_limit"), "peak_bytes_in_use": stats.get("peak_bytes_in_use")}
             save()
-        print("stages ...", flush=True)
-        res["stages"] = stages(z["stage_batch"])
-        res["peaks"] = peaks()
-        if kind == "gpu":
-            dev = jax.devices()[0]
-            stats = dev.memory_stats() or {}
-            res["memory"] = {"bytes_limit": stats.get("bytes_limit"), "peak_bytes_in_use": stats.get("peak_bytes_in_use")}
-        save()
-        res["lengths"] = []
-        for L in z["lengths"]:
-            if L == z["duration_s"]:
-                res["lengths"].append(res["batches"][0])
-                continue
-            print(f"closed loop batch {z['batches'][0]} x {L} s ...", flush=True)
-            res["lengths"].append(closed_loop(z["batches"][0], L, runs))
+        if "lengths" in parts:
+            res["lengths"] = []
+            for L in z["lengths"]:
+                if L == z["duration_s"]:
+                    res["lengths"].append(res["batches"][0])
+                    continue
+                print(f"closed loop batch {z['batches'][0]} x {L} s ...", flush=True)
+                res["lengths"].append(closed_loop(z["batches"][0], L, runs))
+                save()
+        if "sweep" in parts:
+            print("the same batch through harness sweep ...", flush=True)
+            res["sweep_progress"] = sweep_progress(z["batches"][0], z["duration_s"])
             save()
-        print("the same batch through harness sweep ...", flush=True)
-        res["sweep_progress"] = sweep_progress(z["batches"][0], z["duration_s"])
-        save()
         print(f"results: {RESULTS / name} ({res['bench_wall_s']:.0f} s)")
     render_markdown()
     print(f"written: {MD}")

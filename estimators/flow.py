@@ -1,5 +1,6 @@
 """Optical flow as the seed computes it: region flow, Liang-Barsky filter,
-average, quality.  Pure JAX on two grey frames (H, W) in DN.
+average, quality.  Pure JAX on two grey frames (H, W) in DN (float32, or
+uint8 as an 8-bit ADC gives them).
 
 Region flow: the image is cut into a grid of square regions (default 30 px);
 each gets one flow vector d (px per frame, image axes: +u right along columns,
@@ -93,6 +94,7 @@ def _region_windows(img_padded, pad: int, centres, region: int, d):
     lim = jnp.asarray([Wp - region - 1, Hp - region - 1], jnp.int32)
     start = jnp.clip(i0.astype(jnp.int32) + pad, 0, lim)
     win = jax.vmap(lambda st: jax.lax.dynamic_slice(img_padded, (st[1], st[0]), (region + 1, region + 1)))(start)
+    win = win.astype(jnp.float32)     # frames may be uint8: only the windows are widened
     fx, fy = f[:, 0, None, None], f[:, 1, None, None]
     J = ((1 - fx) * (1 - fy) * win[:, :-1, :-1] + fx * (1 - fy) * win[:, :-1, 1:]
          + (1 - fx) * fy * win[:, 1:, :-1] + fx * fy * win[:, 1:, 1:])
@@ -133,7 +135,10 @@ def _down2(img):
 
 
 def lucas_kanade(prev, cur, centres, region: int, iters: int, levels: int):
-    """Region flow (n, 2) px/frame and the finest level's min eigenvalue per px (n,)."""
+    """Region flow (n, 2) px/frame and the finest level's min eigenvalue per px (n,).
+    prev, cur: (H, W) DN, float32 or uint8."""
+    if levels > 1:
+        prev, cur = prev.astype(jnp.float32), cur.astype(jnp.float32)
     pyr = [(prev, cur)]
     for _ in range(levels - 1):
         pyr.append((_down2(pyr[-1][0]), _down2(pyr[-1][1])))
@@ -151,6 +156,7 @@ def lucas_kanade(prev, cur, centres, region: int, iters: int, levels: int):
 
 def sad_match(prev, cur, centres, region: int, search: int):
     """PX4Flow-style block matching: (n, 2) flow and the min eigenvalue (n,)."""
+    prev, cur = prev.astype(jnp.float32), cur.astype(jnp.float32)
     block = max(4, region - 2 * search)
     ox, oy = _patch_offsets(block)
     X = centres[:, 0:1] + ox[None]

@@ -1,9 +1,10 @@
 """The downward camera: a global-shutter render of the textured floor, in JAX.
 
 Each pixel's ray is intersected with the floor plane z = 0 and with the box
-tops (exact for a flat floor at any tilt; box sides are not drawn), and the
-floor texture is sampled trilinearly from its mip atlas at the level that
-matches the pixel's footprint, so a change of height does not alias.
+tops through the plane's homography (exact for a flat floor at any tilt; box
+sides are not drawn), and the floor texture is sampled trilinearly from its
+mip atlas at the level that matches the footprint on that plane (one level
+per frame and plane), so a change of height does not alias.
 
 Frames: the camera looks along body -z; image x (u, columns) runs along body
 +x, image y (v, rows) along body -y.  Pixel (col, row) has its centre at
@@ -44,22 +45,40 @@ class CameraParams:
     blobs: jnp.ndarray           # (n_blob, 6) x0, y0 m, vx, vy m/s, radius m, darkness 0..1
 
 
-def pixel_rays_cam(width: int, height: int, f_px):
-    """(H, W, 3) ray directions in the camera frame (z along the optical axis)."""
-    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
-    xs = (jnp.arange(width, dtype=jnp.float32) - cx) / f_px
-    ys = (jnp.arange(height, dtype=jnp.float32) - cy) / f_px
-    X, Y = jnp.meshgrid(xs, ys, indexing="xy")
-    return jnp.stack([X, Y, jnp.ones_like(X)], -1)
+def frame_lod(height_m, down, f_px, texel_m):
+    """Level of detail of one frame on one plane: log2 of the pixel footprint
+    (m) over the texel, at least 0.  height_m: the camera's height above the
+    plane; down: the optical axis' downward component (cos of the tilt).  The
+    footprint along the optical axis is height / (f cos^2 tilt); over a
+    near-nadir image it varies by a few percent (tests/test_camera.py measures
+    the grey-level error this makes against a per-pixel level).  jnp or numpy
+    scalars (the reference engine uses it too)."""
+    xp = jnp if isinstance(height_m, jnp.ndarray) else np
+    footprint = height_m / (f_px * xp.maximum(down, 1e-6) ** 2)
+    return xp.log2(xp.maximum(footprint / texel_m, 1.0))
 
 
-def cam_to_body(d_cam):
-    """Camera frame -> body FLU: x_cam = +x_body, y_cam = -y_body, z_cam = -z_body."""
-    return d_cam * jnp.asarray([1.0, -1.0, -1.0], d_cam.dtype)
+def quad_bank(bank_flat):
+    """The texture bank in its sampling form: for every texel of every level
+    of every atlas, itself and its +x, +y and +x+y neighbours (wrapped
+    within the level), (n_tex * atlas_len, 4) float32, so one bilinear tap is
+    one gather of four values.  bank_flat: (n_tex * atlas_len,), as
+    params.texture_bank makes it.  The engine converts once per run."""
+    offsets, sizes = textures.atlas_layout()
+    atlas_len = int(offsets[-1]) + int(sizes[-1]) ** 2
+    banks = jnp.reshape(bank_flat, (-1, atlas_len))
+    out = []
+    for off, n in zip(offsets.tolist(), sizes.tolist()):
+        lvl = banks[:, off:off + n * n].reshape(-1, n, n)
+        right = jnp.roll(lvl, -1, axis=2)
+        out.append(jnp.stack([lvl, right, jnp.roll(lvl, -1, axis=1), jnp.roll(right, -1, axis=1)], -1).reshape(-1, n * n, 4))
+    return jnp.concatenate(out, 1).reshape(-1, 4)
 
 
-def _sample(bank_flat, base, p_xy, lod, texel_m):
-    """Trilinear sample of the atlas at floor points p_xy (..., 2) m, level lod (...)."""
+def _sample(bank4, base, p_xy, lod, texel_m):
+    """Trilinear sample of the atlas at floor points p_xy (..., 2) m between
+    the two mip levels around lod: a scalar (one level per frame and plane)
+    or per point (...).  bank4: :func:`quad_bank`'s form."""
     offsets, sizes = textures.atlas_layout()
     offsets, sizes = jnp.asarray(offsets), jnp.asarray(sizes)
     l0 = jnp.clip(jnp.floor(lod), 0, textures.N_LEVELS - 1).astype(jnp.int32)
@@ -68,50 +87,128 @@ def _sample(bank_flat, base, p_xy, lod, texel_m):
 
     def bilinear(l):
         size = sizes[l]
-        scale = texel_m * (2.0 ** l.astype(jnp.float32))
-        s = p_xy / scale[..., None] - 0.5
-        i0 = jnp.floor(s)
-        f = s - i0
-        i0 = i0.astype(jnp.int32)
-        def at(dx, dy):
-            # sizes are powers of two: & (size - 1) is the mod (also for
-            # negative indices, two's complement), without a division
-            ix = jnp.bitwise_and(i0[..., 0] + dx, size - 1)
-            iy = jnp.bitwise_and(i0[..., 1] + dy, size - 1)
-            return bank_flat[base + offsets[l] + iy * size + ix]
-        fx, fy = f[..., 0], f[..., 1]
-        return ((1 - fx) * (1 - fy) * at(0, 0) + fx * (1 - fy) * at(1, 0)
-                + (1 - fx) * fy * at(0, 1) + fx * fy * at(1, 1))
+        inv = 1.0 / (texel_m * (2.0 ** l.astype(jnp.float32)))
+        sx = p_xy[..., 0] * inv - 0.5
+        sy = p_xy[..., 1] * inv - 0.5
+        ix0, iy0 = jnp.floor(sx), jnp.floor(sy)
+        fx, fy = sx - ix0, sy - iy0
+        # sizes are powers of two: & (size - 1) is the mod (also for negative
+        # indices, two's complement), without a division
+        ix = jnp.bitwise_and(ix0.astype(jnp.int32), size - 1)
+        iy = jnp.bitwise_and(iy0.astype(jnp.int32), size - 1)
+        q = bank4[base + offsets[l] + iy * size + ix]                 # (..., 4): the texel and its +x, +y, +xy
+        top = q[..., 0] + fx * (q[..., 1] - q[..., 0])
+        bot = q[..., 2] + fx * (q[..., 3] - q[..., 2])
+        return top + fy * (bot - top)
 
     return (1 - w1) * bilinear(l0) + w1 * bilinear(l1)
 
 
-def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tuple[int, int]):
+_ROT = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def threefry2x32(k0, k1, x0, x1):
+    """Threefry-2x32 with 20 rounds (Salmon et al., "Parallel random numbers:
+    as easy as 1, 2, 3", SC 2011), the generator jax.random's default keys
+    use, written out round by round: uint32 key words k0, k1 () and counter
+    words x0, x1 (...) -> two uint32 words (...).  Bit for bit
+    ``jax.extend.random.threefry_2x32`` (tests/test_camera.py checks it);
+    JAX's own CPU lowering runs the rounds as a rolled loop, which costs
+    about as much as the rest of the frame, this one is straight-line code
+    on every backend."""
+    u = lambda c: jnp.uint32(c)
+    ks = (k0, k1, k0 ^ k1 ^ u(0x1BD11BDA))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        for r in _ROT[i % 2]:
+            x0 = x0 + x1
+            x1 = (x1 << u(r)) | (x1 >> u(32 - r))
+            x1 = x0 ^ x1
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + u(i + 1)
+    return x0, x1
+
+
+def pixel_normals(key, shape: tuple[int, int]):
+    """(H, W) independent standard normals for one frame from a (typed,
+    threefry) key: the frame's pixels are the counters of
+    :func:`threefry2x32` (two pixels per evaluation), each 32-bit word mapped
+    to a normal by :func:`normal_from_bits`.  tests/test_camera.py checks the mean, the
+    variance, the tails and the independence of neighbouring pixels."""
+    kd = jax.random.key_data(key)
+    n = shape[0] * shape[1]
+    half = (n + 1) // 2
+    c = jnp.arange(half, dtype=jnp.uint32)
+    y0, y1 = threefry2x32(kd[0], kd[1], c, c + jnp.uint32(half))
+    return normal_from_bits(jnp.concatenate([y0, y1])[:n]).reshape(shape)
+
+
+def normal_from_bits(bits):
+    """Standard normals from uint32 words (...): the top 24 bits as x on the
+    open interval (-1, 1), symmetric, x = (k - 2^23 + 1/2) 2^-23 for k in
+    0 .. 2^24 - 1 (every value exact in float32, so x never reaches +-1 and
+    the normal is finite: |z| <= 5.46, which a true normal exceeds with
+    probability 5e-8), then z = sqrt(2) erfinv(x)."""
+    k = (bits >> jnp.uint32(8)).astype(jnp.int32) - jnp.int32(1 << 23)
+    x = (k.astype(jnp.float32) + 0.5) * (1.0 / 8388608.0)
+    return np.float32(np.sqrt(2.0)) * jax.lax.erf_inv(x)
+
+
+def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tuple[int, int], normals=None):
     """One frame (H, W) float32 DN.  qpos (7,) free joint; bank_flat
-    (n_tex * atlas_len,) all textures' atlases; shape (H, W) static."""
+    (n_tex * atlas_len,) all textures' atlases, or their :func:`quad_bank`
+    form (n_tex * atlas_len, 4), which a caller rendering many frames makes
+    once; shape (H, W) static; normals: the frame's ``pixel_normals(key,
+    shape)`` where the caller has drawn them already (the same numbers).
+
+    A plane z = z_p under a pinhole camera maps to the image by a homography,
+    so a pixel's floor point is affine in the pixel before one division: with
+    the pixel's world ray d = M (col, row, 1) (M = R B K^-1: intrinsics,
+    camera -> body, body -> world), the point on the plane is c_xy + (c_z -
+    z_p) d_xy / (-d_z).  The slope d_xy / (-d_z) is shared by the floor and
+    every box top; each plane has one level of detail per frame
+    (:func:`frame_lod`)."""
     height, width = shape
+    bank4 = quad_bank(bank_flat) if bank_flat.ndim == 1 else bank_flat
     R = frames.quat_wxyz_to_rotmat(qpos[3:7])
     c_w = qpos[:3] + R @ cp.pos_b_m
-    d_c = pixel_rays_cam(width, height, cp.f_px)
-    d_w = cam_to_body(d_c) @ R.T                         # (H, W, 3)
-    down = -d_w[..., 2]
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    Kinv = jnp.stack([jnp.stack([1.0 / cp.f_px, 0.0, -cx / cp.f_px]),
+                      jnp.stack([0.0, 1.0 / cp.f_px, -cy / cp.f_px]),
+                      jnp.asarray([0.0, 0.0, 1.0], jnp.float32)])
+    M = (R * jnp.asarray([1.0, -1.0, -1.0], jnp.float32)) @ Kinv      # pixel (col, row, 1) -> world ray
+    u = jnp.arange(width, dtype=jnp.float32)[None, :]
+    v = jnp.arange(height, dtype=jnp.float32)[:, None]
+    ray = lambda i: M[i, 0] * u + (M[i, 1] * v + M[i, 2])            # (H, W), separable in u and v
+    down = -ray(2)
     ok = down > 1e-6
-    safe = jnp.where(ok, down, 1.0)
-    t = jnp.where(ok, c_w[2] / safe, jnp.inf)            # floor z = 0
-    if boxes.top_z_m.shape[0]:
-        tb = (c_w[2] - boxes.top_z_m) / safe[..., None]  # (H, W, n)
-        hit = c_w[None, None, None, :2] + tb[..., None] * d_w[..., None, :2]
-        inside = jnp.all(jnp.abs(hit - boxes.center_xy_m) <= boxes.half_xy_m, -1)
-        inside = inside & ok[..., None] & (c_w[2] > boxes.top_z_m) & (tb > 0)
-        t = jnp.minimum(t, jnp.where(inside, tb, jnp.inf).min(-1))
-    visible = jnp.isfinite(t) & (t > 0)
-    t = jnp.where(visible, t, 0.0)
-    p = c_w[:2] + t[..., None] * d_w[..., :2]
-    norm = jnp.linalg.norm(d_w, axis=-1)
-    footprint = t * norm * norm / (cp.f_px * jnp.linalg.norm(d_c, axis=-1) * safe)
-    lod = jnp.log2(jnp.maximum(footprint / cp.texel_m, 1.0))
+    inv_down = 1.0 / jnp.where(ok, down, 1.0)
+    slope = jnp.stack([ray(0) * inv_down, ray(1) * inv_down], -1)     # (H, W, 2) m per m of height
+    axis_down = -M[2, 2] - M[2, 0] * cx - M[2, 1] * cy                  # the optical axis' down component
     atlas_len = int(textures.atlas_layout()[0][-1]) + 1
-    grey = _sample(bank_flat, cp.tex_id * atlas_len, p, lod, cp.texel_m)
+    base = cp.tex_id * atlas_len
+    h_floor = c_w[2]
+    visible = ok & (h_floor > 0)
+    p = c_w[:2] + h_floor * slope
+    lod = frame_lod(h_floor, axis_down, cp.f_px, cp.texel_m)
+    if boxes.top_z_m.shape[0]:
+        # the highest box top under the pixel's ray, above the floor and below the camera
+        best_z = jnp.zeros(down.shape, jnp.float32)
+        on_box = jnp.zeros(down.shape, bool)
+        box_lod = jnp.full(down.shape, lod)
+        for j in range(boxes.top_z_m.shape[0]):
+            hj = c_w[2] - boxes.top_z_m[j]
+            hit = c_w[:2] + hj * slope
+            inside = jnp.all(jnp.abs(hit - boxes.center_xy_m[j]) <= boxes.half_xy_m[j], -1)
+            inside = inside & ok & (hj > 0) & (boxes.top_z_m[j] > best_z)
+            best_z = jnp.where(inside, boxes.top_z_m[j], best_z)
+            on_box = on_box | inside
+            p = jnp.where(inside[..., None], hit, p)
+            box_lod = jnp.where(inside, frame_lod(hj, axis_down, cp.f_px, cp.texel_m), box_lod)
+        visible = visible | on_box
+        grey = _sample(bank4, base, p, box_lod, cp.texel_m)
+    else:
+        grey = _sample(bank4, base, p, lod, cp.texel_m)
     grey = jnp.where(visible, grey, 0.0)
     # moving blobs darken the floor under them
     if cp.blobs.shape[0]:
@@ -120,9 +217,12 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
         grey = grey * jnp.prod(1.0 - cp.blobs[:, 5] * jnp.exp(-0.5 * r2), -1)
     illum = 1.0 + cp.flicker_amp * jnp.sin(2 * jnp.pi * cp.flicker_hz * t_s)
     electrons = grey * illum * cp.exposure * cp.full_well_e * (1.0 - cp.blackout)
-    k1, k2 = jax.random.split(key)
-    noisy = electrons + jnp.sqrt(jnp.maximum(electrons, 0.0)) * jax.random.normal(k1, electrons.shape) \
-        + cp.read_noise_e * jax.random.normal(k2, electrons.shape)
+    # Shot noise (Gaussian, variance = electrons) plus read noise (variance
+    # read_noise_e^2): independent Gaussians, so their sum is one Gaussian of
+    # the summed variance, drawn with one normal per pixel.
+    sigma_e = jnp.sqrt(jnp.maximum(electrons, 0.0) + cp.read_noise_e * cp.read_noise_e)
+    z = pixel_normals(key, electrons.shape) if normals is None else normals
+    noisy = electrons + sigma_e * z
     dn = jnp.clip(noisy / cp.full_well_e, 0.0, 1.0) * 255.0
     return jnp.where(cp.adc_levels > 0, jnp.round(dn * (cp.adc_levels / 255.0)) * (255.0 / jnp.maximum(cp.adc_levels, 1.0)), dn)
 

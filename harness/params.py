@@ -30,7 +30,7 @@ def static_of(sc: Scenario) -> sim.Static:
         every_oracle=hz // sc.oracle.rate_hz, every_att=hz // sc.control.attitude_hz,
         every_pos=hz // sc.control.position_hz, every_trace=hz // sc.output.trace_hz,
         every_cam=hz // sc.camera.rate_hz, every_baro=hz // sc.baro.rate_hz, cam_shape=image_shape(sc),
-        camera=VARIANTS[sc.estimator.variant].horizontal != "oracle")
+        camera=VARIANTS[sc.estimator.variant].horizontal != "oracle", frame_u8=sc.camera.adc_bits == 8)
 
 
 def rest_height_m(geo: vehicle.Geometry, mass_kg: float) -> float:

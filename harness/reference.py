@@ -208,9 +208,9 @@ class ReferenceEngine:
         cp = p.camera
         f_px, texel = float(cp.f_px), float(cp.texel_m)
         Hm = camera.homography_floor_to_image(qpos, cp.pos_b_m, f_px, W, H)
-        # Nadir footprint (m per pixel) -> level of detail, as camera.render does per pixel.
-        cam_z = camera.camera_pose_world(qpos, cp.pos_b_m)[1][2]
-        lod = np.log2(max(cam_z / f_px / texel, 1.0))
+        # One level of detail per frame, from the optical axis' footprint, as camera.render does.
+        R, c_w = camera.camera_pose_world(qpos, cp.pos_b_m)
+        lod = float(camera.frame_lod(np.float64(c_w[2]), R[2, 2], f_px, texel))   # axis = body -z: down = R[2, 2]
         l0 = int(min(np.floor(lod), textures.N_LEVELS - 1))
         l1 = min(l0 + 1, textures.N_LEVELS - 1)
         w1 = float(np.clip(lod - l0, 0.0, 1.0))
@@ -225,8 +225,8 @@ class ReferenceEngine:
         illum = 1.0 + float(cp.flicker_amp) * np.sin(2 * np.pi * float(cp.flicker_hz) * t_s)
         fw = float(cp.full_well_e)
         e = grey.astype(np.float64) * illum * float(cp.exposure) * fw * (1.0 - float(cp.blackout))
-        noisy = e + np.sqrt(np.maximum(e, 0.0)) * rng.standard_normal(e.shape) \
-            + float(cp.read_noise_e) * rng.standard_normal(e.shape)
+        # shot plus read noise: one Gaussian of the summed variance, as camera.render draws it
+        noisy = e + np.sqrt(np.maximum(e, 0.0) + float(cp.read_noise_e) ** 2) * rng.standard_normal(e.shape)
         dn = np.clip(noisy / fw, 0.0, 1.0) * 255.0
         adc = float(cp.adc_levels)
         if adc > 0:

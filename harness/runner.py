@@ -369,7 +369,7 @@ def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[
     d, valid = est_flow.region_flow(prev, cur, pi.flow)
     vec, kept = est_flow.lb_filter(d, valid, pi.flow)
     h, w = st.cam_shape
-    return {"frame_prev": np.asarray(prev), "frame_cur": np.asarray(cur), "flow_vec": np.asarray(d),
+    return {"frame_prev": np.asarray(prev, np.float32), "frame_cur": np.asarray(cur, np.float32), "flow_vec": np.asarray(d),
             "flow_valid": np.asarray(valid), "flow_kept": np.asarray(kept),
             "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
 

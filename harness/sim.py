@@ -43,6 +43,7 @@ class Static:
     every_baro: int
     cam_shape: tuple[int, int]   # (H, W) binned image
     camera: bool                 # render and compute flow (the flow variants)
+    frame_u8: bool = False       # frames carried as uint8 (an 8-bit ADC's whole DN: exact), else float32 DN
 
     @property
     def dt_s(self) -> float:
@@ -152,6 +153,16 @@ def _keys(p: "Params"):
 class Engine:
     """The MJX closed loop for one static configuration."""
 
+    noise_ahead: bool | None = None   # draw frame noise a period ahead: None = on the CPU only (see run)
+    # Carry frames as uint8 where exact (Static.frame_u8): None = on a GPU only, where the flow's
+    # window reads are memory-bound; on the CPU the uint8 windows' conversions made the loop slower
+    # (measured 7.0 against 13.3 flight-s/s at batch 32).  The same numbers either way.
+    frames_u8: bool | None = None
+
+    def carries_u8(self) -> bool:
+        auto = jax.default_backend() != "cpu"
+        return self.static.frame_u8 and (auto if self.frames_u8 is None else self.frames_u8)
+
     def __init__(self, static: Static):
         self.static = static
         self.mj = vehicle.load_mjmodel(static.physics_hz)
@@ -205,20 +216,31 @@ class Engine:
             rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
         )
 
-    def frame(self, s: SimState, frame_idx, p: Params, bank):
-        """Camera frame number frame_idx (rendered at the end of its period), (H, W) DN."""
+    def frame_key(self, frame_idx, p: Params):
+        """The pixel noise key of camera frame number frame_idx."""
+        return jax.random.fold_in(p.keys[STREAMS.index("camera")], frame_idx)
+
+    def frame_normals(self, frame_idx, p: Params):
+        """Camera frame number frame_idx's pixel noise, (H, W) standard normals."""
+        return camera.pixel_normals(self.frame_key(frame_idx, p), self.static.cam_shape)
+
+    def frame(self, s: SimState, frame_idx, p: Params, bank, normals=None):
+        """Camera frame number frame_idx (rendered at the end of its period), (H, W) DN,
+        uint8 where :meth:`carries_u8` (a quarter of the bytes for the flow to read), else
+        float32; normals: its :meth:`frame_normals` where drawn already."""
         st = self.static
         t = (frame_idx + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
-        key = jax.random.fold_in(p.keys[STREAMS.index("camera")], frame_idx)
-        return camera.render(s.data.qpos, t, key, p.camera, bank, p.boxes, st.cam_shape)
+        img = camera.render(s.data.qpos, t, self.frame_key(frame_idx, p), p.camera, bank, p.boxes, st.cam_shape,
+                            normals)
+        return _dn_u8(img) if self.carries_u8() else img
 
-    def camera_update(self, s: SimState, prev, frame_idx, p: Params, bank):
+    def camera_update(self, s: SimState, prev, frame_idx, p: Params, bank, normals=None):
         """Render frame number frame_idx, run the flow sensor against the previous frame and
         hand its output to the estimator.  Returns (state, frame, the flow sensor's
         internals: region_d_px (n, 2) and region_valid (n,) before the Liang-Barsky
         filter, region_vec_px (n, 2) and region_kept (n,) after it, lb_box_px (4,),
         frame_flow_px (2,) and frame_quality (), as the flight log records them)."""
-        cur = self.frame(s, frame_idx, p, bank)
+        cur = self.frame(s, frame_idx, p, bank, normals)
         d, valid = est_flow.region_flow(prev, cur, p.flow)
         flow_px, quality, _, vec, kept = est_flow.sensor_output(d, valid, p.flow)
         details = {"region_d_px": d, "region_valid": valid, "region_vec_px": vec, "region_kept": kept,
@@ -239,7 +261,7 @@ class Engine:
         new = s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality, n_frames=s.n_frames + 1.0,
                         n_camera_on=s.n_camera_on + on.astype(jnp.float32), rp_last_frame_rad=rp,
                         dframe_rp=metrics.welford_add(s.dframe_rp, rp - s.rp_last_frame_rad, in_hold))
-        return tree_where(s.status.failed, s, new)
+        return _freeze(s.status.failed, s, new)
 
     def step(self, s: SimState, k, p: Params) -> SimState:
         """One physics tick of one rollout; k is the (unbatched) tick index."""
@@ -363,11 +385,10 @@ class Engine:
             alt_est_err=e.h_m - h_true, att_err=jnp.sum((e.rpy_rad[:2] - rpy[:2]) ** 2), yaw_err=yaw_err)
 
         new = mid.replace(data=d_new, held=mid.held.replace(accel_w=accel_w), status=status, metrics=mets)
-        # A failed rollout is frozen where it failed (its metrics stop too);
-        # a step that produced non-finite numbers is not taken at all, so the
-        # frozen state stays finite.
-        frozen = tree_where(s.status.failed | ~finite, s, new)
-        return frozen.replace(status=tree_where(s.status.failed, s.status, status))
+        # A failed rollout's body is frozen where it failed and so are its
+        # counts (its metrics stop too: `on` above); a step that produced
+        # non-finite numbers is not taken at all, so the frozen state stays finite.
+        return _freeze(s.status.failed | ~finite, s, new).replace(status=tree_where(s.status.failed, s.status, status))
 
     # ------------------------------------------------------------ the batch
     @functools.partial(jax.jit, static_argnums=(0,))
@@ -388,8 +409,19 @@ class Engine:
         take-off, frame -1}."""
         st = self.static
         state = jax.vmap(self.init)(params)
+        bank = camera.quad_bank(bank) if st.camera else bank   # once per run, not per frame
         vstep = jax.vmap(self.step_measured, in_axes=(0, None, 0))
-        vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None))
+        vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None, 0))
+        # On the CPU each frame's pixel noise is drawn one period ahead and
+        # carried: drawn inside the render, XLA fuses the generator into the
+        # texture gather's loop, which its CPU backend runs one pixel at a time
+        # (not vectorised), and the noise costs as much as the rest of the frame.
+        # On a GPU it stays fused and is never written to memory.  The same
+        # numbers either way (tests/test_closed_loop.py).
+        ahead = st.camera and (jax.default_backend() == "cpu" if self.noise_ahead is None else self.noise_ahead)
+        vnoise = jax.vmap(self.frame_normals, in_axes=(None, 0))
+        B = state.n_sonar.shape[0]
+        z0 = vnoise(jnp.int32(0), params) if ahead else jnp.zeros((B, 0), jnp.float32)
         idx = jnp.asarray(trace_idx, jnp.int32)
         traced = idx.shape[0] > 0
         ridx = jnp.zeros(0, jnp.int32) if record_idx is None else jnp.asarray(record_idx, jnp.int32)
@@ -405,16 +437,18 @@ class Engine:
             return s, (pick({"meas": meas, "failed": s.status.failed}) if rec else None)
 
         def period(carry, frame_idx):  # one camera period of ticks, then the frame
-            s, fr = carry
+            s, fr, z = carry
             s, ticks = jax.lax.scan(tick, s, frame_idx * st.every_cam + jnp.arange(st.every_cam))
             out = None
             if st.camera:
-                s, fr, det = vcam(s, fr, frame_idx, params, bank)
+                s, fr, det = vcam(s, fr, frame_idx, params, bank, z if ahead else None)
+                if ahead:
+                    z = vnoise(frame_idx + 1, params)
             if rec:
                 t = (frame_idx + 1).astype(jnp.float32) * (st.every_cam * st.dt_s)
                 frame = {**_trace(s, ridx, t), **(pick(det) if st.camera else {})}
                 out = {"tick": ticks, "frame": frame, "image": _dn_u8(fr[ridx]) if st.camera else None}
-            return (s, fr), out
+            return (s, fr, z), out
 
         frames_per_trace = st.every_trace // st.every_cam
         n_frames, rem_ticks = divmod(st.n_steps, st.every_cam)
@@ -425,7 +459,7 @@ class Engine:
             t = (kt + 1).astype(jnp.float32) * (st.every_trace * st.dt_s)
             return carry, ((_trace(carry[0], idx, t) if traced else None), per)
 
-        carry, (traces, per) = jax.lax.scan(outer, (state, frame0), jnp.arange(n_outer))
+        carry, (traces, per) = jax.lax.scan(outer, (state, frame0, z0), jnp.arange(n_outer))
         parts = [jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), per)] if rec else []
         if rem_frames:
             carry, per2 = jax.lax.scan(period, carry, n_outer * frames_per_trace + jnp.arange(rem_frames))
@@ -447,8 +481,32 @@ class Engine:
         return state, traces, {"init": init, "tick": ticks, "frame": per["frame"], "image": image}
 
 
+# MJX's integrated state (everything else in mjx.Data is recomputed from it by
+# the next step).
+_MJX_STATE = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state")
+
+
+def _freeze(cond, old: SimState, new: SimState) -> SimState:
+    """new, with what a failed rollout must keep from old where cond (one
+    rollout, () bool): the body's integrated state and every count that a
+    result row reads.  The rest of the state (estimator, controller, held
+    samples, wind) runs on from the frozen body: it is finite, no row reads
+    it, and selecting only these leaves instead of the whole state every tick
+    is the cheaper frozen-rollout path (BENCHMARKS.md).  Under vmap each
+    rollout's select is its own, so nothing of one rollout reaches another
+    (tests/test_closed_loop.py injects a NaN in one rollout)."""
+    w = lambda a, b: tree_where(cond, a, b)
+    data = new.data.replace(**{f: w(getattr(old.data, f), getattr(new.data, f)) for f in _MJX_STATE
+                               if hasattr(new.data, f)})   # (the reference engine's Body has qpos, qvel, act)
+    est = new.est.replace(altitude=new.est.altitude.replace(
+        n_rejected_total=w(old.est.altitude.n_rejected_total, new.est.altitude.n_rejected_total)))
+    keep = ("metrics", "n_sonar_valid", "n_sonar", "flow_quality_sum", "n_frames", "n_camera_on",
+            "rp_last_frame_rad", "dframe_rp")
+    return new.replace(data=data, est=est, **{f: w(getattr(old, f), getattr(new, f)) for f in keep})
+
+
 def _dn_u8(frames):
-    """Frames in DN (float) as uint8: the ADC's output is whole DN in 0..255."""
+    """Frames in DN as uint8: an 8-bit ADC's output is whole DN in 0..255 (exact)."""
     return jnp.clip(jnp.round(frames), 0, 255).astype(jnp.uint8)
 
 

@@ -162,3 +162,78 @@ def test_texture_atlases_are_cached_by_content(tmp_path, monkeypatch):
     cv2.imwrite(str(img), rng.integers(0, 255, (64, 64), dtype=np.uint8))
     b = params._atlas_cached((str(img), 1.0, 1.0, 0.125, 0.1, 0))
     assert not np.array_equal(a, b)
+
+
+def test_threefry_is_jax_threefry_bit_for_bit():
+    from jax.extend import random as jxr
+    for seed in (0, 7, 2 ** 31 + 5):
+        kd = jax.random.key_data(jax.random.key(seed))
+        c = jnp.arange(2 * 5000, dtype=jnp.uint32) * jnp.uint32(2654435761)   # arbitrary counters
+        ref = np.asarray(jxr.threefry_2x32(kd, c))
+        y0, y1 = camera.threefry2x32(kd[0], kd[1], c[:5000], c[5000:])
+        np.testing.assert_array_equal(np.concatenate([np.asarray(y0), np.asarray(y1)]), ref)
+
+
+def test_pixel_noise_is_standard_normal_and_independent():
+    from scipy import stats
+    z = np.stack([np.asarray(camera.pixel_normals(jax.random.key(k), (H, W))) for k in range(20)])  # 451,200 draws
+    n = z.size
+    assert abs(z.mean()) < 4 / math.sqrt(n)
+    assert z.var() == pytest.approx(1.0, abs=4 * math.sqrt(2 / n))
+    # the tails: the fraction beyond 3 sigma against the normal's, within 4 binomial sigmas
+    p3 = 2 * stats.norm.sf(3.0)
+    assert abs(np.mean(np.abs(z) > 3.0) - p3) < 4 * math.sqrt(p3 / n)
+    assert stats.kstest(z.ravel()[::7], "norm").pvalue > 1e-3
+    # neighbours along rows and columns, and the two halves of a threefry pair (pixel i and i + n/2)
+    flat = z.reshape(20, -1)
+    for a, b in ((z[:, :, :-1], z[:, :, 1:]), (z[:, :-1, :], z[:, 1:, :]),
+                 (flat[:, : flat.shape[1] // 2], flat[:, flat.shape[1] // 2:]), (z[:-1], z[1:])):
+        r = np.corrcoef(a.ravel(), b.ravel())[0, 1]
+        assert abs(r) < 4 / math.sqrt(a.size), r
+    # the extreme words map to finite normals, symmetric, beyond 5 sigma (24 bits: a
+    # float32 uniform on (0, 1) from 24 bits reaches 1.0 and gives erfinv(1) = inf)
+    ext = np.asarray(camera.normal_from_bits(jnp.asarray([0, 255, 2 ** 32 - 256, 2 ** 32 - 1], jnp.uint32)))
+    assert np.all(np.isfinite(ext)) and ext[0] == -ext[-1] and 5.0 < ext[-1] < 5.6 and ext[0] == ext[1]
+    # a broken generator fails: the same key twice is perfectly correlated
+    assert np.corrcoef(z[0].ravel(), np.asarray(camera.pixel_normals(jax.random.key(0), (H, W))).ravel())[0, 1] > 0.999
+
+
+def _per_pixel_lod_render(tile, qp):
+    """The renderer as it was before one level per frame: the level of detail
+    from each pixel's own footprint (t |d|^2 / (f |d_cam| down))."""
+    bank4 = camera.quad_bank(jnp.asarray(textures.atlas(tile)))
+    cp = cam()
+    R = np.asarray(frames.quat_wxyz_to_rotmat(jnp.asarray(qp[3:7])), np.float64)
+    c = qp[:3] + R @ CAM_B
+    u, v = np.meshgrid(np.arange(W), np.arange(H), indexing="xy")
+    d_c = np.stack([(u - (W - 1) / 2) / F, (v - (H - 1) / 2) / F, np.ones_like(u, float)], -1)
+    d_w = (d_c * [1.0, -1.0, -1.0]) @ R.T
+    down = -d_w[..., 2]
+    t = c[2] / down
+    p = c[:2] + t[..., None] * d_w[..., :2]
+    norm = np.linalg.norm(d_w, axis=-1)
+    footprint = t * norm * norm / (F * np.linalg.norm(d_c, axis=-1) * down)
+    lod = np.log2(np.maximum(footprint / cp.texel_m, 1.0))
+    g = camera._sample(bank4, jnp.int32(0), jnp.asarray(p, jnp.float32), jnp.asarray(lod, jnp.float32), cp.texel_m)
+    return np.asarray(g) * 255.0
+
+
+@pytest.mark.parametrize("z, rpy", [(2.0, (0.15, -0.1, 0.3)), (3.0, (0.2, 0.1, -1.0)), (1.5, (0.25, 0.0, 0.5))])
+def test_one_level_per_frame_is_within_one_dn_of_per_pixel_levels(z, rpy):
+    # Tilted and high enough that the footprint is over a texel and varies
+    # over the image (mip levels 0 to 2): the frame's one level (its optical
+    # axis' footprint) against every pixel's own, noise-free: the mean |diff|
+    # under the ADC's 1 DN (the measure the renderer is held to against
+    # warpPerspective).  Measured: mean 0.29 / 0.38 / 0.35 DN, 99th percentile
+    # 1.8 / 2.2 / 2.0 DN, about the pixel noise's sigma (1.4 DN at exposure 0.5
+    # of a 15850 e- well).  At the paper's heights (<= 1.3 m at f = 667 px)
+    # every pixel is at level 0 under either rule.
+    tile = textures.make("gravel", 1.0)
+    qp = qpos(0.1, -0.2, z, rpy)
+    a = render(tile, qp)
+    b = _per_pixel_lod_render(tile, qp)
+    d = np.abs(a - b)
+    print(f"h {z} m, rpy {rpy}: mean |diff| {d.mean():.3f} DN, p99 {np.percentile(d, 99):.3f}, max {d.max():.2f}")
+    assert d.mean() < 1.0
+    # and the comparison can fail: two levels off is far more than 1 DN
+    assert np.abs(a - _per_pixel_lod_render(tile, np.concatenate([qp[:2], [4 * z], qp[3:]]))).mean() > 1.0

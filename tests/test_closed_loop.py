@@ -387,3 +387,81 @@ set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.01, force_n = [3
     for r in res.rows:
         if r["failed"]:
             assert math.isnan(r["avg_pos_err_m"]) and 9.0 <= r["t_fail_s"] <= 10.0
+
+
+def test_a_nan_in_one_rollout_never_reaches_another(tmp_path):
+    """The frozen-rollout path selects only the body's state and the row counts
+    (harness/sim.py _freeze): a rollout whose physics blows up to inf/NaN
+    leaves the other rollouts of its batch bit-identical to a batch without
+    it, and its own frozen state stays finite.  The camera loop (paper) so
+    the frame path's freeze is covered too."""
+    import jax
+    import jax.numpy as jnp
+    from harness import params
+    p_ = scenario(tmp_path, BASE.replace("duration_s = 16.0", "duration_s = 1.5").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
+                  + '[[disturbance.pulses]]\nstart_s = 1.0\nduration_s = 0.01\nforce_n = [0.0, 0.0, 0.0]\n'
+                  + '[estimator]\nvariant = "paper"\n')
+    sc, _ = config.load(p_, ["rollouts=3"])
+    eng = runner.engine(params.static_of(sc))
+    p = params.batch_params([(0, sc, 0, 3)], 3, sc.seed, eng.geo)
+    bank, _ = params.texture_bank([sc])
+    blow = p.replace(pulses=p.pulses.at[1, 0, 2].set(3e38))   # rollout 1: an infinite push at 1.0 s
+    idx = jnp.zeros(0, jnp.int32)
+    a, _, _ = jax.jit(eng.run)(p, bank, idx)
+    b, _, _ = jax.jit(eng.run)(blow, bank, idx)
+    fa, fb = np.asarray(a.status.failed), np.asarray(b.status.failed)
+    assert not fa.any() and fb.tolist() == [False, True, False]
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x)[[0, 2]], np.asarray(y)[[0, 2]])
+    frozen = jax.tree_util.tree_map(lambda x: np.asarray(x)[1], b.data)
+    for f in ("qpos", "qvel", "act", "qacc_warmstart"):
+        assert np.all(np.isfinite(getattr(frozen, f))), f
+    assert float(b.metrics.n[1]) <= float(a.metrics.n[1])
+
+
+def test_frame_noise_drawn_ahead_gives_the_same_numbers(tmp_path):
+    """Engine.run draws each frame's pixel noise one period ahead on the CPU
+    (a fusion choice, harness/sim.py); drawn inside the render it must give
+    the same flight, to the bit."""
+    import jax
+    import jax.numpy as jnp
+    from harness import params, sim
+    p_ = scenario(tmp_path, BASE.replace("duration_s = 16.0", "duration_s = 1.2").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
+                  + '[estimator]\nvariant = "paper"\n')
+    sc, _ = config.load(p_, ["rollouts=2"])
+    st = params.static_of(sc)
+    out = []
+    for ahead in (True, False):
+        eng = sim.Engine(st)
+        eng.noise_ahead = ahead
+        p = params.batch_params([(0, sc, 0, 2)], 2, sc.seed, eng.geo)
+        bank, _ = params.texture_bank([sc])
+        out.append(jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32)))
+    (a, _, ra), (b, _, rb) = out
+    for x, y in zip(jax.tree_util.tree_leaves((a, ra)), jax.tree_util.tree_leaves((b, rb))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert np.asarray(ra["image"]).std() > 5.0          # frames were rendered (a textured floor)
+
+
+def test_frames_carried_as_uint8_give_the_same_numbers(tmp_path):
+    """With an 8-bit ADC the frames are whole DN, so carrying them as uint8
+    (Engine.frames_u8, the GPU's choice) flies the same flight as float32."""
+    import jax
+    import jax.numpy as jnp
+    from harness import params, sim
+    p_ = scenario(tmp_path, BASE.replace("duration_s = 16.0", "duration_s = 1.2").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
+                  + '[estimator]\nvariant = "paper"\n')
+    sc, _ = config.load(p_, ["rollouts=2"])
+    st = params.static_of(sc)
+    assert st.frame_u8
+    out = []
+    for u8 in (True, False):
+        eng = sim.Engine(st)
+        eng.frames_u8 = u8
+        p = params.batch_params([(0, sc, 0, 2)], 2, sc.seed, eng.geo)
+        bank, _ = params.texture_bank([sc])
+        out.append(jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32)))
+    (a, _, ra), (b, _, rb) = out
+    for x, y in zip(jax.tree_util.tree_leaves((a, ra)), jax.tree_util.tree_leaves((b, rb))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert np.asarray(ra["frame"]["frame_quality"])[-10:].mean() > 0.5     # the flow saw texture (airborne)

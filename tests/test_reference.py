@@ -93,6 +93,19 @@ def test_opencv_frame_matches_the_jax_frame():
     assert abs((a - b).mean()) < 1.0                 # no brightness or exposure error
     assert diff < 0.5 * shifted                      # registered to well under a pixel
     assert diff < 0.5 * np.abs(a[:, ::-1] - b).mean()  # and not mirrored
+    # Without the sensor noise the two renderers are one picture: the same
+    # homography and the same level of detail per frame (camera.frame_lod), so
+    # the mean |diff| is the two bilinear implementations' round-off, also where
+    # the level is between mip levels (2.5 m) and under tilt.
+    cp = p1.camera.replace(read_noise_e=jnp.float32(0.0), full_well_e=jnp.float32(1e12))
+    quiet = p1.replace(camera=cp)
+    for pose in [(0.3, -0.2, 1.1, 0.05, -0.03, 0.4), (0.1, 0.2, 2.5, 0.1, 0.05, -0.3), (0.0, 0.0, 0.6, 0.15, -0.1, 1.0)]:
+        q = np.array([*pose[:3], *np.asarray(_quat(*pose[3:]))])
+        a = ref.render(q, 0.0, np.random.default_rng(0), quiet, levels)
+        s = s.replace(data=s.data.replace(qpos=jnp.asarray(q, jnp.float32)))
+        b = np.asarray(jax.jit(ref.eng.frame)(s, jnp.int32(-1), quiet, bank))
+        print(f"noise-free |cv2 - jax| at {pose}: mean {np.abs(a - b).mean():.4f} DN")
+        assert np.abs(a - b).mean() < 0.05 and a.std() > 5.0
 
 
 def _quat(roll, pitch, yaw):
