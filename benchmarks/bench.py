@@ -279,6 +279,8 @@ def main(argv=None) -> int:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
         kind = "cpu" if jax.default_backend() == "cpu" else "gpu"
         z = SIZES[kind]
+        if os.environ.get("BENCH_BATCHES"):   # a device call short of time: fewer batch sizes
+            z = dict(z, batches=[int(b) for b in os.environ["BENCH_BATCHES"].split(",")])
         if os.environ.get("BENCH_SMOKE"):   # every code path at toy sizes (checking the script, not measuring)
             z = dict(duration_s=1.0, batches=[2], lengths=[0.5, 1.0], ref_rollouts=1, stage_batch=2)
         res = {"machine": machine(), "command": "make bench" if kind == "cpu" else "python benchmarks/bench.py",
