@@ -127,8 +127,13 @@ def stages(batch: int) -> dict:
         with jax.numpy_dtype_promotion("standard"):
             return mjx.step(model, d.replace(ctrl=jnp.full(4, 3.0)))
 
-    def render1(s, kf):
-        return jax.vmap(eng.frame, in_axes=(0, None, 0, None))(s, kf, p, bank)
+    ahead = jax.default_backend() == "cpu"   # as Engine.run: the noise drawn a frame ahead on the CPU
+
+    def render1(s, kf, z=None):
+        return jax.vmap(eng.frame, in_axes=(0, None, 0, None, 0))(s, kf, p, bank, z)
+
+    def noise1(kf):
+        return jax.vmap(eng.frame_normals, in_axes=(None, 0))(kf, p)
 
     def flow1(a, b):
         return jax.vmap(est_flow.frame_flow, in_axes=(0, 0, 0))(a, b, p.flow)[0]
@@ -144,11 +149,13 @@ def stages(batch: int) -> dict:
         return jax.lax.scan(body, s.data, None, length=st.physics_hz)[0]
 
     def render(s):
-        def body(s, kf):   # the pose moves with the last frame's mean (a carry XLA cannot hoist
-            fr = render1(s, kf)   # and every pixel is needed: XLA drops pixels nothing reads)
-            q = s.data.qpos.at[:, 0].add(1e-9 * fr.mean((1, 2)))
-            return s.replace(data=s.data.replace(qpos=q)), None
-        return jax.lax.scan(body, s, jnp.arange(n_frames))[0]
+        def body(carry, kf):   # the pose moves with the last frame's mean (a carry XLA cannot hoist
+            s, z = carry       # and every pixel is needed: XLA drops pixels nothing reads)
+            fr = render1(s, kf, z if ahead else None)
+            q = s.data.qpos.at[:, 0].add(1e-9 * fr.astype(jnp.float32).mean((1, 2)))
+            return (s.replace(data=s.data.replace(qpos=q)), noise1(kf + 1) if ahead else z), None
+        z0 = noise1(jnp.int32(0)) if ahead else jnp.zeros((batch, 0), jnp.float32)
+        return jax.lax.scan(body, (s, z0), jnp.arange(n_frames))[0][0]
 
     def flow(a):
         def body(b, _):    # each pair's second frame depends on the last flow (frames may be uint8)
@@ -165,7 +172,7 @@ def stages(batch: int) -> dict:
         return float(c.get("flops", float("nan"))), float(c.get("bytes accessed", float("nan")))
 
     one_iter = {"physics": (cost(jax.vmap(phys1), s.data, p.vehicle), st.physics_hz),
-                "render": (cost(render1, s, jnp.int32(0)), n_frames),
+                "render": (cost(lambda s, kf: render1(s, kf), s, jnp.int32(0)), n_frames),
                 "flow": (cost(flow1, frames, frames), n_frames),
                 "loop": (cost(loop1, s, jnp.int32(0)), st.physics_hz)}
     out = {}

@@ -38,6 +38,10 @@ class FlowParams:
     iters: int = static(8)
     levels: int = static(1)
     search_px: int = static(4)
+    # "xla" or "pallas": the single-level LK as the Pallas kernel of estimators/flow_pallas.py
+    # (Triton on a GPU; the same numbers to 2e-5 px in tests/test_flow_pallas.py).  Not yet
+    # compiled on a GPU (issue 16), so not a default: a benchmark or a caller sets it.
+    lk_kernel: str = static("xla")
     lb_mode: jnp.ndarray = np.int32(1)   # () int32 code, LB_MODES index (data, so the modes share one compile)
     lb_bounds: jnp.ndarray = np.int32(0)  # () int32 code, LB_BOUNDS index
 
@@ -252,7 +256,10 @@ def region_flow(prev, cur, p: FlowParams):
     (min eigenvalue above p.min_eig) and within p.max_flow_px)."""
     H, W = prev.shape
     centres = jnp.asarray(region_centres(H, W, p.region_px))
-    if p.method == "lk":
+    if p.method == "lk" and p.lk_kernel == "pallas" and p.levels == 1:
+        from estimators import flow_pallas
+        d, min_eig = flow_pallas.lk_level_pallas(prev, cur, centres, p.region_px, p.iters)
+    elif p.method == "lk":
         d, min_eig = lucas_kanade(prev, cur, centres, p.region_px, p.iters, p.levels)
     else:
         d, min_eig = sad_match(prev, cur, centres, p.region_px, p.search_px)
