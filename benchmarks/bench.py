@@ -301,7 +301,9 @@ def main(argv=None) -> int:
         parts = set(os.environ.get("BENCH_PARTS", "reference,batches,stages,lengths,sweep").split(","))
         if parts != {"reference", "batches", "stages", "lengths", "sweep"} and (RESULTS / name).exists():
             old = json.loads((RESULTS / name).read_text())
-            res = {**old, "machine": res["machine"], "command": res["command"], "scenario": res["scenario"]}
+            cmd = f"BENCH_PARTS={','.join(sorted(parts))} {res['command']}"
+            res = {**old, "machine": res["machine"], "command": f"{old.get('command')}; then {cmd}",
+                   "scenario": res["scenario"]}
             t_all -= old.get("bench_wall_s", 0.0)
 
         def save():   # after every step, so a run cut short keeps what it measured
