@@ -419,10 +419,9 @@ def test_a_nan_in_one_rollout_never_reaches_another(tmp_path):
     assert float(b.metrics.n[1]) <= float(a.metrics.n[1])
 
 
-def test_frame_noise_drawn_ahead_gives_the_same_numbers(tmp_path):
-    """Engine.run draws each frame's pixel noise one period ahead on the CPU
-    (a fusion choice, harness/sim.py); drawn inside the render it must give
-    the same flight, to the bit."""
+def _fly_both_ways(tmp_path, attr):
+    """A 1.2 s paper flight of 2 rollouts (rollout 0 recorded) with the
+    Engine switch `attr` on and off: the two (state, records), and the Static."""
     import jax
     import jax.numpy as jnp
     from harness import params, sim
@@ -431,37 +430,29 @@ def test_frame_noise_drawn_ahead_gives_the_same_numbers(tmp_path):
     sc, _ = config.load(p_, ["rollouts=2"])
     st = params.static_of(sc)
     out = []
-    for ahead in (True, False):
+    for on in (True, False):
         eng = sim.Engine(st)
-        eng.noise_ahead = ahead
+        setattr(eng, attr, on)
         p = params.batch_params([(0, sc, 0, 2)], 2, sc.seed, eng.geo)
         bank, _ = params.texture_bank([sc])
-        out.append(jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32)))
-    (a, _, ra), (b, _, rb) = out
-    for x, y in zip(jax.tree_util.tree_leaves((a, ra)), jax.tree_util.tree_leaves((b, rb))):
+        state, _, rec = jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32))
+        out.append((state, rec))
+    for x, y in zip(jax.tree_util.tree_leaves(out[0]), jax.tree_util.tree_leaves(out[1])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert np.asarray(ra["image"]).std() > 5.0          # frames were rendered (a textured floor)
+    return out, st
+
+
+def test_frame_noise_drawn_ahead_gives_the_same_numbers(tmp_path):
+    """Engine.run draws each frame's pixel noise one period ahead on the CPU
+    (a fusion choice, harness/sim.py); drawn inside the render it must give
+    the same flight, to the bit."""
+    ((_, rec), _), _ = _fly_both_ways(tmp_path, "noise_ahead")
+    assert np.asarray(rec["image"]).std() > 5.0          # frames were rendered (a textured floor)
 
 
 def test_frames_carried_as_uint8_give_the_same_numbers(tmp_path):
     """With an 8-bit ADC the frames are whole DN, so carrying them as uint8
     (Engine.frames_u8, the GPU's choice) flies the same flight as float32."""
-    import jax
-    import jax.numpy as jnp
-    from harness import params, sim
-    p_ = scenario(tmp_path, BASE.replace("duration_s = 16.0", "duration_s = 1.2").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
-                  + '[estimator]\nvariant = "paper"\n')
-    sc, _ = config.load(p_, ["rollouts=2"])
-    st = params.static_of(sc)
+    ((_, rec), _), st = _fly_both_ways(tmp_path, "frames_u8")
     assert st.frame_u8
-    out = []
-    for u8 in (True, False):
-        eng = sim.Engine(st)
-        eng.frames_u8 = u8
-        p = params.batch_params([(0, sc, 0, 2)], 2, sc.seed, eng.geo)
-        bank, _ = params.texture_bank([sc])
-        out.append(jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32)))
-    (a, _, ra), (b, _, rb) = out
-    for x, y in zip(jax.tree_util.tree_leaves((a, ra)), jax.tree_util.tree_leaves((b, rb))):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert np.asarray(ra["frame"]["frame_quality"])[-10:].mean() > 0.5     # the flow saw texture (airborne)
+    assert np.asarray(rec["frame"]["frame_quality"])[-10:].mean() > 0.5     # the flow saw texture (airborne)
