@@ -419,9 +419,13 @@ def test_a_nan_in_one_rollout_never_reaches_another(tmp_path):
     assert float(b.metrics.n[1]) <= float(a.metrics.n[1])
 
 
-def _fly_both_ways(tmp_path, attr):
-    """A 1.2 s paper flight of 2 rollouts (rollout 0 recorded) with the
-    Engine switch `attr` on and off: the two (state, records), and the Static."""
+def test_engine_backend_switches_give_the_same_numbers(tmp_path):
+    """Engine.run's two backend choices change how, not what, it computes
+    (harness/sim.py): the CPU draws each frame's pixel noise a period ahead
+    (noise_ahead), a GPU carries the frames as uint8 (frames_u8, exact with an
+    8-bit ADC).  The CPU's setting (ahead, float32) and the other one (noise in
+    the render, uint8) fly the same 1.2 s paper flight, every state leaf and
+    record to the bit (one comparison for both switches: two compiles)."""
     import jax
     import jax.numpy as jnp
     from harness import params, sim
@@ -429,30 +433,17 @@ def _fly_both_ways(tmp_path, attr):
                   + '[estimator]\nvariant = "paper"\n')
     sc, _ = config.load(p_, ["rollouts=2"])
     st = params.static_of(sc)
+    assert st.frame_u8
     out = []
-    for on in (True, False):
+    for ahead, u8 in ((True, False), (False, True)):
         eng = sim.Engine(st)
-        setattr(eng, attr, on)
+        eng.noise_ahead, eng.frames_u8 = ahead, u8
         p = params.batch_params([(0, sc, 0, 2)], 2, sc.seed, eng.geo)
         bank, _ = params.texture_bank([sc])
         state, _, rec = jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32))
         out.append((state, rec))
     for x, y in zip(jax.tree_util.tree_leaves(out[0]), jax.tree_util.tree_leaves(out[1])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    return out, st
-
-
-def test_frame_noise_drawn_ahead_gives_the_same_numbers(tmp_path):
-    """Engine.run draws each frame's pixel noise one period ahead on the CPU
-    (a fusion choice, harness/sim.py); drawn inside the render it must give
-    the same flight, to the bit."""
-    ((_, rec), _), _ = _fly_both_ways(tmp_path, "noise_ahead")
-    assert np.asarray(rec["image"]).std() > 5.0          # frames were rendered (a textured floor)
-
-
-def test_frames_carried_as_uint8_give_the_same_numbers(tmp_path):
-    """With an 8-bit ADC the frames are whole DN, so carrying them as uint8
-    (Engine.frames_u8, the GPU's choice) flies the same flight as float32."""
-    ((_, rec), _), st = _fly_both_ways(tmp_path, "frames_u8")
-    assert st.frame_u8
-    assert np.asarray(rec["frame"]["frame_quality"])[-10:].mean() > 0.5     # the flow saw texture (airborne)
+    rec = out[0][1]
+    assert np.asarray(rec["image"]).std() > 5.0                               # a textured floor was rendered
+    assert np.asarray(rec["frame"]["frame_quality"])[-10:].mean() > 0.5     # and the flow saw it (airborne)
