@@ -389,26 +389,49 @@ set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.01, force_n = [3
             assert math.isnan(r["avg_pos_err_m"]) and 9.0 <= r["t_fail_s"] <= 10.0
 
 
-def test_a_nan_in_one_rollout_never_reaches_another(tmp_path):
+@pytest.fixture(scope="module")
+def engine_pair(tmp_path_factory):
+    """A 1.5 s paper flight of 3 rollouts (rollout 0 recorded), flown by the
+    engine with the CPU's backend choices (noise drawn a period ahead, float32
+    frames) and by one with the other choices (noise in the render, uint8
+    frames); the first also flies it with rollout 1 pushed by an infinite force
+    at 1.0 s.  Two compiles in all.  Returns {"a": (state, records), "b": ...,
+    "blow": ...}."""
+    import jax
+    import jax.numpy as jnp
+    from harness import params, sim
+    p_ = scenario(tmp_path_factory.mktemp("engines"),
+                  BASE.replace("duration_s = 16.0", "duration_s = 1.5").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
+                  + '[[disturbance.pulses]]\nstart_s = 1.0\nduration_s = 0.01\nforce_n = [0.0, 0.0, 0.0]\n'
+                  + '[estimator]\nvariant = "paper"\n')
+    sc, _ = config.load(p_, ["rollouts=3"])
+    st = params.static_of(sc)
+    assert st.frame_u8
+    bank, _ = params.texture_bank([sc])
+    idx, ridx = jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32)
+    out = {}
+    for name, ahead, u8 in (("a", True, False), ("b", False, True)):
+        eng = sim.Engine(st)
+        eng.noise_ahead, eng.frames_u8 = ahead, u8
+        p = params.batch_params([(0, sc, 0, 3)], 3, sc.seed, eng.geo)
+        run = jax.jit(eng.run)
+        state, _, rec = run(p, bank, idx, ridx)
+        out[name] = (state, rec)
+        if name == "a":
+            blow = p.replace(pulses=p.pulses.at[1, 0, 2].set(3e38))   # rollout 1: an infinite push at 1.0 s
+            state, _, rec = run(blow, bank, idx, ridx)
+            out["blow"] = (state, rec)
+    return out
+
+
+def test_a_nan_in_one_rollout_never_reaches_another(engine_pair):
     """The frozen-rollout path selects only the body's state and the row counts
     (harness/sim.py _freeze): a rollout whose physics blows up to inf/NaN
     leaves the other rollouts of its batch bit-identical to a batch without
     it, and its own frozen state stays finite.  The camera loop (paper) so
     the frame path's freeze is covered too."""
     import jax
-    import jax.numpy as jnp
-    from harness import params
-    p_ = scenario(tmp_path, BASE.replace("duration_s = 16.0", "duration_s = 1.5").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
-                  + '[[disturbance.pulses]]\nstart_s = 1.0\nduration_s = 0.01\nforce_n = [0.0, 0.0, 0.0]\n'
-                  + '[estimator]\nvariant = "paper"\n')
-    sc, _ = config.load(p_, ["rollouts=3"])
-    eng = runner.engine(params.static_of(sc))
-    p = params.batch_params([(0, sc, 0, 3)], 3, sc.seed, eng.geo)
-    bank, _ = params.texture_bank([sc])
-    blow = p.replace(pulses=p.pulses.at[1, 0, 2].set(3e38))   # rollout 1: an infinite push at 1.0 s
-    idx = jnp.zeros(0, jnp.int32)
-    a, _, _ = jax.jit(eng.run)(p, bank, idx)
-    b, _, _ = jax.jit(eng.run)(blow, bank, idx)
+    a, b = engine_pair["a"][0], engine_pair["blow"][0]
     fa, fb = np.asarray(a.status.failed), np.asarray(b.status.failed)
     assert not fa.any() and fb.tolist() == [False, True, False]
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
@@ -419,31 +442,16 @@ def test_a_nan_in_one_rollout_never_reaches_another(tmp_path):
     assert float(b.metrics.n[1]) <= float(a.metrics.n[1])
 
 
-def test_engine_backend_switches_give_the_same_numbers(tmp_path):
+def test_engine_backend_switches_give_the_same_numbers(engine_pair):
     """Engine.run's two backend choices change how, not what, it computes
     (harness/sim.py): the CPU draws each frame's pixel noise a period ahead
     (noise_ahead), a GPU carries the frames as uint8 (frames_u8, exact with an
     8-bit ADC).  The CPU's setting (ahead, float32) and the other one (noise in
-    the render, uint8) fly the same 1.2 s paper flight, every state leaf and
-    record to the bit (one comparison for both switches: two compiles)."""
+    the render, uint8) fly the same paper flight, every state leaf and record
+    to the bit (one comparison for both switches)."""
     import jax
-    import jax.numpy as jnp
-    from harness import params, sim
-    p_ = scenario(tmp_path, BASE.replace("duration_s = 16.0", "duration_s = 1.2").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
-                  + '[estimator]\nvariant = "paper"\n')
-    sc, _ = config.load(p_, ["rollouts=2"])
-    st = params.static_of(sc)
-    assert st.frame_u8
-    out = []
-    for ahead, u8 in ((True, False), (False, True)):
-        eng = sim.Engine(st)
-        eng.noise_ahead, eng.frames_u8 = ahead, u8
-        p = params.batch_params([(0, sc, 0, 2)], 2, sc.seed, eng.geo)
-        bank, _ = params.texture_bank([sc])
-        state, _, rec = jax.jit(eng.run)(p, bank, jnp.zeros(0, jnp.int32), jnp.arange(1, dtype=jnp.int32))
-        out.append((state, rec))
-    for x, y in zip(jax.tree_util.tree_leaves(out[0]), jax.tree_util.tree_leaves(out[1])):
+    for x, y in zip(jax.tree_util.tree_leaves(engine_pair["a"]), jax.tree_util.tree_leaves(engine_pair["b"])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    rec = out[0][1]
+    rec = engine_pair["a"][1]
     assert np.asarray(rec["image"]).std() > 5.0                               # a textured floor was rendered
     assert np.asarray(rec["frame"]["frame_quality"])[-10:].mean() > 0.5     # and the flow saw it (airborne)
