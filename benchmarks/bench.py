@@ -127,7 +127,7 @@ def stages(batch: int) -> dict:
         with jax.numpy_dtype_promotion("standard"):
             return mjx.step(model, d.replace(ctrl=jnp.full(4, 3.0)))
 
-    ahead = jax.default_backend() == "cpu"   # as Engine.run: the noise drawn a frame ahead on the CPU
+    ahead = eng.draws_noise_ahead()   # as Engine.run: the noise drawn a frame ahead (the CPU's default)
 
     def render1(s, kf, z=None):
         return jax.vmap(eng.frame, in_axes=(0, None, 0, None, 0))(s, kf, p, bank, z)

@@ -58,6 +58,12 @@ def frame_lod(height_m, down, f_px, texel_m):
     return xp.log2(xp.maximum(footprint / texel_m, 1.0))
 
 
+def _atlas_len() -> int:
+    """Texels in one texture's atlas (every mip level)."""
+    offsets, sizes = textures.atlas_layout()
+    return int(offsets[-1]) + int(sizes[-1]) ** 2
+
+
 def quad_bank(bank_flat):
     """The texture bank in its sampling form: for every texel of every level
     of every atlas, itself and its +x, +y and +x+y neighbours (wrapped
@@ -65,8 +71,7 @@ def quad_bank(bank_flat):
     one gather of four values.  bank_flat: (n_tex * atlas_len,), as
     params.texture_bank makes it.  The engine converts once per run."""
     offsets, sizes = textures.atlas_layout()
-    atlas_len = int(offsets[-1]) + int(sizes[-1]) ** 2
-    banks = jnp.reshape(bank_flat, (-1, atlas_len))
+    banks = jnp.reshape(bank_flat, (-1, _atlas_len()))
     out = []
     for off, n in zip(offsets.tolist(), sizes.tolist()):
         lvl = banks[:, off:off + n * n].reshape(-1, n, n)
@@ -185,8 +190,7 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
     inv_down = 1.0 / jnp.where(ok, down, 1.0)
     slope = jnp.stack([ray(0) * inv_down, ray(1) * inv_down], -1)     # (H, W, 2) m per m of height
     axis_down = -M[2, 2] - M[2, 0] * cx - M[2, 1] * cy                  # the optical axis' down component
-    atlas_len = int(textures.atlas_layout()[0][-1]) + 1
-    base = cp.tex_id * atlas_len
+    base = cp.tex_id * _atlas_len()
     h_floor = c_w[2]
     visible = ok & (h_floor > 0)
     p = c_w[:2] + h_floor * slope

@@ -153,11 +153,19 @@ def _keys(p: "Params"):
 class Engine:
     """The MJX closed loop for one static configuration."""
 
-    noise_ahead: bool | None = None   # draw frame noise a period ahead: None = on the CPU only (see run)
-    # Carry frames as uint8 where exact (Static.frame_u8): None = on a GPU only, where the flow's
-    # window reads are memory-bound; on the CPU the uint8 windows' conversions made the loop slower
-    # (measured 7.0 against 13.3 flight-s/s at batch 32).  The same numbers either way.
+    # Backend choices that change how, not what, run computes (tests/test_closed_loop.py: bit for
+    # bit); None = the backend's default.
+    # Draw each frame's pixel noise a period ahead (see run): on the CPU by default.
+    noise_ahead: bool | None = None
+    # Carry frames as uint8 where exact (Static.frame_u8): on a GPU by default, for the flow's window
+    # reads (on the 2026-12-12 H100 bench the flow ran at 37% of its HBM-bytes roofline; the gain is
+    # not yet measured); on the CPU the uint8 windows' conversions made the loop slower (7.0 against
+    # 13.3 flight-s/s at batch 32).
     frames_u8: bool | None = None
+
+    def draws_noise_ahead(self) -> bool:
+        auto = jax.default_backend() == "cpu"
+        return self.static.camera and (auto if self.noise_ahead is None else self.noise_ahead)
 
     def carries_u8(self) -> bool:
         auto = jax.default_backend() != "cpu"
@@ -418,7 +426,7 @@ class Engine:
         # (not vectorised), and the noise costs as much as the rest of the frame.
         # On a GPU it stays fused and is never written to memory.  The same
         # numbers either way (tests/test_closed_loop.py).
-        ahead = st.camera and (jax.default_backend() == "cpu" if self.noise_ahead is None else self.noise_ahead)
+        ahead = self.draws_noise_ahead()
         vnoise = jax.vmap(self.frame_normals, in_axes=(None, 0))
         B = state.n_sonar.shape[0]
         z0 = vnoise(jnp.int32(0), params) if ahead else jnp.zeros((B, 0), jnp.float32)
@@ -492,9 +500,10 @@ def _freeze(cond, old: SimState, new: SimState) -> SimState:
     result row reads.  The rest of the state (estimator, controller, held
     samples, wind) runs on from the frozen body: it is finite, no row reads
     it, and selecting only these leaves instead of the whole state every tick
-    is the cheaper frozen-rollout path (BENCHMARKS.md).  Under vmap each
-    rollout's select is its own, so nothing of one rollout reaches another
-    (tests/test_closed_loop.py injects a NaN in one rollout)."""
+    is the cheaper frozen-rollout path (BENCHMARKS.md).  The body is what keeps
+    one rollout's NaN from its batch-mates: a non-finite step is never kept,
+    so MJX never steps a NaN state (tests/test_closed_loop.py injects one; with
+    this select disabled the other rollouts' numbers change)."""
     w = lambda a, b: tree_where(cond, a, b)
     data = new.data.replace(**{f: w(getattr(old.data, f), getattr(new.data, f)) for f in _MJX_STATE
                                if hasattr(new.data, f)})   # (the reference engine's Body has qpos, qvel, act)
