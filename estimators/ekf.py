@@ -7,7 +7,11 @@ height of the CG above the floor (m), velocity (world, m/s).  Attitude comes
 from the Mahony filter (not re-estimated here).  Prediction at the IMU rate
 with the accelerometer rotated to the world.  Updates:
 
-* range: h = range + offset, gated on the normalised innovation;
+* range: h = range + offset, gated on the normalised innovation; as in the
+  seed's height filter, reset_count consecutive rejected ranges within
+  reset_tol_m of each other (a real step in the ground: flying onto a box)
+  re-initialise the height to the range, variance r_range_m^2, its
+  correlations with the rest of the state cleared;
 * flow: the raw flow of a frame (px over the frame period T) is predicted
   from the state as translation over the camera's height minus nothing else
   -- the rotation over the frame, from the integrated gyro, is added to the
@@ -24,8 +28,8 @@ import jax
 import jax.numpy as jnp
 
 from estimators import frames
-from estimators.horizontal import FlowNavParams
-from estimators.struct import pytree
+from estimators.horizontal import FlowNavParams, flow_used
+from estimators.struct import pytree, tree_where
 
 
 @pytree
@@ -36,6 +40,8 @@ class EkfParams:
     gate_sigma: jnp.ndarray     # () range gate
     gate_chi2_flow: jnp.ndarray  # () flow gate on the 2-dof NIS
     range_offset_m: jnp.ndarray  # () h = range + offset
+    reset_count: jnp.ndarray    # () consistent rejected ranges before the height re-initialises
+    reset_tol_m: jnp.ndarray    # () rejected ranges this close to the previous one are consistent
 
 
 @pytree
@@ -43,12 +49,16 @@ class EkfState:
     x: jnp.ndarray         # (6,)
     P: jnp.ndarray         # (6, 6)
     gyro_int: jnp.ndarray  # (3,) since the last frame
+    n_reject: jnp.ndarray  # () int32 consecutive consistent range rejections
+    last_reject_m: jnp.ndarray  # () the last rejected range + offset, m
+    n_flow_fused: jnp.ndarray  # () int32 flow updates taken
 
 
 def init(h0_m, dtype=jnp.float32) -> EkfState:
     x = jnp.zeros(6, dtype).at[2].set(h0_m)
     P = jnp.diag(jnp.asarray([1e-4, 1e-4, 1e-2, 1e-2, 1e-2, 1e-2], dtype))
-    return EkfState(x=x, P=P, gyro_int=jnp.zeros(3, dtype))
+    return EkfState(x=x, P=P, gyro_int=jnp.zeros(3, dtype), n_reject=jnp.zeros((), jnp.int32),
+                    last_reject_m=jnp.zeros((), dtype), n_flow_fused=jnp.zeros((), jnp.int32))
 
 
 def predict(s: EkfState, quat_wxyz, accel_b, rate_b, dt_s, p: EkfParams, g=9.81) -> EkfState:
@@ -72,11 +82,20 @@ def _update(x, P, nu, H, R):
 
 
 def update_range(s: EkfState, range_m, valid, p: EkfParams) -> EkfState:
+    """Fuse one range (m, masked by valid); a run of consistent rejections re-initialises h."""
+    z = range_m + p.range_offset_m
     H = jnp.zeros((1, 6), s.x.dtype).at[0, 2].set(1.0)
-    nu = jnp.atleast_1d(range_m + p.range_offset_m - s.x[2])
-    x, P, nis = _update(s.x, s.P, nu, H, jnp.atleast_2d(p.r_range_m ** 2))
-    ok = valid & (nis <= p.gate_sigma ** 2)
-    return s.replace(x=jnp.where(ok, x, s.x), P=jnp.where(ok, P, s.P))
+    x, P, nis = _update(s.x, s.P, jnp.atleast_1d(z - s.x[2]), H, jnp.atleast_2d(p.r_range_m ** 2))
+    ok = nis <= p.gate_sigma ** 2
+    n_rej = jnp.where(jnp.abs(z - s.last_reject_m) < p.reset_tol_m, s.n_reject + 1, 1)
+    reset = ~ok & (n_rej.astype(p.reset_count.dtype) >= p.reset_count)
+    keep = jnp.arange(6) != 2
+    P_reset = jnp.where(keep[:, None] & keep[None, :], s.P, 0.0).at[2, 2].set(p.r_range_m ** 2)
+    x = jnp.where(ok, x, jnp.where(reset, s.x.at[2].set(z), s.x))
+    P = jnp.where(ok, P, jnp.where(reset, P_reset, s.P))
+    out = s.replace(x=x, P=P, n_reject=jnp.where(ok | reset, 0, n_rej).astype(jnp.int32),
+                    last_reject_m=jnp.where(ok, s.last_reject_m, z))
+    return tree_where(valid, out, s)
 
 
 def predicted_flow(x, quat_wxyz, rate_b, gyro_int, nav: FlowNavParams):
@@ -94,7 +113,7 @@ def update_flow(s: EkfState, flow_px, quality, frame, quat_wxyz, rate_b, nav: Fl
     H = jax.jacfwd(predicted_flow)(s.x, quat_wxyz, rate_b, s.gyro_int, nav)
     sigma = p.flow_noise_px / jnp.maximum(quality, 0.1)
     x, P, nis = _update(s.x, s.P, flow_px - z_hat, H, jnp.eye(2, dtype=s.x.dtype) * sigma ** 2)
-    in_gate = (s.x[2] >= nav.gate_h_min_m) & (s.x[2] <= nav.gate_h_max_m) & (quality >= nav.quality_min)
-    take = frame & in_gate & (nis <= p.gate_chi2_flow)
-    out = s.replace(x=jnp.where(take, x, s.x), P=jnp.where(take, P, s.P))
+    take = flow_used(s.x[2], quality, frame, nav) & (nis <= p.gate_chi2_flow)
+    out = s.replace(x=jnp.where(take, x, s.x), P=jnp.where(take, P, s.P),
+                    n_flow_fused=s.n_flow_fused + take.astype(jnp.int32))
     return out.replace(gyro_int=jnp.where(frame, jnp.zeros_like(s.gyro_int), s.gyro_int))

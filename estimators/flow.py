@@ -44,15 +44,18 @@ class FlowParams:
     lk_kernel: str = static("xla")
     lb_mode: jnp.ndarray = np.int32(1)   # () int32 code, LB_MODES index (data, so the modes share one compile)
     lb_bounds: jnp.ndarray = np.int32(0)  # () int32 code, LB_BOUNDS index
+    lb_origin: jnp.ndarray = np.int32(0)  # () int32 code, LB_ORIGINS index
 
 
 LB_MODES = ("off", "reject", "clip")
 LB_BOUNDS = ("robust", "fixed")
+LB_ORIGINS = ("zero", "centre")   # where each vector's segment starts: the zero flow, or the box's centre
 
 
-def lb_codes(mode: str, bounds: str = "robust") -> dict:
-    """FlowParams fields for a Liang-Barsky mode and bounds given by name."""
-    return {"lb_mode": np.int32(LB_MODES.index(mode)), "lb_bounds": np.int32(LB_BOUNDS.index(bounds))}
+def lb_codes(mode: str, bounds: str = "robust", origin: str = "zero") -> dict:
+    """FlowParams fields for a Liang-Barsky mode, bounds and segment origin given by name."""
+    return {"lb_mode": np.int32(LB_MODES.index(mode)), "lb_bounds": np.int32(LB_BOUNDS.index(bounds)),
+            "lb_origin": np.int32(LB_ORIGINS.index(origin))}
 
 
 def region_centres(height: int, width: int, region: int) -> np.ndarray:
@@ -233,20 +236,32 @@ def lb_box(d, valid, p: FlowParams):
 
 def lb_filter(d, valid, p: FlowParams):
     """The seed's spatial filter.  Bounds: median +- k * 1.4826 * MAD of the
-    valid vectors per axis (``robust``) or fixed.  Each vector is treated as
-    the segment from the bounds' centre to its tip and clipped with
-    Liang-Barsky: ``clip`` keeps the clipped tip, ``reject`` drops vectors
-    that leave the box, ``off`` keeps all.  The mode and bounds are data
-    (p.lb_mode, p.lb_bounds codes): every mode is computed and one selected.
-    Returns (vectors (n, 2), kept (n,))."""
+    valid vectors per axis (``robust``) or fixed.  Each vector Q = (u, v) is a
+    segment clipped with Liang-Barsky against the box.  Where it starts
+    (p.lb_origin):
+
+    * ``zero``, the seed's words ("a flow vector Q with components (u, v) ...
+      the algorithm parameterizes the vector"): the segment t Q, t in [0, 1],
+      from the zero flow.  When the box does not hold the zero flow (the
+      vehicle moving), the segment enters it at t0 > 0; one that never
+      reaches the box, or passes it, is not visible;
+    * ``centre``: from the box's centre, which is always inside (t0 = 0).
+
+    ``clip`` keeps the clipped tip (the segment's exit, t1 Q) of the visible
+    segments and drops the others; ``reject`` keeps only the vectors whose
+    tip is in the box (for either origin a point-in-box test); ``off`` keeps
+    all.  Mode, bounds and origin are data (p.lb_mode, p.lb_bounds,
+    p.lb_origin codes): every one is computed and one selected.  Returns
+    (vectors (n, 2), kept (n,))."""
     box = lb_box(d, valid, p)
     centre = jnp.stack([0.5 * (box[0] + box[1]), 0.5 * (box[2] + box[3])])
-    p0 = jnp.broadcast_to(centre, d.shape)
+    origin = jnp.where(p.lb_origin == LB_ORIGINS.index("centre"), centre, jnp.zeros_like(centre))
+    p0 = jnp.broadcast_to(origin, d.shape)
     _, t1, vis = liang_barsky(p0, d, box)
     inside = vis & (t1 >= 1.0 - 1e-6)
     clip = p.lb_mode == LB_MODES.index("clip")
     vec = jnp.where(clip, p0 + jnp.clip(t1, 0.0, 1.0)[:, None] * (d - p0), d)
-    kept = jnp.where(p.lb_mode == LB_MODES.index("reject"), valid & inside, valid)
+    kept = jnp.where(p.lb_mode == LB_MODES.index("reject"), valid & inside, jnp.where(clip, valid & vis, valid))
     return vec, kept
 
 

@@ -104,6 +104,17 @@ def flow_to_body_velocity(flow_c, h_cam_m, rate_rps, p: FlowNavParams):
     return v_cam - jnp.cross(rate_rps, p.cam_pos_b)[:2]
 
 
+def in_gate(h_m, p: FlowNavParams):
+    """() bool: the height h_m (m, of the CG) is inside the flow's altitude gate."""
+    return (h_m >= p.gate_h_min_m) & (h_m <= p.gate_h_max_m)
+
+
+def flow_used(h_m, quality, frame, p: FlowNavParams):
+    """() bool: the seed's chain takes a velocity from this tick's flow (a frame tick, inside
+    the altitude gate at height h_m, quality at or above quality_min)."""
+    return frame & in_gate(h_m, p) & (quality >= p.quality_min)
+
+
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
                p: FlowNavParams, compensation, flow_kf, vz_for_divergence, divergence_removed):
     """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
@@ -128,8 +139,7 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     div = divergence_flow_px(rpy, vz_for_divergence, jnp.maximum(h_cam, 0.05), p)
     comp = comp + jnp.where(divergence_removed, div, 0.0)
     v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
-    on = (h_m >= p.gate_h_min_m) & (h_m <= p.gate_h_max_m)
-    good = on & use
+    good = flow_used(h_m, quality, True, p)
     c, sn = jnp.cos(rpy[2]), jnp.sin(rpy[2])
     v_w = jnp.stack([c * v_b[0] - sn * v_b[1], sn * v_b[0] + c * v_b[1]])
     vel_frame = jnp.where(good, v_w, 0.0)

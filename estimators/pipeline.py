@@ -89,6 +89,9 @@ class Estimate:
     rate_rps: jnp.ndarray    # (3,) body angular rate, bias removed
     h_m: jnp.ndarray         # () height of the CG above ground
     h_dot_mps: jnp.ndarray   # ()
+    scale_h_m: jnp.ndarray   # () CG height that scales and gates the flow (the variant's scale_source)
+    aided_xy: jnp.ndarray    # () bool, a measurement updated the horizontal velocity this tick
+                             #   (a flow frame the chain or the EKF took; the oracle's velocity)
     vel_xy_mps: jnp.ndarray  # (2,) world ENU
     pos_xy_m: jnp.ndarray    # (2,) world ENU, dead-reckoned
 
@@ -141,9 +144,12 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
         s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate, scale_h, p.dt_s, p.flow,
         compensation=v.compensation, flow_kf=v.flow_kf, vz_for_divergence=m.vel_mps[2],
         divergence_removed=v.divergence_removed)
-    hor = tree_where(use_ekf, hor_ekf, tree_where(v.horizontal == HORIZONTAL.index("oracle"), hor_oracle, hor_flow))
+    use_oracle = v.horizontal == HORIZONTAL.index("oracle")
+    hor = tree_where(use_ekf, hor_ekf, tree_where(use_oracle, hor_oracle, hor_flow))
+    aided = jnp.where(use_ekf, kf.n_flow_fused > s.ekf.n_flow_fused,
+                      jnp.where(use_oracle, m.vel_valid, horizontal.flow_used(scale_h, m.flow_quality, m.flow_valid, p.flow)))
     est = Estimate(
         quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
-        h_m=hold_h, h_dot_mps=hold_hdot, vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
+        h_m=hold_h, h_dot_mps=hold_hdot, scale_h_m=scale_h, aided_xy=aided, vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
     )
     return EstimatorState(attitude=att, altitude=alt, baro=baro, horizontal=hor, flow=fs, ekf=kf), est

@@ -141,6 +141,23 @@ class Excitation(Section):
     attitude_deg: float = F(0.0, 0, 30, unit="deg", doc="added to the roll and pitch setpoints")
 
 
+class Failsafe(Section):
+    """What the autopilot does when its horizontal estimate has gone unaided: no flow frame (no
+    velocity measurement for the oracle) updated it for ``flow_loss_s`` during the hold phase.
+    The flow chain counts a frame inside the altitude gate with quality at or above
+    gains.flow.quality_min; the EKF a flow update it fused.  ``none`` flies on (the estimate
+    dead-reckons until the vehicle is 10 m away: a flyaway); ``level`` holds the height with zero
+    tilt setpoints (PX4's altitude mode with centred sticks, COM_POSCTL_NAVL = 0) and drifts with
+    the air; ``land`` descends at ``land_rate_mps`` from the height it had, levelled, and disarms
+    on touchdown (PX4's Land/Descend, COM_POSCTL_NAVL = 1; ArduPilot's EKF failsafe,
+    FS_EKF_ACTION = 1).  The default is ``land``: the simulated vehicle has no pilot to take
+    over, and an unattended autopilot that has lost its position lands."""
+    mode: Literal["none", "level", "land"] = Field("land", description="none, level (altitude hold, zero tilt), land")
+    flow_loss_s: float = F(1.0, gt=0, hi=600, unit="s",
+                           doc="unaided time that triggers it (PX4's COM_POS_FS_DELAY: 1 s)")
+    land_rate_mps: float = F(0.7, gt=0.05, hi=3, unit="m/s", doc="descent rate (PX4's MPC_LAND_SPEED: 0.7 m/s)")
+
+
 class Flight(Section):
     altitude_setpoint_m: float = F(1.0, gt=0, hi=10, unit="m", doc="hover height of the CG above ground")
     takeoff_at_s: float = F(1.0, 0, 60, unit="s", doc="time on the ground (filters settle) before the climb")
@@ -148,6 +165,7 @@ class Flight(Section):
     hold_start_s: float = F(8.0, 0, 600, unit="s", doc="start of the hold phase (metrics window)")
     initial_yaw_deg: float = F(0.0, -180, 180, unit="deg", doc="heading at rest, held in flight")
     excitation: Excitation = Excitation()
+    failsafe: Failsafe = Failsafe()
 
 
 class Vehicle(Section):
@@ -232,13 +250,13 @@ class Sonar(Section):
     # HC-SR04 (ElecFreaks datasheet): 2 cm to 4 m, 3 mm resolution.
     min_range_m: float = F(0.02, 0, 5, unit="m")
     max_range_m: float = F(4.0, gt=0.05, hi=20, unit="m")
-    time_resolution_s: float = F(1.75e-5, 0, 1e-3, unit="s", doc="echo-time quantum (3 mm at 20 C)")
+    time_resolution_s: float = F(1.75e-5, 0, 1e-3, unit="s", doc="echo-time quantum, rounded to (3 mm at 20 C)")
     timing_jitter_s: float = F(1.75e-5, 0, 1e-3, unit="s", doc="echo-time jitter, 1 sigma")
     spike_prob: float = F(0.005, 0, 1, doc="probability per sample of an interference echo")
     dropout_prob: float = F(0.01, 0, 1, doc="probability per sample of no echo")
     mount_offset_m: float = F(SONAR_MOUNT_OFFSET_M, 0, 0.5, unit="m",
-                              doc="sensor below the CG along body -z, as the estimators take it "
-                                  "(default: the MJCF's sonar site, where the simulated sensor is)")
+                              doc="sensor below the CG along body -z: where the simulated transducer ranges from "
+                                  "and the offset the estimators add (default: the MJCF's sonar site)")
     outage_start_s: float = F(0.0, 0, 600, unit="s", doc="start of a window with no echo at all")
     outage_duration_s: float = F(0.0, 0, 600, unit="s", doc="its length (0: none)")
 
@@ -333,6 +351,9 @@ class Flow(Section):
     max_flow_px: float = F(8.0, gt=0, hi=100, unit="px/frame")
     lb_mode: Literal["reject", "clip", "off"] = Field("reject", description="Liang-Barsky filter")
     lb_bounds: Literal["robust", "fixed"] = Field("robust")
+    lb_origin: Literal["zero", "centre"] = Field(
+        "zero", description="where each flow vector's clipped segment starts: the zero flow (the seed's "
+                            "'parameterizes the vector Q'), or the bounds' centre (only clip mode differs)")
     lb_k: float = F(3.0, gt=0, hi=100, doc="robust bounds: median +- k * 1.4826 * MAD")
     lb_min_halfwidth_px: float = F(0.3, 0, 100, unit="px")
     lb_fixed_px: Annotated[list[float], at.Len(4, 4)] = Field([-6.0, 6.0, -6.0, 6.0], description="u_min, u_max, v_min, v_max [px]")
@@ -405,6 +426,8 @@ class EkfGains(Section):
     flow_noise_px: float = F(..., gt=0, hi=100, unit="px/frame", doc="flow noise at quality 1")
     gate_sigma: float = F(..., gt=0, hi=1e6, doc="range innovation gate")
     gate_chi2_flow: float = F(..., gt=0, hi=1e6, doc="flow gate on the 2-dof normalised innovation")
+    reset_count: int = Field(..., ge=1, le=1000, description="consistent rejected ranges before the height re-initialises")
+    reset_tol_m: float = F(..., gt=0, hi=10, unit="m", doc="rejected ranges this close are consistent")
 
 
 class Gains(Section):

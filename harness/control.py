@@ -57,6 +57,7 @@ class Setpoint:
     yaw_rad: jnp.ndarray    # ()
     excite_mps2: jnp.ndarray  # (3,) identification input added to the acceleration commands: [vertical, world x, world y]
     excite_tilt_rad: jnp.ndarray  # () added to the roll and pitch setpoints
+    level: jnp.ndarray      # () bool: no horizontal hold, zero tilt setpoints (a loss-of-position failsafe)
 
 
 @pytree
@@ -127,8 +128,9 @@ def position_loop(s: ControlState, est: Estimate, sp: Setpoint, integrate, p: Co
     n = jnp.linalg.norm(v_sp)
     v_sp = v_sp * jnp.minimum(1.0, p.hor_vmax / jnp.maximum(n, 1e-9))
     ev = v_sp - est.vel_xy_mps
-    hor_int = jnp.where(integrate, jnp.clip(s.hor_int + p.hor_ki_vel * ev * p.dt_pos_s, -p.hor_ilim, p.hor_ilim), s.hor_int)
-    a_w = p.hor_kp_vel * ev + hor_int + sp.excite_mps2[1:]
+    hor_int = jnp.where(integrate & ~sp.level,
+                        jnp.clip(s.hor_int + p.hor_ki_vel * ev * p.dt_pos_s, -p.hor_ilim, p.hor_ilim), s.hor_int)
+    a_w = jnp.where(sp.level, 0.0, p.hor_kp_vel * ev + hor_int + sp.excite_mps2[1:])
     a_h = frames.rot2d(-est.rpy_rad[2], a_w)
     tilt_sp = jnp.stack([-jnp.arctan2(a_h[1], g), jnp.arctan2(a_h[0], g)])
     tn = jnp.linalg.norm(tilt_sp)

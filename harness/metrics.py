@@ -12,10 +12,19 @@ import numpy as np
 from estimators.struct import pytree
 
 FAIL_NONE, FAIL_NAN, FAIL_HIT_FLOOR, FAIL_TILT, FAIL_FLYAWAY = 0, 1, 2, 3, 4
+# A rollout whose loss-of-position failsafe took over (flight.failsafe) is not a held one either:
+# the simulator flies it on (it never freezes it) and the rows give it these causes.
+FAIL_FAILSAFE_LEVEL, FAIL_FAILSAFE_LAND = 5, 6
 FAIL_CAUSES = {FAIL_NONE: "", FAIL_NAN: "nan", FAIL_HIT_FLOOR: "hit_floor",
-               FAIL_TILT: "tilt_over_60deg", FAIL_FLYAWAY: "flyaway"}
+               FAIL_TILT: "tilt_over_60deg", FAIL_FLYAWAY: "flyaway",
+               FAIL_FAILSAFE_LEVEL: "failsafe_level", FAIL_FAILSAFE_LAND: "failsafe_land"}
+FAILSAFE_MODES = ("none", "level", "land")      # flight.failsafe.mode, as FlightParams' code
 TILT_LIMIT_COS = float(np.cos(np.deg2rad(60.0)))
 FLYAWAY_M = 10.0
+# A failsafe landing's touchdown is a landing, not a crash, below this sink rate and tilt
+# (faster is an impact: the hit_floor cause).
+TOUCHDOWN_VZ_MAX_MPS = 1.5
+TOUCHDOWN_TILT_COS = float(np.cos(np.deg2rad(30.0)))
 
 
 @pytree

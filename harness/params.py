@@ -16,7 +16,7 @@ from estimators import altitude, attitude, ekf, horizontal
 from estimators import flow as est_flow
 from estimators import pipeline as est_pipeline
 from estimators.variants import VARIANTS
-from harness import camera, control, sensors, sim, textures, vehicle, wind
+from harness import camera, control, metrics, sensors, sim, textures, vehicle, wind
 from harness.config import Scenario
 
 GRAVITY = sim.GRAVITY_MPS2
@@ -166,7 +166,9 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             h_set_m=f32(sc.flight.altitude_setpoint_m), takeoff_at_s=f32(sc.flight.takeoff_at_s),
             climb_rate_mps=f32(sc.flight.climb_rate_mps), hold_start_s=f32(sc.flight.hold_start_s),
             yaw0_rad=f32(math.radians(sc.flight.initial_yaw_deg)), pos_xy_sp_m=f32([0.0, 0.0]),
-            excitation=_excitation(sc.flight.excitation)),
+            excitation=_excitation(sc.flight.excitation),
+            failsafe_mode=np.int32(metrics.FAILSAFE_MODES.index(sc.flight.failsafe.mode)),
+            failsafe_loss_s=f32(sc.flight.failsafe.flow_loss_s), land_rate_mps=f32(sc.flight.failsafe.land_rate_mps)),
         vehicle=vehicle.VehicleParams(
             mass_kg=f32(mass), inertia_kgm2=f32(inertia), motor_tau_s=f32(tau),
             thrust_max_n=f32(t_max), thrust_coeff=f32(v.thrust_coeff),
@@ -184,7 +186,10 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             max_range_m=f32(sc.sonar.max_range_m), time_resolution_s=f32(sc.sonar.time_resolution_s),
             timing_jitter_s=f32(sc.sonar.timing_jitter_s), spike_prob=f32(sc.sonar.spike_prob),
             dropout_prob=f32(sc.sonar.dropout_prob), floor_absorption=f32(sc.world.floor_absorption),
-            outage=f32([sc.sonar.outage_start_s, sc.sonar.outage_duration_s])),
+            outage=f32([sc.sonar.outage_start_s, sc.sonar.outage_duration_s]),
+            # sonar.mount_offset_m moves the simulated transducer and the estimators' offset together
+            # (as camera.mount_offset_m does); the MJCF's site gives its x and y.
+            pos_b_m=f32([*np.asarray(geo.sonar_pos_b)[:2], -sc.sonar.mount_offset_m])),
         boxes=vehicle.Boxes(
             center_xy_m=f32(np.reshape([b.center_m for b in boxes], (-1, 2))),
             half_xy_m=f32(np.reshape([[s / 2 for s in b.size_m] for b in boxes], (-1, 2))),
@@ -204,7 +209,7 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             min_eig=f32(fl.min_eig), max_flow_px=f32(fl.max_flow_px), lb_k=f32(fl.lb_k),
             lb_min_halfwidth_px=f32(fl.lb_min_halfwidth_px), lb_fixed=f32(fl.lb_fixed_px), region_px=fl.region_px,
             method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px,
-            **est_flow.lb_codes(lb_mode(sc), fl.lb_bounds)),
+            **est_flow.lb_codes(lb_mode(sc), fl.lb_bounds, fl.lb_origin)),
         est=est_pipeline.EstimatorParams(
             attitude=attitude.AttitudeParams(
                 kp=f32(g.attitude_filter.kp), ki=f32(g.attitude_filter.ki), k_mag=f32(g.attitude_filter.k_mag),
@@ -217,7 +222,8 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
             ekf=ekf.EkfParams(
                 accel_psd=f32(g.ekf.accel_psd), r_range_m=f32(g.ekf.r_range_m), flow_noise_px=f32(g.ekf.flow_noise_px),
                 gate_sigma=f32(g.ekf.gate_sigma), gate_chi2_flow=f32(g.ekf.gate_chi2_flow),
-                range_offset_m=f32(sc.sonar.mount_offset_m)),
+                range_offset_m=f32(sc.sonar.mount_offset_m), reset_count=f32(g.ekf.reset_count),
+                reset_tol_m=f32(g.ekf.reset_tol_m)),
             baro=_altitude_params(g.baro_kf, z_rest),
             dt_s=f32(dt), variant=est_pipeline.variant_code(sc.estimator.variant)),
         ctrl=control.ControlParams(

@@ -37,6 +37,20 @@ ISA = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw"
        "avx512_fp16", "avx512_vnni", "amx_tile")
 
 
+# A row's outcome class, from its failure_cause (harness/metrics.py FAIL_CAUSES): held (no cause),
+# failsafe (the loss-of-position failsafe took over), crash (nan, hit_floor, tilt_over_60deg), flyaway.
+OUTCOMES = ("held", "failsafe", "crash", "flyaway")
+
+
+def outcome(cause: str) -> str:
+    """A rollout's outcome class (OUTCOMES) from its failure cause."""
+    if not cause:
+        return "held"
+    if cause.startswith("failsafe"):
+        return "failsafe"
+    return "flyaway" if cause == "flyaway" else "crash"
+
+
 def _atomic(path: Path, write) -> None:
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimators import flow as est_flow
-from harness import config, metrics, params, sim
+from harness import config, metrics, params, rundir, sim
 
 ENGINES = ("mjx", "reference")   # the vectorised MJX engine; the per-rollout CPU reference (harness/reference.py)
 _ENGINES: dict[sim.Static, sim.Engine] = {}
@@ -382,14 +382,26 @@ def _trace_slots(pl: Plan, group: int, rollouts: tuple[int, ...]) -> int:
 
 def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     """Per-rollout metric columns, (B,) each, from a batch's final state."""
-    cols = metrics.finalize(state.metrics, state.status.failed, state.status.cause)
-    cols["t_fail_s"] = np.where(cols["failed"], np.asarray(state.status.t_fail_s), np.nan)
+    # A rollout the loss-of-position failsafe took over is not held: it gets the failsafe's cause
+    # unless it then crashed (the crash is its outcome); its hold metrics stop at the trigger.
+    sim_failed = np.asarray(state.status.failed)
+    fs = np.asarray(state.status.failsafe) & ~sim_failed
+    fs_cause = np.where(np.asarray(p.flight.failsafe_mode) == metrics.FAILSAFE_MODES.index("land"),
+                        metrics.FAIL_FAILSAFE_LAND, metrics.FAIL_FAILSAFE_LEVEL)
+    cause = np.where(fs, fs_cause, np.asarray(state.status.cause))
+    cols = metrics.finalize(state.metrics, sim_failed | fs, cause)
+    t_fs = np.where(np.asarray(state.status.failsafe), np.asarray(state.status.t_failsafe_s), np.nan)
+    # when the hold ended: the failure, or the failsafe's trigger
+    cols["t_fail_s"] = np.where(sim_failed, np.asarray(state.status.t_fail_s), np.where(fs, t_fs, np.nan))
+    cols["t_failsafe_s"] = t_fs
+    cols["failsafe_landed"] = np.asarray(state.status.landed).astype(bool)
+    cols["outcome"] = np.array([rundir.outcome(c) for c in cols["failure_cause"]])
     # The final horizontal offset from the setpoint over the time flown (takeoff to the end, or to the
     # failure: failed rollouts are frozen where they failed), m/s.  A rate of the final offset, not a drift
     # measured along the flight.
     qpos = np.asarray(state.data.qpos, np.float64)
     sp = np.asarray(p.flight.pos_xy_sp_m)
-    t_end = np.where(cols["failed"], cols["t_fail_s"], st.n_steps * st.dt_s)
+    t_end = np.where(sim_failed, cols["t_fail_s"], st.n_steps * st.dt_s)   # a failsafe rollout flies to the end
     flown = np.maximum(t_end - np.asarray(p.flight.takeoff_at_s), 1e-3)
     cols["final_pos_err_m"] = np.hypot(qpos[:, 0] - sp[:, 0], qpos[:, 1] - sp[:, 1])
     cols["final_offset_rate_mps"] = cols["final_pos_err_m"] / flown
@@ -406,6 +418,8 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     cols["dframe_att_var_rad2"] = np.where(ok, var, np.nan)
     cols["f_px"] = np.asarray(p.camera.f_px, np.float64)
     cols["frame_dt_s"] = np.asarray(p.est.flow.frame_dt_s, np.float64)
+    cols["camera_z_b_m"] = np.asarray(p.camera.pos_b_m[..., 2], np.float64)   # the camera's body z (below the CG: < 0)
+    cols["hold_s"] = st.n_steps * st.dt_s - np.asarray(p.flight.hold_start_s, np.float64)   # the hold phase's length
     return cols
 
 

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 
 from estimators import frames
 from estimators.struct import pytree
-from harness.vehicle import Boxes, Geometry
+from harness.vehicle import Boxes
 
 GRAVITY_W = (0.0, 0.0, -9.81)
 N_RIM = 32  # rays on the cone rim used against box tops
@@ -46,6 +46,7 @@ class SonarParams:
     dropout_prob: jnp.ndarray
     floor_absorption: jnp.ndarray
     outage: jnp.ndarray          # (2,) start, duration of a window with no echo, s
+    pos_b_m: jnp.ndarray         # (3,) the transducer from the CG, body FLU, m (it ranges along body -z)
 
 
 @pytree
@@ -143,21 +144,25 @@ def cone_range(s_w, axis_w, half_angle, boxes: Boxes, floor_absorption):
     return jnp.where(use_box, nearest_box, d_floor), jnp.where(use_box, boxes.absorption[j], floor_absorption)
 
 
-def sonar_sample(key, qpos, geo: Geometry, boxes: Boxes, p: SonarParams, t_s=0.0):
+def sonar_sample(key, qpos, boxes: Boxes, p: SonarParams, t_s=0.0):
     """One ranging. Returns (reported range m, valid bool, true nearest range m).
 
-    Time of flight at the true speed of sound, jittered and quantised, is
+    The transducer sits at p.pos_b_m (body FLU) and ranges along body -z.  Time of
+    flight at the true speed of sound, jittered and rounded to the time quantum, is
     converted with the speed of sound at the assumed temperature.  No echo
     (dropout, absorption, out of range) reads as max range and is invalid;
     an interference spike is a uniform range inside [min, max] and looks valid.
     """
     k_echo, k_jit, k_spk, k_val = jax.random.split(key, 4)
     R = frames.quat_wxyz_to_rotmat(qpos[3:7])
-    s_w = qpos[:3] + R @ geo.sonar_pos_b
+    s_w = qpos[:3] + R @ p.pos_b_m
     d_true, absorb = cone_range(s_w, -R[:, 2], p.half_angle_rad, boxes, p.floor_absorption)
     tof = 2.0 * d_true / speed_of_sound(p.temperature_c) + p.timing_jitter_s * jax.random.normal(k_jit, ())
     tick = p.time_resolution_s
-    tof_q = jnp.where(tick > 0, jnp.floor(tof / jnp.where(tick > 0, tick, 1.0)) * tick, tof)
+    # The datasheet's 3 mm is the sensor's resolution, with no stated bias: the echo time is rounded to
+    # the nearest quantum (zero-mean error, variance tick^2/12), not truncated (a floor would read
+    # short by half a quantum, 1.5 mm).
+    tof_q = jnp.where(tick > 0, jnp.round(tof / jnp.where(tick > 0, tick, 1.0)) * tick, tof)
     d_rep = 0.5 * speed_of_sound(p.assumed_temperature_c) * tof_q
     p_echo = (1.0 - p.dropout_prob) * (1.0 - absorb)
     in_outage = (t_s >= p.outage[0]) & (t_s < p.outage[0] + p.outage[1])

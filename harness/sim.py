@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from estimators import flow as est_flow
-from estimators import frames
+from estimators import frames, horizontal
 from estimators import pipeline as est_pipeline
 from estimators.struct import pytree, tree_where
 from harness import camera, control, metrics, sensors, vehicle, wind
@@ -59,6 +59,9 @@ class FlightParams:
     yaw0_rad: jnp.ndarray
     pos_xy_sp_m: jnp.ndarray  # (2,)
     excitation: control.ExcitationParams
+    failsafe_mode: jnp.ndarray     # () int32, metrics.FAILSAFE_MODES index
+    failsafe_loss_s: jnp.ndarray   # () unaided time that triggers it
+    land_rate_mps: jnp.ndarray     # () the failsafe landing's descent rate
 
 
 @pytree
@@ -101,6 +104,12 @@ class Status:
     cause: jnp.ndarray    # () int32
     t_fail_s: jnp.ndarray
     airborne: jnp.ndarray  # () bool, latched once the gear has cleared the ground
+    # the loss-of-position failsafe (flight.failsafe): not a failure, the rollout flies on
+    unaided_s: jnp.ndarray     # () hold-phase time since a measurement last updated the horizontal estimate
+    failsafe: jnp.ndarray      # () bool, latched when unaided_s reached the trigger
+    t_failsafe_s: jnp.ndarray  # () when
+    h_failsafe_m: jnp.ndarray  # () the height estimate then (where a failsafe landing starts)
+    landed: jnp.ndarray        # () bool, a failsafe landing touched down (motors off after)
 
 
 @pytree
@@ -120,13 +129,14 @@ class SimState:
     n_sonar: jnp.ndarray        # () int32
     flow_quality_sum: jnp.ndarray  # () over frames
     n_frames: jnp.ndarray          # () frames taken
-    n_camera_on: jnp.ndarray       # () frames with the height estimate inside the flow gate
+    n_camera_on: jnp.ndarray       # () frames with the flow-scaling height estimate inside the flow gate
     rp_last_frame_rad: jnp.ndarray  # (2,) true roll, pitch at the last frame
     dframe_rp: metrics.Welford      # (2,) true roll, pitch change between frames in the hold, rad
 
 
 # Per-sensor streams: one key each, split once from the rollout key
 # (params.batch_params); each use folds in the tick or frame index.
+FAILSAFE_LAND = metrics.FAILSAFE_MODES.index("land")
 STREAMS = ("init", "imu", "mag", "sonar", "wind", "oracle", "camera", "baro")
 
 
@@ -194,7 +204,7 @@ class Engine:
         imu = sensors.imu_init(k_b, p.imu)
         imu, gyro, acc = sensors.imu_sample(imu, k_imu, jnp.zeros(3), jnp.zeros(3), q0, st.dt_s, p.imu)
         mag = sensors.mag_sample(k_mag, q0, p.imu)
-        rng, valid, _ = sensors.sonar_sample(k_son, qpos, geo, p.boxes, p.sonar)
+        rng, valid, _ = sensors.sonar_sample(k_son, qpos, p.boxes, p.sonar)
         m0 = est_pipeline.Measurements(gyro_rps=gyro, accel_mps2=acc, mag=mag, mag_valid=jnp.array(True),
                                        sonar_range_m=rng, sonar_valid=valid,
                                        baro_alt_m=jnp.zeros(()), baro_valid=jnp.array(False),
@@ -217,8 +227,10 @@ class Engine:
                       baro_alt_m=jnp.zeros(()), baro_drift_m=p.baro.drift_sigma_m * jax.random.normal(k_b2, ())),
             est=est, estimate=estimate, ctrl=control.init(p.ctrl),
             sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad,
-                                excite_mps2=jnp.zeros(3), excite_tilt_rad=z),
-            status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False)),
+                                excite_mps2=jnp.zeros(3), excite_tilt_rad=z, level=jnp.array(False)),
+            status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False),
+                          unaided_s=z, failsafe=jnp.array(False), t_failsafe_s=z, h_failsafe_m=z,
+                          landed=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z,
             rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
@@ -261,7 +273,8 @@ class Engine:
         ()) for the estimator's next tick, and count the frame."""
         held = s.held.replace(flow_px=flow_px, flow_quality=quality, flow_new=jnp.array(True))
         nav = p.est.flow
-        on = (s.estimate.h_m >= nav.gate_h_min_m) & (s.estimate.h_m <= nav.gate_h_max_m)
+        # the flow chain's gate: on the height that scales the flow, not the one the altitude loop holds
+        on = horizontal.in_gate(s.estimate.scale_h_m, nav)
         # Attitude change between frames (the variance law's sigma_dphi,dtheta), hold phase only.
         rp = frames.quat_wxyz_to_euler(s.data.qpos[3:7])[:2]
         t = (frame_idx + 1).astype(jnp.float32) * (self.static.every_cam * self.static.dt_s)
@@ -308,7 +321,7 @@ class Engine:
         mag = jnp.where(do_mag, sensors.mag_sample(ks["mag"], quat, p.imu), s.held.mag)
         do_son = k % st.every_sonar == 0
         rng, son_ok = jax.lax.cond(
-            do_son, lambda: sensors.sonar_sample(ks["sonar"], qpos, geo, p.boxes, p.sonar, t)[:2],
+            do_son, lambda: sensors.sonar_sample(ks["sonar"], qpos, p.boxes, p.sonar, t)[:2],
             lambda: (s.held.sonar_range_m, jnp.array(False)))
         do_baro = k % st.every_baro == 0
         baro_new, drift_new = sensors.baro_sample(s.held.baro_drift_m, ks["baro"], qpos[2] - self._z0(p), p.baro)
@@ -326,15 +339,27 @@ class Engine:
         # ---- estimation
         est_state, e = est_pipeline.step(s.est, meas, p.est)
 
-        # ---- setpoint and control
+        # ---- loss-of-position failsafe (flight.failsafe): hold-phase time with no measurement
+        # updating the horizontal estimate; at the trigger it latches, levels, and (land) descends.
         f = p.flight
-        armed = t >= f.takeoff_at_s
+        fs = s.status
+        unaided = jnp.where(e.aided_xy | (t < f.hold_start_s), 0.0, fs.unaided_s + dt)
+        trigger = (f.failsafe_mode > 0) & ~fs.failsafe & fs.airborne & (unaided >= f.failsafe_loss_s)
+        fs = fs.replace(unaided_s=unaided, failsafe=fs.failsafe | trigger,
+                        t_failsafe_s=jnp.where(trigger, t, fs.t_failsafe_s),
+                        h_failsafe_m=jnp.where(trigger, e.h_m, fs.h_failsafe_m))
+        landing = fs.failsafe & (f.failsafe_mode == FAILSAFE_LAND)
+
+        # ---- setpoint and control
+        armed = (t >= f.takeoff_at_s) & ~fs.landed
         ramp = f.climb_rate_mps * (t - f.takeoff_at_s)
         climbing = armed & (ramp < f.h_set_m)
         sig = control.excitation(t, f.excitation)
-        sp = s.sp.replace(h_m=jnp.where(armed, jnp.minimum(ramp, f.h_set_m), 0.0),
-                          vz_ff_mps=jnp.where(climbing, f.climb_rate_mps, 0.0),
-                          excite_mps2=sig * f.excitation.amp_mps2, excite_tilt_rad=sig * f.excitation.amp_tilt_rad)
+        h_land = fs.h_failsafe_m - f.land_rate_mps * (t - fs.t_failsafe_s)   # on down through the floor: touchdown
+        sp = s.sp.replace(h_m=jnp.where(landing, h_land, jnp.where(armed, jnp.minimum(ramp, f.h_set_m), 0.0)),
+                          vz_ff_mps=jnp.where(landing, -f.land_rate_mps, jnp.where(climbing, f.climb_rate_mps, 0.0)),
+                          excite_mps2=sig * f.excitation.amp_mps2, excite_tilt_rad=sig * f.excitation.amp_tilt_rad,
+                          level=fs.failsafe)
         integrate = armed & (e.h_m > 0.25)
         c = s.ctrl
         c = jax.lax.cond(k % st.every_pos == 0, lambda c: control.position_loop(c, e, sp, integrate, p.ctrl), lambda c: c, c)
@@ -345,7 +370,7 @@ class Engine:
         wind_x, wind_w = wind.step(s.wind_x, ks["wind"], p.wind)
         force, torque, _ = vehicle.external_wrench(qpos, qvel, d.act, wind_w, t, p.vehicle, geo, p.boxes, p.pulses)
         xfrc = jnp.zeros_like(d.xfrc_applied).at[geo.body_id].set(jnp.concatenate([force, torque]))
-        mid = s.replace(wind_x=wind_x, wind_w=wind_w, imu=imu, est=est_state, estimate=e, ctrl=c, sp=sp,
+        mid = s.replace(wind_x=wind_x, wind_w=wind_w, imu=imu, est=est_state, estimate=e, ctrl=c, sp=sp, status=fs,
                         held=s.held.replace(mag=mag, sonar_range_m=rng, sonar_valid=jnp.where(do_son, son_ok, s.held.sonar_valid),
                                             vel_mps=vel_meas, flow_new=jnp.array(False),
                                             baro_alt_m=baro_alt, baro_drift_m=baro_drift),
@@ -368,19 +393,27 @@ class Engine:
         finite = jnp.all(jnp.isfinite(q_new)) & jnp.all(jnp.isfinite(v_new))
         p_gear, _, _ = vehicle.gear_points(q_new, v_new, geo)
         clearance = jnp.min(p_gear[:, 2] - vehicle.ground_height(p.boxes, p_gear[:, :2]))
+        fs = mid.status
         airborne = s.status.airborne | (clearance > 0.05)
-        hit = s.status.airborne & (clearance < 0.0)
-        tilt = s.status.airborne & (frames.tilt_cos(q_new[3:7]) < metrics.TILT_LIMIT_COS)
-        away = (jnp.linalg.norm(q_new[:2] - f.pos_xy_sp_m) > metrics.FLYAWAY_M) | (q_new[2] > 20.0)
+        tilt_cos = frames.tilt_cos(q_new[3:7])
+        touch = s.status.airborne & (clearance < 0.0)
+        # a failsafe landing's touchdown, slow and upright, is a landing; after it the motors are off
+        soft = (fs.failsafe & (f.failsafe_mode == FAILSAFE_LAND) & (jnp.abs(v_new[2]) < metrics.TOUCHDOWN_VZ_MAX_MPS)
+                & (tilt_cos > metrics.TOUCHDOWN_TILT_COS))
+        landed = fs.landed | (touch & soft)
+        hit = touch & ~soft & ~fs.landed
+        tilt = s.status.airborne & ~landed & (tilt_cos < metrics.TILT_LIMIT_COS)
+        # a failsafe rollout drifts by design (level) or lands where the air takes it: no flyaway
+        away = ((jnp.linalg.norm(q_new[:2] - f.pos_xy_sp_m) > metrics.FLYAWAY_M) & ~fs.failsafe) | (q_new[2] > 20.0)
         cause = jnp.where(~finite, metrics.FAIL_NAN, jnp.where(hit, metrics.FAIL_HIT_FLOOR,
                           jnp.where(tilt, metrics.FAIL_TILT, jnp.where(away, metrics.FAIL_FLYAWAY, 0))))
         new_fail = (cause > 0) & ~s.status.failed
-        status = Status(failed=s.status.failed | (cause > 0),
-                        cause=jnp.where(new_fail, cause, s.status.cause).astype(jnp.int32),
-                        t_fail_s=jnp.where(new_fail, t + dt, s.status.t_fail_s), airborne=airborne)
+        status = fs.replace(failed=s.status.failed | (cause > 0),
+                            cause=jnp.where(new_fail, cause, s.status.cause).astype(jnp.int32),
+                            t_fail_s=jnp.where(new_fail, t + dt, s.status.t_fail_s), airborne=airborne, landed=landed)
 
-        # ---- metrics over the hold phase (true state after the step)
-        on = (t + dt >= f.hold_start_s) & ~status.failed
+        # ---- metrics over the hold phase (true state after the step), until a failure or the failsafe
+        on = (t + dt >= f.hold_start_s) & ~status.failed & ~status.failsafe
         rpy = frames.quat_wxyz_to_euler(q_new[3:7])
         h_true = q_new[2] - vehicle.ground_height(p.boxes, q_new[None, :2])[0]
         dyaw = e.rpy_rad[2] - rpy[2]
@@ -529,7 +562,7 @@ def _trace(s: SimState, idx, t):
         "est_rpy_rad": g(s.estimate.rpy_rad), "est_h_m": g(s.estimate.h_m),
         "est_vel_xy_mps": g(s.estimate.vel_xy_mps), "est_pos_xy_m": g(s.estimate.pos_xy_m),
         "h_sp_m": g(s.sp.h_m), "thrust_n": g(s.data.act), "sonar_range_m": g(s.held.sonar_range_m),
-        "wind_mps": g(s.wind_w), "failed": g(s.status.failed),
+        "wind_mps": g(s.wind_w), "failed": g(s.status.failed), "failsafe": g(s.status.failsafe),
         "flow_px": g(s.held.flow_px), "flow_quality": g(s.held.flow_quality),
         # the loops' own signals, for identification (harness/tune.py)
         "sonar_valid": g(s.held.sonar_valid), "est_h_dot_mps": g(s.estimate.h_dot_mps),

@@ -10,6 +10,13 @@ repeated over the floor plane; ``tile_m`` sets its physical size.  Kinds:
 * ``grass``, ``gravel``, ``brick``: the photographs scikit-image ships;
 * any other string: an image file, read with OpenCV (grey), resized to the tile.
 
+A photograph (or image file) does not tile: its left edge does not continue its
+right one, and repeated over the floor its borders are straight false edges in
+the camera's view.  So it is replaced by its periodic component (Moisan's
+periodic plus smooth decomposition, J. Math. Imaging Vis. 39, 2011,
+:func:`periodic_component`): the image minus the smooth field whose Laplacian
+is the border jump, which keeps the texture inside and removes the seams.
+
 ``contrast`` scales the grey levels about their mean.  The mip pyramid is
 built with ``cv2.pyrDown`` on the wrapped tile (so level edges tile too) and
 packed, level after level, into one flat atlas per texture (``atlas_layout``).
@@ -17,6 +24,7 @@ packed, level after level, into one flat atlas per texture (``atlas_layout``).
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -73,12 +81,57 @@ def make(kind: str, tile_m: float, contrast: float = 1.0, checker_m: float = 0.1
         tex = np.full((n, n), 0.8)
     elif kind in PHOTOS:
         import skimage.data
-        tex = cv2.resize(getattr(skimage.data, kind)(), (n, n), interpolation=cv2.INTER_AREA) / 255.0
+        tex = periodic_component(cv2.resize(getattr(skimage.data, kind)(), (n, n), interpolation=cv2.INTER_AREA) / 255.0)
     else:
         img = _read_image(kind)
-        tex = cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA) / 255.0
+        tex = periodic_component(cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA) / 255.0)
     mean = tex.mean()
     return np.clip(mean + contrast * (tex - mean), 0.0, 1.0).astype(np.float32)
+
+
+def periodic_component(u: np.ndarray) -> np.ndarray:
+    """The periodic component p of an image u (M, N), float64: u = p + s with s
+    smooth and p seamless when tiled (Moisan 2011).  s solves the discrete
+    Poisson equation whose right-hand side is the jump across u's borders, by
+    FFT; s has zero mean, so p has u's mean."""
+    u = np.asarray(u, np.float64)
+    M, N = u.shape
+    v = np.zeros_like(u)
+    v[0, :] += u[-1, :] - u[0, :]
+    v[-1, :] += u[0, :] - u[-1, :]
+    v[:, 0] += u[:, -1] - u[:, 0]
+    v[:, -1] += u[:, 0] - u[:, -1]
+    q = np.arange(M)[:, None]
+    r = np.arange(N)[None, :]
+    den = 2 * np.cos(2 * np.pi * q / M) + 2 * np.cos(2 * np.pi * r / N) - 4
+    den[0, 0] = 1.0
+    s_hat = np.fft.fft2(v) / den
+    s_hat[0, 0] = 0.0
+    return u - np.real(np.fft.ifft2(s_hat))
+
+
+def describe(tile: np.ndarray, tile_m: float) -> dict[str, float]:
+    """A tile's texture in physical terms: ``rms_contrast``, the grey levels' std over their mean;
+    ``feature_m``, the correlation length (the lag, in metres on the floor, at which the tile's
+    circular autocorrelation, averaged over directions, first falls to 1/e; 0 for a uniform tile)."""
+    t = np.asarray(tile, np.float64)
+    n = t.shape[0]
+    mean = float(t.mean())
+    z = t - mean
+    var = float((z * z).mean())
+    if var <= 1e-18 * max(mean * mean, 1e-30):   # uniform, to rounding
+        return {"rms_contrast": 0.0, "feature_m": 0.0}
+    f = np.fft.fft2(z)
+    ac = np.real(np.fft.ifft2(f * np.conj(f))) / (z.size * var)          # circular, ac[0, 0] = 1
+    k = np.fft.fftfreq(n) * n
+    r = np.hypot(k[:, None], k[None, :]).round().astype(int)              # radial lag, texels
+    prof = np.bincount(r.ravel(), ac.ravel()) / np.maximum(np.bincount(r.ravel()), 1)
+    below = np.nonzero(prof[: n // 2] < math.exp(-1.0))[0]
+    lag = float(below[0]) if below.size else float(n // 2)
+    if below.size and below[0] > 0:                                        # linear between the two lags
+        a, b = prof[below[0] - 1], prof[below[0]]
+        lag = below[0] - 1 + (a - math.exp(-1.0)) / (a - b)
+    return {"rms_contrast": math.sqrt(var) / mean if mean > 0 else float("inf"), "feature_m": float(lag * tile_m / n)}
 
 
 def _read_image(path: str) -> np.ndarray:

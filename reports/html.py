@@ -157,14 +157,21 @@ def _summary(pg: Page, ents: list[Entry]) -> None:
     body = []
     for e in ents:
         o = e.stats.overall
-        body.append([esc(e.label), esc(e.run.description), str(len(e.run.conditions)), str(o["n"]), str(o["n_failed"]),
-                     _cell(o["metrics"]["avg_pos_err_m"]), _fmt(o["metrics"]["max_pos_err_m"]["value"])])
-    pg.table(["run", "description", "conditions", "rollouts", "failed", "avg pos err m", "max pos err m"], body,
+        body.append([esc(e.label), esc(e.run.description), str(len(e.run.conditions)), str(o["n"]),
+                     esc(_outcomes(o["outcomes"])), _cell(o["metrics"]["avg_pos_err_m"]),
+                     _fmt(o["metrics"]["max_pos_err_m"]["value"])])
+    pg.table(["run", "description", "conditions", "rollouts", "outcomes", "avg pos err m", "max pos err m"], body,
              tid="summary-table")
-    pg.p("Failed rollouts (NaN, hit the floor, tilted past 60 deg, 10 m away) are counted and excluded from "
-         "every value.  Intervals are 95% percentile bootstrap intervals over rollouts (scipy.stats.bootstrap) of "
+    pg.p("Each rollout's outcome: held (flew the hold to the end), failsafe (its horizontal estimate went "
+         "unaided and the loss-of-position failsafe, flight.failsafe, took over: level or land), crash (NaN, "
+         "hit the floor, tilted past 60 deg) or flyaway (10 m away).  Only held rollouts give values.  Intervals are 95% percentile bootstrap intervals over rollouts (scipy.stats.bootstrap) of "
          "the statistic shown (a pooled std's interval is of the pooled std); max position error is the worst "
          "rollout's, without an interval.")
+
+
+def _outcomes(o: dict[str, int]) -> str:
+    """The outcome classes of a group's rollouts: 'held 250, failsafe 4, crash 0, flyaway 2'."""
+    return ", ".join(f"{k} {v}" for k, v in o.items())
 
 
 def _causes(causes: dict[str, int]) -> str:
@@ -210,7 +217,7 @@ def _paper_table(pg: Page, ents: list[Entry]) -> None:
     if not shown:
         pg.p("No paper_table run in this report (scenarios/paper_table.toml).")
         return
-    head = ["test condition", "N (failed)"] + [BY_LABEL[c] for c in stats.PAPER_COLUMNS]
+    head = ["test condition", "N: outcomes"] + [BY_LABEL[c] for c in stats.PAPER_COLUMNS]
     for e in shown:
         if len(shown) > 1:
             pg.h(3, e.label)
@@ -226,7 +233,7 @@ def _paper_table(pg: Page, ents: list[Entry]) -> None:
                     notes.append(cell_findings(row, c))
             if any(c["verdict"] != "holds" for c in row["cells"]):
                 notes += factor_findings(row, e.stats.factors)
-            body.append([esc(row["row"]), f'{row["n"]} ({row["n_failed"]})'] + cells)
+            body.append([esc(row["row"]), f'{row["n"]}: {esc(_outcomes(row["outcomes"]))}'] + cells)
         pg.table(head, body, tid=_aid("paper-table", e.label))
         pg.p(f"From run {esc(e.label)} ({esc(e.run.path)}).  '~' is read as within a factor of 2.  A verdict is "
              "'holds' when the whole interval is inside the bound, 'fails' when it is wholly outside, "
@@ -262,7 +269,7 @@ def _condition_sections(pg: Page, ents: list[Entry]) -> None:
         t = stats.condition_table(per)
         head = ["condition"] + [f"{v}: avg pos err m" for v in t["columns"]]
         body = [[esc(_cond_name(r["condition"]))] + [
-            (_cell(r["cells"][v]) + f' <span class="ci">N={r["cells"][v]["n"]}, failed {r["cells"][v]["n_failed"]}</span>')
+            (_cell(r["cells"][v]) + f' <span class="ci">N={r["cells"][v]["n"]}: {esc(_outcomes(r["cells"][v]["outcomes"]))}</span>')
             if v in r["cells"] else "-" for v in t["columns"]] for r in t["rows"]]
         pg.table(head, body, tid=_aid("conditions", e.label))
         x_key = next((k for k in keys if k != "case" and _numeric([c.get(k) for c in run.conditions])), None)

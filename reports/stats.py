@@ -18,6 +18,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 from scipy import stats
 
+from harness import rundir
+
 N_RESAMPLES = 2000
 
 
@@ -146,10 +148,12 @@ def group_stats(rows: Iterable[dict[str, Any]], metrics: Iterable[Metric] = METR
     and the rollouts' estimate errors as error_stats."""
     rs = list(rows)
     causes: dict[str, int] = {}
+    outcomes = dict.fromkeys(rundir.OUTCOMES, 0)
     for r in rs:
         if r["failed"]:
             causes[r["failure_cause"]] = causes.get(r["failure_cause"], 0) + 1
-    return {"n": len(rs), "n_failed": sum(causes.values()), "failure_causes": causes,
+        outcomes[rundir.outcome(r["failure_cause"] if r["failed"] else "")] += 1
+    return {"n": len(rs), "n_failed": sum(causes.values()), "failure_causes": causes, "outcomes": outcomes,
             "metrics": {m.name: aggregate(rs, m) for m in metrics},
             "estimate_errors": {k: error_stats(column_values(rs, k)) for k in ESTIMATE_ERRORS}}
 
@@ -311,7 +315,8 @@ def paper_table(per_condition: list[dict[str, Any]]) -> list[dict[str, Any]]:
                           "median": agg["median"], "n_values": agg["n_values"], "how": m.how,
                           "bound": bound.text(m.unit), "verdict": bound.verdict(agg["value"], agg["ci95"])})
         out.append({"row": title, "case": case, "condition": c["condition"], "estimator": c["estimator"],
-                    "n": c["n"], "n_failed": c["n_failed"], "failure_causes": c["failure_causes"], "cells": cells})
+                    "n": c["n"], "n_failed": c["n_failed"], "failure_causes": c["failure_causes"],
+                    "outcomes": c["outcomes"], "cells": cells})
     return out
 
 
@@ -341,8 +346,37 @@ def condition_table(per_condition: list[dict[str, Any]], metric: str = "avg_pos_
             key_vals.pop("case")   # a case that only names the variant
         key = tuple(sorted((k, repr(x)) for k, x in key_vals.items()))
         row = rows.setdefault(key, {"condition": key_vals, "cells": {}})
-        row["cells"][v] = dict(c["metrics"][metric], n=c["n"], n_failed=c["n_failed"])
+        row["cells"][v] = dict(c["metrics"][metric], n=c["n"], n_failed=c["n_failed"], outcomes=c["outcomes"])
     return {"metric": metric, "columns": variants, "rows": list(rows.values())}
+
+
+# ---- the drift law -----------------------------------------------------------
+
+def drift_law(rows: list[dict[str, Any]], metric: str = "final_pos_err_m") -> dict[str, Any]:
+    """How a dead-reckoned hover's error grows with the hold's length, per estimator: OLS of
+    log(metric) on log(hold_s) over the held rollouts, error ~ a T^b (b = 1/2 for a random walk
+    of the velocity error, 1 for a constant velocity bias), b with its 95% interval.  Failed
+    rollouts (by outcome) are counted per hold time, not fitted."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by.setdefault(r.get("estimator") or "?", []).append(r)
+    out: dict[str, Any] = {"metric": metric, "variants": {}}
+    for v, rs in sorted(by.items()):
+        held = [r for r in rs if not r["failed"] and r.get("hold_s") is not None and math.isfinite(r.get(metric, math.nan))]
+        T = np.array([r["hold_s"] for r in held], np.float64)
+        e = np.array([r[metric] for r in held], np.float64)
+        per = []
+        for t in sorted({round(float(r["hold_s"]), 6) for r in rs if r.get("hold_s") is not None}):
+            at = [r for r in rs if r.get("hold_s") is not None and round(float(r["hold_s"]), 6) == t]
+            ok = [r[metric] for r in at if not r["failed"] and math.isfinite(r.get(metric, math.nan))]
+            outcomes = dict.fromkeys(rundir.OUTCOMES, 0)
+            for r in at:
+                outcomes[rundir.outcome(r["failure_cause"] if r["failed"] else "")] += 1
+            per.append({"hold_s": t, "n": len(at), "outcomes": outcomes,
+                        "mean": float(np.mean(ok)) if ok else None,
+                        "geo_mean": float(np.exp(np.mean(np.log(np.maximum(ok, 1e-12))))) if ok else None})
+        out["variants"][v] = {"fit": _loglog_fit(T, e), "per_hold": per}
+    return out
 
 
 # ---- the variance law --------------------------------------------------------
@@ -365,8 +399,9 @@ def variance_law(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]) -
     (R/F): the image's pixels per radian, f_px.  sigma^2_dphi: the variance of
     the true roll/pitch change between frames (dframe_att_var_rad2).
     sigma^2_v: the horizontal velocity estimate's mean square error; in pixel
-    units sigma^2_u = sigma^2_v (f_px dt / h)^2, the flow error per frame that
-    it corresponds to (v = u h / (f dt)).  Three fits of log-log lines:
+    units sigma^2_u = sigma^2_v (f_px dt / h_cam)^2, the flow error per frame that
+    it corresponds to (v = u h_cam / (f dt)), with h_cam the camera's height,
+    the hold's mean CG height plus the camera's body z (alt_mean_m + camera_z_b_m).  Three fits of log-log lines:
     ``pixel`` (sigma^2_u on x), ``metric`` (sigma^2_v on x) and
     ``metric_attitude_only`` (sigma^2_v on sigma^2_dphi, where f cancels).
     Also per condition the geometric means, to show where the law bends."""
@@ -374,11 +409,14 @@ def variance_law(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]) -
     for r in rows:
         if r["failed"]:
             continue
-        need = ("dframe_att_var_rad2", "vel_est_rmse_mps", "f_px", "frame_dt_s", "alt_mean_m")
+        need = ("dframe_att_var_rad2", "vel_est_rmse_mps", "f_px", "frame_dt_s", "alt_mean_m", "camera_z_b_m")
         vals = [r.get(k) for k in need]
         if any(v is None or not math.isfinite(v) for v in vals):
             continue
-        var_att, vel_rmse, f_px, dt, h = vals
+        var_att, vel_rmse, f_px, dt, h_cg, cam_z = vals
+        h = h_cg + cam_z
+        if h <= 0:
+            continue
         var_v = vel_rmse ** 2
         pts.append({"condition": r["condition"], "x": f_px ** 2 * var_att, "var_att": var_att,
                     "var_v": var_v, "var_u": var_v * (f_px * dt / h) ** 2, "f_px": f_px})

@@ -5,7 +5,8 @@ comes from :mod:`reports.stats` (one aggregator), computed once per run as a
 
 The flat JSON shape (`harness run --json`, summary.json): per group of
 rollouts (all of a run, or one condition) ``n_rollouts``, ``n_failed``,
-``failure_causes`` ({cause: count}), and for every metric of
+``failure_causes`` ({cause: count}), ``outcomes`` ({held, failsafe, crash, flyaway: count}),
+and for every metric of
 :data:`stats.METRICS` its value under its own name (``avg_pos_err_m``, ...),
 ``NAME_ci95`` ([low, high], the 95% percentile bootstrap interval of that same
 statistic, or null) and ``NAME_median`` (the median of the per-rollout
@@ -25,7 +26,8 @@ def flat(group: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if group.get("condition") is not None:
         out.update(condition=group["condition"], values=group["values"], estimator=group.get("estimator"))
-    out.update(n_rollouts=group["n"], n_failed=group["n_failed"], failure_causes=group["failure_causes"])
+    out.update(n_rollouts=group["n"], n_failed=group["n_failed"], failure_causes=group["failure_causes"],
+               outcomes=group["outcomes"])
     for name, agg in group["metrics"].items():
         out[name] = agg["value"]
         out[f"{name}_ci95"] = agg["ci95"]
@@ -105,8 +107,11 @@ def markdown_table(rs: stats.RunStats) -> str:
 
 
 def failure_text(group: dict[str, Any]) -> str:
+    """'3 failed (flyaway: 1, failsafe_land: 2); outcomes held 61, failsafe 2, crash 0, flyaway 1'."""
     causes = ", ".join(f"{k}: {v}" for k, v in group["failure_causes"].items())
-    return f"{group['n_failed']} failed" + (f" ({causes})" if causes else "")
+    outcomes = ", ".join(f"{k} {v}" for k, v in group.get("outcomes", {}).items())
+    return (f"{group['n_failed']} failed" + (f" ({causes})" if causes else "")
+            + (f"; outcomes {outcomes}" if outcomes else ""))
 
 
 def markdown_report(name: str, description: str, rs: stats.RunStats) -> str:

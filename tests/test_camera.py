@@ -237,3 +237,55 @@ def test_one_level_per_frame_is_within_one_dn_of_per_pixel_levels(z, rpy):
     assert d.mean() < 1.0
     # and the comparison can fail: two levels off is far more than 1 DN
     assert np.abs(a - _per_pixel_lod_render(tile, np.concatenate([qp[:2], [4 * z], qp[3:]]))).mean() > 1.0
+
+
+@pytest.mark.parametrize("kind", textures.PHOTOS)
+def test_photographs_tile_without_seams(kind):
+    """A photograph repeated over the floor once had straight false edges at its borders (its
+    left edge does not continue its right one).  Its periodic component (Moisan 2011) tiles:
+    the jump across the wrap is no bigger than between neighbouring rows and columns inside,
+    up to what the picture's own structure leaves (brick's courses do not repeat at the tile:
+    their rows), with the photograph's mean and contrast kept."""
+    import skimage.data
+    n = textures.TILE_PX
+    raw = cv2.resize(getattr(skimage.data, kind)(), (n, n), interpolation=cv2.INTER_AREA) / 255.0
+    tile = textures.make(kind, 1.0)
+    p = textures.periodic_component(raw)
+    assert abs(p.mean() - raw.mean()) < 1e-9
+    assert p.std() == pytest.approx(raw.std(), rel=0.01)
+
+    def seam(x, axis):   # mean |jump| across the wrap over the mean |step| inside
+        x = np.moveaxis(x, axis, 0)
+        return np.abs(x[0] - x[-1]).mean() / np.abs(np.diff(x, axis=0)).mean()
+    for axis in (0, 1):
+        assert seam(raw, axis) > 1.9                                      # the seams it had
+        limit = 2.1 if (kind, axis) == ("brick", 0) else 1.0
+        assert seam(tile, axis) < limit
+        assert seam(tile, axis) < 0.35 * seam(raw, axis)
+
+
+def test_periodic_component_of_a_ramp_is_flat():
+    # a linear ramp is all seam and no texture: its periodic component is flat at its mean
+    ramp = np.add.outer(np.arange(64.0), np.arange(64.0)) / 128.0
+    p = textures.periodic_component(ramp)
+    assert p.std() < 0.02 * ramp.std() and abs(p.mean() - ramp.mean()) < 1e-12
+    np.testing.assert_allclose(textures.periodic_component(np.full((8, 8), 0.3)), 0.3, atol=1e-15)
+
+
+def test_texture_description_in_physical_units():
+    """textures.describe on a texture of known statistics: white noise smoothed by a Gaussian of
+    sigma texels has the autocorrelation exp(-r^2 / (4 sigma^2)), so its correlation length is
+    2 sigma; its RMS contrast is std / mean, and floor.contrast scales it linearly."""
+    n, sig, tile_m = textures.TILE_PX, 4.0, 2.0
+    rng = np.random.default_rng(5)
+    k = np.fft.fftfreq(n)
+    g = np.exp(-2 * (np.pi * sig) ** 2 * (k[:, None] ** 2 + k[None, :] ** 2))   # Gaussian's transfer function
+    z = np.real(np.fft.ifft2(np.fft.fft2(rng.standard_normal((n, n))) * g))
+    tile = 0.5 + 0.1 * z / z.std()
+    d = textures.describe(tile, tile_m)
+    assert d["rms_contrast"] == pytest.approx(tile.std() / tile.mean(), rel=1e-9) == pytest.approx(0.2, rel=0.01)
+    assert d["feature_m"] == pytest.approx(2 * sig * tile_m / n, rel=0.05)
+    assert textures.describe(np.full((n, n), 0.8), 1.0) == {"rms_contrast": 0.0, "feature_m": 0.0}
+    g1, g2 = (textures.describe(textures.make("gravel", 1.0, contrast=c), 1.0) for c in (1.0, 0.1))
+    assert g2["rms_contrast"] == pytest.approx(0.1 * g1["rms_contrast"], rel=1e-3)
+    assert g2["feature_m"] == pytest.approx(g1["feature_m"], rel=1e-3)

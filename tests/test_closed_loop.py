@@ -455,3 +455,73 @@ def test_engine_backend_switches_give_the_same_numbers(engine_pair):
     rec = engine_pair["a"][1]
     assert np.asarray(rec["image"]).std() > 5.0                               # a textured floor was rendered
     assert np.asarray(rec["frame"]["frame_quality"])[-10:].mean() > 0.5     # and the flow saw it (airborne)
+
+
+@pytest.mark.parametrize("variant", ["paper", "flow_only_sonar_hold", "flow_only_sonar_scale"])
+def test_camera_on_counts_the_flow_chains_gate(tmp_path, variant):
+    """camera_on_frac counts the frames that the flow chain's altitude gate lets through, and that
+    gate is on the height that scales the flow (the variant's scale source), not the held one: for
+    flow_only_sonar_* the two differ.  One take_flow, eagerly, with each height put in and out of
+    the gate."""
+    import jax
+    import jax.numpy as jnp
+    from harness import params, sim
+    sc, _ = config.load(scenario(tmp_path, BASE + f'[estimator]\nvariant = "{variant}"\n'), ["rollouts=1"])
+    eng = sim.Engine(params.static_of(sc))
+    p = jax.tree_util.tree_map(lambda x: x[0], params.batch_params([(0, sc, 0, 1)], 1, sc.seed, eng.geo))
+    s0 = eng.init(p)
+    lo, hi = float(p.est.flow.gate_h_min_m), float(p.est.flow.gate_h_max_m)
+    inside, outside = 0.5 * (lo + hi), hi + 1.0
+    for h_hold, h_scale in ((inside, outside), (outside, inside)):
+        s = s0.replace(estimate=s0.estimate.replace(h_m=jnp.float32(h_hold), scale_h_m=jnp.float32(h_scale)))
+        new = eng.take_flow(s, jnp.zeros(2, jnp.float32), jnp.float32(1.0), jnp.int32(0), p)
+        assert float(new.n_frames - s.n_frames) == 1.0
+        assert float(new.n_camera_on - s.n_camera_on) == (1.0 if h_scale == inside else 0.0)
+
+
+FAILSAFE = BASE.replace("rollouts = 8", "rollouts = 1").replace("duration_s = 16.0", "duration_s = 12.0").replace(
+    "hold_start_s = 8.0", "hold_start_s = 2.5") + """
+[estimator]
+variant = "paper"
+[gains.flow]
+gate_h_max_m = 0.6          # the flow is gated off above 0.6 m: lost on the climb to 1 m
+[wind]
+mean_speed_mps = 3.0
+turbulence = "none"
+[[design.cases]]
+name = "none"
+set = { "flight.failsafe.mode" = "none" }
+[[design.cases]]
+name = "level"
+set = { "flight.failsafe.mode" = "level" }
+[[design.cases]]
+name = "land"
+set = { "flight.failsafe.mode" = "land" }
+"""
+
+
+def test_loss_of_position_failsafe(tmp_path):
+    """Paper in 3 m/s wind with its flow gated off above 0.6 m: climbing to 1 m it loses the
+    flow, and 1 s into the hold (2.5 s) the failsafe triggers.  ``none`` dead-reckons a zero
+    velocity and is blown 10 m away (a flyaway); ``level`` holds the height level and drifts,
+    an outcome of its own (failsafe_level, not a flyaway); ``land`` descends at 0.7 m/s and
+    touches down upright (failsafe_land, landed, no crash)."""
+    p = scenario(tmp_path, FAILSAFE)
+    sc, raw = config.load(p)
+    res = runner.run(sc, raw, str(p))
+    by = {res.conditions[r["condition"]]["case"]: r for r in res.rows}
+    assert by["none"]["outcome"] == "flyaway" and by["none"]["failure_cause"] == "flyaway"
+    assert math.isnan(by["none"]["t_failsafe_s"])
+    for mode in ("level", "land"):
+        r = by[mode]
+        assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
+        # unaided from the hold's start (the flow went at 0.6 m, before it): 1 s later, to a tick
+        assert r["t_failsafe_s"] == pytest.approx(2.5 + 1.0, abs=0.01)
+        assert r["t_fail_s"] == r["t_failsafe_s"]
+    assert not by["level"]["failsafe_landed"] and by["land"]["failsafe_landed"]
+    # the level rollout flew on at its height; the landed one sits on the floor
+    assert by["level"]["final_pos_err_m"] > 5.0
+    assert by["land"]["final_pos_err_m"] < by["level"]["final_pos_err_m"]
+    s = summary.summarize(res.rows)
+    assert s["n_failed"] == 3
+    assert s["failure_causes"] == {"flyaway": 1, "failsafe_level": 1, "failsafe_land": 1}

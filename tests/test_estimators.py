@@ -217,3 +217,45 @@ def test_joint_ekf_is_consistent_on_its_own_model():
     assert abs(nees_run.mean() - 6.0) < 4 * 0.15
     assert abs(nis_r.mean() - 1.0) < 4 * 0.007
     assert abs(nis_f.mean() - 2.0) < 4 * 0.007
+
+
+@pytest.mark.parametrize("reset_count", [5, 1000])
+def test_joint_ekf_follows_a_step_in_the_ground(reset_count):
+    """Level hover at 1 m over a floor that steps up 0.3 m (flying onto a box) at 1 s, ranges at
+    50 Hz with 3 mm noise: the range gate rejects the step, and reset_count consistent rejections
+    re-initialise the height (as the seed's filter does), 0.08 s after the step.  With the reset
+    off (1000), the fault this guards against, the estimate stays on the old floor until its
+    variance has grown past the gate: 0.26 s here, with the flow scaled by a height 43% high."""
+    from estimators import ekf
+    from harness import config, params, vehicle
+    sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=ekf"])
+    P = params.condition_params(sc, vehicle.geometry(vehicle.load_mjmodel(500)))
+    kp = P.est.ekf.replace(reset_count=jnp.float32(reset_count))
+    assert float(P.est.ekf.reset_count) == 5 and float(P.est.ekf.reset_tol_m) == pytest.approx(0.05)
+    off, g = float(kp.range_offset_m), float(P.est.attitude.gravity_mps2)
+    n, every = 1000, 10                                   # 2 s at 500 Hz, ranges at 50 Hz
+    h_true = np.where(np.arange(n) * DT < 1.0, 1.0, 0.7)
+    z = h_true - off + 0.003 * np.random.default_rng(2).normal(size=n)
+    quat, zero3 = jnp.asarray([1.0, 0.0, 0.0, 0.0], jnp.float32), jnp.zeros(3, jnp.float32)
+    acc = jnp.asarray([0.0, 0.0, g], jnp.float32)
+
+    def body(s, inp):
+        k, zr = inp
+        s = ekf.predict(s, quat, acc, zero3, jnp.float32(DT), kp, g)
+        s = ekf.update_range(s, zr, k % every == 0, kp)
+        return s, (s.x[2], s.P[2, 2], s.P[2, 5])
+
+    _, (h, Ph, Phv) = jax.jit(lambda z: jax.lax.scan(body, ekf.init(jnp.float32(1.0)), (jnp.arange(n), z)))(
+        jnp.asarray(z, jnp.float32))
+    h, Ph, Phv = np.asarray(h), np.asarray(Ph), np.asarray(Phv)
+    step = 500
+    assert np.abs(h[step - 100:step] - 1.0).max() < 0.01       # on the old floor before
+    if reset_count == 5:
+        k5 = step + 4 * every                                  # the 5th range after the step
+        assert np.abs(h[step:k5] - 1.0).max() < 0.01           # four rejected
+        assert h[k5] == pytest.approx(0.7, abs=0.012)          # the fifth re-initialises
+        assert Ph[k5] == pytest.approx(float(kp.r_range_m) ** 2, rel=1e-3) and Phv[k5] == 0.0
+        assert np.abs(h[k5 + 100:] - 0.7).max() < 0.01         # and it tracks the new floor
+    else:   # every range rejected until the height's variance has grown past the gate
+        follow = step + int(np.argmax(np.abs(h[step:] - 0.7) < 0.02))
+        assert (follow - step) * DT > 0.2

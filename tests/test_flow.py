@@ -48,11 +48,13 @@ def test_lk_pyramid_tracks_a_shift_one_level_cannot():
     """12 mm of forward motion at 0.96 m: 8.33 px along -u, beyond one-level
     LK's capture range on gravel.  One level converges to a wrong answer;
     the coarse-to-fine pyramid (2x2 box levels, flow doubled on the way down)
-    finds the exact motion, as OpenCV's pyramidal LK does.  Measured:
-    levels=1 median -6.93 px; levels=2 17 of 18 regions within 0.17 px (one
-    region, on a repeated gravel pattern, locks onto a wrong minimum);
-    levels=3 every region within 0.15 px of the truth and 0.21 px of OpenCV
-    (maxLevel=2)."""
+    finds the exact motion, as OpenCV's pyramidal LK does.  Measured on the
+    seamless gravel tile (textures.periodic_component): levels=2 16 of 18
+    regions within 0.2 px (one region, on a repeated gravel pattern, locks
+    onto a wrong minimum; one is 0.23 px off); levels=3 15 regions within
+    0.02 px, the others 0.09, 0.13 and 0.23 px.  OpenCV (maxLevel=2) on the
+    same frames has its three largest errors, 0.22-0.39 px, in those three
+    regions: the image's, not the tracker's."""
     h, dx = 0.96, 0.012
     tile = textures.make("gravel", 1.0)
     a = render(tile, qpos(0.1, 0.2, 1.0))
@@ -62,14 +64,14 @@ def test_lk_pyramid_tracks_a_shift_one_level_cannot():
     got = {lv: np.asarray(lk(jnp.asarray(a), jnp.asarray(b), jnp.asarray(CENTRES), 30, 8, lv)[0]) for lv in (1, 2, 3)}
     err = {lv: np.hypot(v[:, 0] - expect, v[:, 1]) for lv, v in got.items()}
     assert abs(np.median(got[1][:, 0]) - expect) > 1.0                # one level cannot
-    assert (err[2] < 0.2).sum() >= 17 and abs(np.median(got[2][:, 0]) - expect) < 0.02
-    assert err[3].max() < 0.2
+    assert (err[2] < 0.2).sum() >= 16 and abs(np.median(got[2][:, 0]) - expect) < 0.02
+    assert (err[3] < 0.02).sum() >= 15 and err[3].max() < 0.25
     # Each level starts from the coarser level's flow, doubled: with only two
     # Gauss-Newton steps per level three levels still land on the motion
-    # (measured: all 18 regions within 0.2 px, median 0.013 px; without the
-    # doubling none do).
+    # (measured: the same errors as 8 steps, the largest 0.23 px; without the
+    # doubling, measured on the tile before it was made seamless, none did).
     few = np.asarray(lk(jnp.asarray(a), jnp.asarray(b), jnp.asarray(CENTRES), 30, 2, 3)[0])
-    assert (np.hypot(few[:, 0] - expect, few[:, 1]) < 0.2).all()
+    assert (np.hypot(few[:, 0] - expect, few[:, 1]) < 0.25).all()
     a8, b8 = np.round(a).astype(np.uint8), np.round(b).astype(np.uint8)
     nxt, st, _ = cv2.calcOpticalFlowPyrLK(a8, b8, CENTRES.reshape(-1, 1, 2), None, winSize=(30, 30), maxLevel=2,
                                           criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-3))
@@ -93,16 +95,49 @@ def test_lb_filter_with_fixed_bounds():
     """lb_bounds = fixed: the box is FlowParams.lb_fixed whatever the vectors'
     spread (the robust box would sit around the cluster at (3.0, -0.5)):
     reject drops exactly the vectors outside [-2, 4] x [-1, 1]; clip pulls
-    them back along the segment from the box centre (1, 0) to its edge."""
+    them back along the segment from the box centre (1, 0), or from the zero
+    flow (the seed's reading), to its edge."""
     d = np.array([[3.0, -0.5], [3.1, -0.4], [2.9, -0.6], [3.0, -0.5], [6.0, 0.0], [1.0, 3.0], [-4.0, -2.0]], np.float32)
     valid = jnp.ones(len(d), bool)
     fp = FP.replace(lb_fixed=jnp.asarray([-2.0, 4.0, -1.0, 1.0], jnp.float32))
     _, kept = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("reject", "fixed")))
     np.testing.assert_array_equal(np.asarray(kept), [True, True, True, True, False, False, False])
-    vec, kept = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("clip", "fixed")))
+    vec, kept = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("clip", "fixed", "centre")))
     assert np.asarray(kept).all()
     np.testing.assert_allclose(np.asarray(vec), [[3.0, -0.5], [3.1, -0.4], [2.9, -0.6], [3.0, -0.5], [4.0, 0.0],
                                                   [1.0, 1.0], [-1.5, -1.0]], atol=1e-6)
+    vec, kept = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("clip", "fixed", "zero")))
+    assert np.asarray(kept).all()          # the zero flow is inside this box: every segment is visible
+    np.testing.assert_allclose(np.asarray(vec), [[3.0, -0.5], [3.1, -0.4], [2.9, -0.6], [3.0, -0.5], [4.0, 0.0],
+                                                  [1 / 3, 1.0], [-2.0, -1.0]], atol=1e-6)
+    # reject is a point-in-box test whatever the origin
+    for origin in ("zero", "centre"):
+        _, k = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("reject", "fixed", origin)))
+        np.testing.assert_array_equal(np.asarray(k), [True, True, True, True, False, False, False])
+
+
+def test_lb_filter_from_the_zero_flow_enters_a_box_that_excludes_it():
+    """The seed's reading with the vehicle moving: the box [1, 4] x [-1, 1] does not hold the zero
+    flow, so each segment t Q from it enters the box at t0 > 0 (Liang-Barsky's entering branch).
+    clip keeps the exit point of the segments that reach the box, drops a vector short of it (t0 > 1),
+    one pointing away, and one that passes the box's corner (it leaves y <= 1 before it enters
+    x >= 1); the centre origin keeps them all, pulled toward (2.5, 0)."""
+    d = jnp.asarray([[3.0, -0.5], [6.0, 0.0], [0.5, 0.0], [-3.0, 0.0], [2.0, 3.0]], jnp.float32)
+    box = jnp.asarray([1.0, 4.0, -1.0, 1.0], jnp.float32)
+    t0, t1, vis = flow.liang_barsky(jnp.zeros_like(d), d, box)
+    np.testing.assert_allclose(np.asarray(t0)[:3], [1 / 3, 1 / 6, 2.0], rtol=1e-6)   # entering, t0 > 0
+    np.testing.assert_array_equal(np.asarray(vis), [True, True, False, False, False])
+    fp = FP.replace(lb_fixed=box)
+    valid = jnp.ones(5, bool)
+    vec, kept = flow.lb_filter(d, valid, fp.replace(**flow.lb_codes("clip", "fixed", "zero")))
+    np.testing.assert_array_equal(np.asarray(kept), [True, True, False, False, False])
+    np.testing.assert_allclose(np.asarray(vec)[:2], [[3.0, -0.5], [4.0, 0.0]], atol=1e-6)
+    vec_c, kept_c = flow.lb_filter(d, valid, fp.replace(**flow.lb_codes("clip", "fixed", "centre")))
+    assert np.asarray(kept_c).all()
+    np.testing.assert_allclose(np.asarray(vec_c)[2:], [[1.0, 0.0], [1.0, 0.0], [7 / 3, 1.0]], atol=1e-6)
+    # invalid regions stay dropped
+    _, kept_i = flow.lb_filter(d, valid.at[0].set(False), fp.replace(**flow.lb_codes("clip", "fixed", "zero")))
+    assert not bool(kept_i[0]) and bool(kept_i[1])
     # the robust box of the same vectors (median +- k MAD, here [2.56, 3.45] x
     # [-0.95, -0.06]) clips the outlier (6, 0) elsewhere: the code selects the bounds
     vec_r, _ = flow.lb_filter(jnp.asarray(d), valid, fp.replace(**flow.lb_codes("clip", "robust")))
@@ -152,10 +187,13 @@ def test_lb_filter_rejects_or_clips_outliers():
     vec, kept = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("reject")))
     kept = np.asarray(kept)
     assert not kept[3] and not kept[11] and kept.sum() >= 15
-    vec_c, kept_c = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("clip")))
+    vec_c, kept_c = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("clip", origin="centre")))
     assert np.asarray(kept_c).all()
     clipped = np.asarray(vec_c)
     assert np.abs(clipped[3] - [-1.5, 0.8]).max() < 0.5   # pulled back to the box edge
+    # from the zero flow, both outliers' segments miss the box around the cluster: dropped
+    vec_z, kept_z = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("clip", origin="zero")))
+    np.testing.assert_array_equal(np.asarray(kept_z), kept)
     vec_o, kept_o = flow.lb_filter(d, valid, FP.replace(**flow.lb_codes("off")))
     np.testing.assert_array_equal(np.asarray(vec_o), np.asarray(d))
     # the averaged flow: outliers move the unfiltered mean, not the filtered one

@@ -147,14 +147,15 @@ def test_the_report_s_numbers_are_the_statistics_of_the_run(runs, tmp_path):
     body = _table(page, "paper-table-paper_table")
     assert [r[0] for r in body] == [r["row"] for r in expected]
     for tr, row in zip(body, expected):
-        assert tr[1] == f'{row["n"]} ({row["n_failed"]})'
+        assert tr[1] == f'{row["n"]}: ' + ", ".join(f"{k} {v}" for k, v in row["outcomes"].items())
+        assert sum(row["outcomes"].values()) == row["n"] and row["outcomes"]["held"] == row["n"] - row["n_failed"]
         for td, c in zip(tr[2:], row["cells"]):
             assert td.startswith(_cell_text(c) + " paper"), (td, c)
             assert td.endswith(f'{c["bound"]}: {c["verdict"]}')
     summary_rows = {r[0]: r for r in _table(page, "summary-table")}
     for run in data:
         o = stats.overall_stats(run.rows)
-        assert summary_rows[run.name][3:7] == [str(o["n"]), str(o["n_failed"]), _cell_text(o["metrics"]["avg_pos_err_m"]),
+        assert summary_rows[run.name][3:7] == [str(o["n"]), html._outcomes(o["outcomes"]), _cell_text(o["metrics"]["avg_pos_err_m"]),
                                                html._fmt(o["metrics"]["max_pos_err_m"]["value"])]
 
 

@@ -77,19 +77,16 @@ def test_surface_absorption_is_the_nearest_surfaces():
 def params(**kw):
     base = dict(temperature_c=20.0, assumed_temperature_c=20.0, half_angle_rad=ALPHA, min_range_m=0.02,
                 max_range_m=4.0, time_resolution_s=1.75e-5, timing_jitter_s=0.0, spike_prob=0.0, dropout_prob=0.0,
-                floor_absorption=0.0, outage=[0.0, 0.0])
+                floor_absorption=0.0, outage=[0.0, 0.0], pos_b_m=[0.0, 0.0, -0.04])
     base.update(kw)
     return sensors.SonarParams(**{k: jnp.asarray(v, jnp.float32) for k, v in base.items()})
-
-
-GEO = vehicle.geometry(vehicle.load_mjmodel(500))
 
 
 def sample_many(p, z_cg=1.04, n=20000, tilt=0.0, bxs=NO_BOXES):
     q = frames.euler_to_quat_wxyz(jnp.asarray([tilt, 0.0, 0.0], jnp.float32))
     qpos = jnp.concatenate([jnp.asarray([0.0, 0.0, z_cg], jnp.float32), q])
     keys = jax.random.split(jax.random.key(1), n)
-    f = jax.jit(jax.vmap(lambda k: sensors.sonar_sample(k, qpos, GEO, bxs, p)))
+    f = jax.jit(jax.vmap(lambda k: sensors.sonar_sample(k, qpos, bxs, p)))
     return [np.asarray(x) for x in f(keys)]
 
 
@@ -110,6 +107,46 @@ def test_time_quantisation():
     rng, _, _ = sample_many(params(time_resolution_s=1e-4), n=100)
     ticks = rng / (0.5 * float(sensors.speed_of_sound(20.0)) * 1e-4)
     np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-3)
+
+
+def test_quantisation_is_unbiased():
+    # Jitter of one quantum spreads the echo time over several quanta: rounding leaves the mean
+    # range on the truth (a truncating timer would read short by half a quantum, 1.5 mm).
+    rng, valid, d_true = sample_many(params(timing_jitter_s=1.75e-5), n=40000)
+    assert valid.all()
+    err = rng - d_true
+    half_quantum = 0.25 * float(sensors.speed_of_sound(20.0)) * 1.75e-5
+    assert half_quantum == pytest.approx(1.5e-3, rel=0.01)
+    assert abs(err.mean()) < 0.1 * half_quantum          # standard error here is 0.016 mm
+    # and the spread is the jitter's with the rounding's uniform variance added
+    q = 2 * half_quantum
+    assert err.std() == pytest.approx(math.hypot(0.5 * float(sensors.speed_of_sound(20.0)) * 1.75e-5, q / math.sqrt(12)),
+                                      rel=0.03)
+
+
+@pytest.mark.parametrize("offset_m", [0.04, 0.1, 0.25])
+def test_transducer_ranges_from_its_mount(offset_m):
+    # CG 1.04 m up, level: the transducer offset_m below it reads 1.04 - offset_m.
+    rng, valid, d_true = sample_many(params(time_resolution_s=0.0, pos_b_m=[0.0, 0.0, -offset_m]), n=16)
+    assert valid.all()
+    np.testing.assert_allclose(d_true, 1.04 - offset_m, atol=1e-6)
+    np.testing.assert_allclose(rng, 1.04 - offset_m, atol=1e-6)
+
+
+def test_mount_offset_key_moves_the_sensor_and_the_estimators_together():
+    # `--set sonar.mount_offset_m=0.1` once moved only the estimators' offset and left the simulated
+    # sonar at the MJCF's site: a silent 6 cm height bias.  Both now come from the one key.
+    from harness import config, params as hp
+    geo = vehicle.geometry(vehicle.load_mjmodel(500))
+    for off in (config.Sonar().mount_offset_m, 0.1):
+        sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", [f"sonar.mount_offset_m={off}"])
+        t = hp.condition_params(sc, geo)
+        assert float(t.sonar.pos_b_m[2]) == pytest.approx(-off, abs=1e-7)
+        assert float(t.est.altitude.offset_m) == pytest.approx(off, abs=1e-7)
+        assert float(t.est.ekf.range_offset_m) == pytest.approx(off, abs=1e-7)
+    # the default is the MJCF's site, x and y included
+    t = hp.condition_params(config.load(config.SCENARIO_DIR / "hover.toml")[0], geo)
+    np.testing.assert_array_equal(np.asarray(t.sonar.pos_b_m), np.asarray(geo.sonar_pos_b))
 
 
 def binom_ok(k, n, p, z=4.0):
@@ -140,7 +177,7 @@ def test_outage_window_has_no_echo_not_even_spikes():
     p = params(spike_prob=0.5, outage=[1.0, 2.0])
     qpos = jnp.concatenate([jnp.asarray([0.0, 0.0, 1.04], jnp.float32), jnp.asarray([1.0, 0, 0, 0], jnp.float32)])
     keys = jax.random.split(jax.random.key(3), 500)
-    f = jax.jit(jax.vmap(lambda k, t: sensors.sonar_sample(k, qpos, GEO, NO_BOXES, p, t)[1], in_axes=(0, None)))
+    f = jax.jit(jax.vmap(lambda k, t: sensors.sonar_sample(k, qpos, NO_BOXES, p, t)[1], in_axes=(0, None)))
     assert not np.asarray(f(keys, jnp.float32(1.5))).any()
     assert np.asarray(f(keys, jnp.float32(3.5))).all()
 

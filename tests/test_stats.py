@@ -140,8 +140,9 @@ def test_condition_table_groups_variants_by_condition():
 
 def test_variance_law_recovers_known_exponents():
     """Synthetic rollouts that obey sigma_u^2 = c (R/F)^2 sigma_dphi^2 exactly
-    (lognormal scatter): the pixel fit finds b = 1, and in metric units f
-    cancels (sigma_v^2 ~ sigma_dphi^2 alone, b = 1 there with R^2 near 1)."""
+    (lognormal scatter): the pixel fit finds b = 1 and c (pixels from the
+    camera's height, 4 cm below the CG's), and in metric units f cancels
+    (sigma_v^2 ~ sigma_dphi^2 alone, b = 1 there with R^2 near 1)."""
     rng = np.random.default_rng(3)
     rows, conds = [], []
     for ci, (binning, noise) in enumerate((b, n) for b in (2, 4, 8) for n in (1.0, 10.0, 30.0)):
@@ -152,12 +153,36 @@ def test_variance_law_recovers_known_exponents():
             var_u = 0.05 * f_px ** 2 * var_att * np.exp(0.05 * rng.standard_normal())
             var_v = var_u * (h / (f_px * dt)) ** 2
             rows.append({"condition": ci, "rollout": r, "failed": False, "dframe_att_var_rad2": var_att,
-                         "vel_est_rmse_mps": float(np.sqrt(var_v)), "f_px": f_px, "frame_dt_s": dt, "alt_mean_m": h})
+                         "vel_est_rmse_mps": float(np.sqrt(var_v)), "f_px": f_px, "frame_dt_s": dt,
+                         "alt_mean_m": h + 0.04, "camera_z_b_m": -0.04})
     rows.append(dict(rows[0], failed=True, vel_est_rmse_mps=float("nan")))
     law = stats.variance_law(rows, conds)
     assert law["n_points"] == 144
     px, met, att = law["pixel"], law["metric"], law["metric_attitude_only"]
     assert px["b_ci95"][0] < 1.0 < px["b_ci95"][1] and px["r2"] > 0.99
+    # the constant: converting with the CG's height would overstate sigma_u^2 by (1.04/1)^2, +8%
+    assert abs(px["a"] - np.log(0.05)) < 0.02
     assert att["b_ci95"][0] < 1.0 < att["b_ci95"][1] and att["r2"] > 0.99
     assert met["r2"] < att["r2"]     # adding (R/F)^2 to the metric regressor only adds scatter
     assert len(law["per_condition"]) == 9
+
+
+@pytest.mark.parametrize("b_true", [0.5, 1.0])
+def test_drift_law_recovers_the_exponent(b_true):
+    """Synthetic rollouts whose error grows as a T^b (lognormal scatter): the fit finds b inside
+    its interval, failed rollouts are counted per hold time and left out of the fit."""
+    rng = np.random.default_rng(7)
+    rows = []
+    for T in (8.0, 30.0, 60.0, 120.0):
+        for r in range(32):
+            rows.append({"estimator": "paper", "hold_s": T, "failed": False, "failure_cause": "",
+                         "final_pos_err_m": 0.02 * T ** b_true * np.exp(0.3 * rng.standard_normal())})
+        rows.append({"estimator": "paper", "hold_s": T, "failed": True, "failure_cause": "failsafe_land",
+                     "final_pos_err_m": float("nan")})
+    law = stats.drift_law(rows)
+    fit = law["variants"]["paper"]["fit"]
+    assert fit["n"] == 128 and fit["b_ci95"][0] < b_true < fit["b_ci95"][1]
+    assert fit["b_ci95"][1] - fit["b_ci95"][0] < 0.2
+    per = law["variants"]["paper"]["per_hold"]
+    assert [p["hold_s"] for p in per] == [8.0, 30.0, 60.0, 120.0]
+    assert all(p["outcomes"] == {"held": 32, "failsafe": 1, "crash": 0, "flyaway": 0} for p in per)

@@ -33,12 +33,16 @@ trace_rollouts = [1]
 BATCH = 1
 
 
-def same_rows(a, b):
+def same_rows(a, b, rel=0.0):
+    """Row for row equal; floats to rel (0: bit for bit), everything else exactly."""
     assert len(a) == len(b)
     for ra, rb in zip(a, b):
         assert ra.keys() == rb.keys()
         for k in ra:
             x, y = ra[k], rb[k]
+            if isinstance(x, float) and rel and not math.isnan(x):
+                assert abs(x - y) <= rel * max(abs(x), abs(y)), (k, x, y)
+                continue
             assert x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y)), (k, x, y)
 
 
@@ -196,11 +200,13 @@ def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, refe
 def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
     """Two (forced) CPU devices: each batch of 4 is split 2 + 2, and each
     device flies its shard as one device flies a batch of 2: the rows equal an
-    unsharded sweep in batches of 2, value for value.  (Against other batch
-    sizes the float32 round-off differs, as XLA vectorises each size its own
-    way, and the difference depends on the CPU: measured up to 3.1e-3 relative
-    in alt_est_rmse_m against batches of 1 on an AMD EPYC, under 2e-3 on an
-    Intel Xeon.)"""
+    unsharded sweep in batches of 2.  On an AMD EPYC value for value; on an
+    Intel Xeon with AVX-512 (Sapphire Rapids) the partitioned program rounds
+    differently, measured 1.6e-6 relative in avg_pos_err_m, so floats are
+    compared to 1e-5 (a rollout flown with another's keys or state differs by
+    whole percent).  (Against other batch sizes the float32 round-off differs,
+    as XLA vectorises each size its own way: measured up to 3.1e-3 relative
+    in alt_est_rmse_m against batches of 1 on the EPYC, under 2e-3 on a Xeon.)"""
     out = tmp_path / "run"
     r = harness_cli("sweep", str(scen), "--out", str(out), "--batch-rollouts", "4",
                     env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, timeout=900)
@@ -209,7 +215,7 @@ def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
     sc, raw = config.load(scen)
     rows = sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), 4)).rows
     two = sweep.sweep(sc, raw, str(scen), tmp_path / "two", 2, display=False)
-    same_rows(rows, two.result.rows)
+    same_rows(rows, two.result.rows, rel=1e-5)
 
 
 def _main(capsys, *argv):
