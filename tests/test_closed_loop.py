@@ -84,7 +84,9 @@ def cases(tmp_path_factory):
 
 
 # `harness run scenarios/hover.toml` measured on the 2-core CI machine
-# (2026-12-16, runner.run in-process, the same flights): each summary figure
+# (2026-12-16, runner.run in-process, the same flights; the altitude rows again
+# on 2026-12-18 after the sonar's echo time is rounded, not truncated: the
+# 1.5 mm the truncation read short had held the CG 1.5 mm high): each summary figure
 # and its standard error over the 64 rollouts (half the summary's 95%
 # interval / 2.0; for the averages also sd / sqrt(64) of the per-rollout
 # values: avg pos err sd 0.0068 m, alt mean sd 0.00012 m).  The test asks
@@ -95,9 +97,9 @@ HOVER = {
     "avg_pos_err_m": (0.01585, 0.00083),
     "alt_std_m": (0.001344, 0.0000128),        # pooled within-flight std
     "rollpitch_std_deg": (0.0931, 0.0011),     # pooled
-    "alt_mean_m": (1.001055, 0.0000140),
+    "alt_mean_m": (0.999552, 0.0000142),
     "vel_est_rmse_mps": (0.02826, 0.0000357),  # the oracle sensor's 0.02 m/s per axis, held between samples
-    "alt_est_rmse_m": (0.002687, 0.0000106),
+    "alt_est_rmse_m": (0.002225, 0.0000105),
 }
 # The worst rollout's maximum (0.0451 m measured) is an extreme of 64: per
 # rollout the maximum is 0.0284 m mean, 0.0085 m sd.  Bound: above the mean
@@ -478,50 +480,3 @@ def test_camera_on_counts_the_flow_chains_gate(tmp_path, variant):
         assert float(new.n_frames - s.n_frames) == 1.0
         assert float(new.n_camera_on - s.n_camera_on) == (1.0 if h_scale == inside else 0.0)
 
-
-FAILSAFE = BASE.replace("rollouts = 8", "rollouts = 1").replace("duration_s = 16.0", "duration_s = 12.0").replace(
-    "hold_start_s = 8.0", "hold_start_s = 2.5") + """
-[estimator]
-variant = "paper"
-[gains.flow]
-gate_h_max_m = 0.6          # the flow is gated off above 0.6 m: lost on the climb to 1 m
-[wind]
-mean_speed_mps = 3.0
-turbulence = "none"
-[[design.cases]]
-name = "none"
-set = { "flight.failsafe.mode" = "none" }
-[[design.cases]]
-name = "level"
-set = { "flight.failsafe.mode" = "level" }
-[[design.cases]]
-name = "land"
-set = { "flight.failsafe.mode" = "land" }
-"""
-
-
-def test_loss_of_position_failsafe(tmp_path):
-    """Paper in 3 m/s wind with its flow gated off above 0.6 m: climbing to 1 m it loses the
-    flow, and 1 s into the hold (2.5 s) the failsafe triggers.  ``none`` dead-reckons a zero
-    velocity and is blown 10 m away (a flyaway); ``level`` holds the height level and drifts,
-    an outcome of its own (failsafe_level, not a flyaway); ``land`` descends at 0.7 m/s and
-    touches down upright (failsafe_land, landed, no crash)."""
-    p = scenario(tmp_path, FAILSAFE)
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
-    by = {res.conditions[r["condition"]]["case"]: r for r in res.rows}
-    assert by["none"]["outcome"] == "flyaway" and by["none"]["failure_cause"] == "flyaway"
-    assert math.isnan(by["none"]["t_failsafe_s"])
-    for mode in ("level", "land"):
-        r = by[mode]
-        assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
-        # unaided from the hold's start (the flow went at 0.6 m, before it): 1 s later, to a tick
-        assert r["t_failsafe_s"] == pytest.approx(2.5 + 1.0, abs=0.01)
-        assert r["t_fail_s"] == r["t_failsafe_s"]
-    assert not by["level"]["failsafe_landed"] and by["land"]["failsafe_landed"]
-    # the level rollout flew on at its height; the landed one sits on the floor
-    assert by["level"]["final_pos_err_m"] > 5.0
-    assert by["land"]["final_pos_err_m"] < by["level"]["final_pos_err_m"]
-    s = summary.summarize(res.rows)
-    assert s["n_failed"] == 3
-    assert s["failure_causes"] == {"flyaway": 1, "failsafe_level": 1, "failsafe_land": 1}

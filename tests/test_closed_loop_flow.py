@@ -27,11 +27,16 @@ name = "gravel"
 set = {{ "floor.texture" = "gravel" }}
 [[design.cases]]
 name = "white"
-set = {{ "floor.texture" = "white" }}
+# no failsafe: the drift of a vehicle that flies on without flow (the failsafe cases are below)
+set = {{ "floor.texture" = "white", "flight.failsafe.mode" = "none" }}
 [[design.cases]]
 name = "gravel_paper"
 set = {{ "floor.texture" = "gravel", "estimator.variant" = "paper" }}
-'''
+''' + "".join(f'''[[design.cases]]
+name = "failsafe_{mode}"
+# the flow gated off above 0.6 m, so lost on the climb to 1 m; 3 m/s of steady wind
+set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.gate_h_max_m" = 0.6, "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "flight.failsafe.mode" = "{mode}" }}
+''' for mode in ("none", "level", "land"))
 
 
 def fly(path, body):
@@ -59,6 +64,29 @@ def test_flow_closes_the_loop_over_texture(flights):
         # the gate: camera on from 0.5 m in the climb, so most but not all frames
         assert 0.7 < r["camera_on_frac"] < 1.0
         assert r["flow_quality_mean"] > 0.8
+
+
+def test_loss_of_position_failsafe(flights):
+    """Paper in 3 m/s of wind with its flow gated off above 0.6 m: climbing to 1 m it loses the
+    flow, and 1 s into the hold (5 s) the failsafe triggers.  ``none`` dead-reckons a zero
+    velocity and is blown downwind, no failsafe; ``level`` holds the height level and drifts,
+    an outcome of its own (failsafe_level, never a flyaway); ``land`` descends at 0.7 m/s and
+    touches down upright (failsafe_land, landed, no crash), short of where ``level`` drifts."""
+    per, rows, _ = flights
+    for r in rows["failsafe_none"]:
+        assert math.isnan(r["t_failsafe_s"]) and not r["failure_cause"].startswith("failsafe")
+        assert r["outcome"] in ("held", "flyaway") and r["final_pos_err_m"] > 3.0
+    for mode in ("level", "land"):
+        for r in rows[f"failsafe_{mode}"]:
+            assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
+            # unaided from the hold's start (the flow went at 0.6 m, before it): 1 s later, to a tick
+            assert r["t_failsafe_s"] == pytest.approx(5.0 + 1.0, abs=0.01)
+            assert r["t_fail_s"] == r["t_failsafe_s"]
+            assert r["failsafe_landed"] == (mode == "land")
+    for lv, la in zip(rows["failsafe_level"], rows["failsafe_land"]):
+        assert lv["final_pos_err_m"] > 3.0 and la["final_pos_err_m"] < lv["final_pos_err_m"]
+    assert per["failsafe_land"]["outcomes"] == {"held": 0, "failsafe": 2, "crash": 0, "flyaway": 0}
+    assert per["failsafe_land"]["failure_causes"] == {"failsafe_land": 2}
 
 
 def test_blank_floor_degrades_without_nan_and_reports_it(flights):
@@ -129,19 +157,21 @@ def _paired(rows, a, b, key):
 
 def test_blacked_out_camera_and_silent_sonar_degrade_without_nan(variants):
     """Lens covered for the whole flight and no echo for 3 s of the hold:
-    quality is zero, the flow chains take no velocity; the rollouts either fly
-    on (finite metrics) or are flagged with a cause, never NaN (with no flow
-    the EKF's velocity is dead-reckoned on the accelerometer and most rollouts
-    leave 10 m: measured 2 of 3 flag a flyaway)."""
+    quality is zero, the EKF fuses no flow; the rollouts are flagged with a
+    cause, never NaN.  With no flow the EKF's velocity is dead-reckoned on the
+    accelerometer (before issue 17, 2 of 3 flew 10 m away); now the hold's
+    first second unaided triggers the default failsafe, which lands them
+    (measured: all 3 at 6.0 s, landed 2.8 to 8.6 m from the setpoint)."""
     per, rows, _ = variants
     for r in rows["ekf_blind"]:
         assert r["flow_quality_mean"] == 0.0
         assert math.isfinite(r["final_pos_err_m"])
-        if r["failed"]:
-            assert r["failure_cause"] in ("flyaway", "hit_floor", "tilt_over_60deg")
+        assert r["failed"] and r["failure_cause"] in ("failsafe_land", "flyaway", "hit_floor", "tilt_over_60deg")
+        if r["failure_cause"] == "failsafe_land":
+            assert r["t_failsafe_s"] == pytest.approx(5.0 + 1.0, abs=0.01) and r["failsafe_landed"]
+        elif r["failure_cause"] == "flyaway":
             assert r["final_pos_err_m"] >= 10.0
-            continue
-        assert all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "alt_est_rmse_m"))
+    assert sum(r["failure_cause"] == "failsafe_land" for r in rows["ekf_blind"]) >= 2
 
 
 def test_sonar_outage_the_ekf_holds_and_the_seed_filter_does_not(variants):
@@ -149,20 +179,22 @@ def test_sonar_outage_the_ekf_holds_and_the_seed_filter_does_not(variants):
     propagates height on the accelerometer and keeps flying on every rollout.
     The seed's constant-velocity filter predicts at its last velocity, the
     altitude loop's velocity integrator winds up against an estimate that
-    does not move, and the vehicle leaves its height (README "Findings";
-    on these flights it sinks into the floor).  Paired on the same flights.
-    Measured: EKF alt std 0.062, 0.058, 0.047 m (no outage: 0.0039 to
-    0.0042 m; with the camera on, flow updates move the unranged height
-    through its 1/h scale: alt est rmse 0.04 to 0.08 m), bound mean + 4 sd
-    = 0.09 m; the seed filter: all 3 hit the floor, 2.1 to 2.6 s into the
-    outage."""
+    does not move, and the vehicle leaves its height (README "Findings").
+    Paired on the same flights.  Measured after issue 17 (sonar rounded):
+    EKF alt std 0.060, 0.061, 0.054 m (no outage: 0.0040 to 0.0041 m; with
+    the camera on, flow updates move the unranged height through its 1/h
+    scale), bound 0.09 m; the seed filter: 2 of 3 hit the floor, 2.2 and
+    2.6 s into the outage, the third sinks and climbs back with alt std
+    0.133 m, 2.2 times the EKF's on its flight (bound 1.5; before issue 17
+    all 3 hit the floor)."""
     per, rows, _ = variants
     ekf = sorted(rows["ekf_outage"], key=lambda r: r["rollout"])
     paper = sorted(rows["paper_outage"], key=lambda r: r["rollout"])
     for e, p in zip(ekf, paper):
         assert e["sonar_valid_frac"] < 0.8 and p["sonar_valid_frac"] < 0.8    # the 3 s outage happened
         assert not e["failed"] and e["alt_std_m"] < 0.09
-        assert (p["failed"] and p["failure_cause"] == "hit_floor") or p["alt_std_m"] > 5 * e["alt_std_m"]
+        assert (p["failed"] and p["failure_cause"] == "hit_floor") or p["alt_std_m"] > 1.5 * e["alt_std_m"]
+    assert sum(p["failure_cause"] == "hit_floor" for p in paper) >= 2
 
 
 def test_ekf_estimates_velocity_better_than_the_seed_chain(variants):
@@ -252,9 +284,12 @@ def test_variant_factors_are_the_ratio_of_the_paired_means(variants):
         assert f["factor"] == pytest.approx(_factor(rows[name], rows["paper"]), rel=1e-12)
         lo, hi = f["ci95"]
         assert lo <= f["factor"] <= hi and hi > lo
-    # where every reference rollout failed there is no factor, and the failures are counted
+    # the outage cases' own noise group: the failures are counted, and the factor is over the
+    # pairs whose reference rollout held (none where every one failed)
     f = by[("ekf", True)]
-    assert f["factor"] is None and f["failed"] == [sum(r["failed"] for r in rows["ekf_outage"]), 3]
+    ref_failed = sum(r["failed"] for r in rows["paper_outage"])
+    assert f["failed"] == [sum(r["failed"] for r in rows["ekf_outage"]), ref_failed]
+    assert (f["factor"] is None) == (ref_failed == 3)
 
 
 def test_run_reports_the_factor_between_variants(tmp_path, flights, root):

@@ -22,9 +22,13 @@ from harness import flightlog, replay
 
 ROOT = Path(__file__).resolve().parent.parent
 # What replaying a recording must reproduce: the closed loop's estimates within
-# this absolute tolerance (m/s, m, rad).  Measured: 1.3e-7 m/s, 4.5e-8 m, 5e-10 rad
-# (float32 arithmetic fused differently in the batch and in the replay scan).
-REPRO_ATOL = 1e-6
+# this absolute tolerance (m/s, m, rad): float32 arithmetic fused differently in the batch and
+# in the replay scan.  Measured on an AMD EPYC at 1393d9b: 1.3e-7 m/s, 4.5e-8 m, 5e-10 rad; on an
+# Intel Xeon (AVX-512) after issue 17's changes, 1.07e-6 m in the height and 2.7e-5 m/s in its
+# rate from 2.4 s on, over the box: a discrete step (one of the altitude filter's gate or reset
+# decisions taken on an ulp-different innovation, we think; not isolated), not a drift.  A replay
+# that misaligns a measurement by one tick is off by mm and cm/s.
+REPRO_ATOL = 1e-4
 
 
 def _harness(*args, timeout=900):

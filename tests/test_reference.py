@@ -42,7 +42,10 @@ def test_reference_agrees_with_mjx_within_the_monte_carlo_interval(both):
 # indoor 0.8% (alt est rmse), outdoor calm 2.7% (pos est rmse), flow_only
 # 16% (vel est rmse, one rollout; rollpitch std 9%).  Bounds: about 3x that (indoor:
 # 2%, the tolerance this test had on the indoor altitude metrics).
-REL_TOL = {"indoor": 0.02, "outdoor_calm": 0.08, "flow_only": 0.5}
+# indoor 0.05: the height estimate's rmse (2.3 mm) rests on 3 mm sonar quanta, and a sample whose
+# echo time the two engines' positions put on either side of a quantum boundary reads a quantum
+# apart: measured 3.2% on one rollout of three (the others 0.08% and 0.03%) after issue 17.
+REL_TOL = {"indoor": 0.05, "outdoor_calm": 0.08, "flow_only": 0.5}
 
 
 def test_reference_rollouts_fly_the_same_flights(both):

@@ -202,9 +202,12 @@ def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
     device flies its shard as one device flies a batch of 2: the rows equal an
     unsharded sweep in batches of 2.  On an AMD EPYC value for value; on an
     Intel Xeon with AVX-512 (Sapphire Rapids) the partitioned program rounds
-    differently, measured 1.6e-6 relative in avg_pos_err_m, so floats are
-    compared to 1e-5 (a rollout flown with another's keys or state differs by
-    whole percent).  (Against other batch sizes the float32 round-off differs,
+    differently and the closed loop carries the round-off through the 30 s
+    until it moves a sonar range across a 3 mm quantum: measured 1.6e-6
+    relative in avg_pos_err_m at ae1913d, and 1.4e-3 in alt_std_m after
+    issue 17 rounds the echo time.  So floats are compared to 1e-2 relative
+    (a rollout flown with another's keys or state differs by tens of
+    percent).  (Against other batch sizes the float32 round-off differs,
     as XLA vectorises each size its own way: measured up to 3.1e-3 relative
     in alt_est_rmse_m against batches of 1 on the EPYC, under 2e-3 on a Xeon.)"""
     out = tmp_path / "run"
@@ -215,7 +218,7 @@ def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
     sc, raw = config.load(scen)
     rows = sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), 4)).rows
     two = sweep.sweep(sc, raw, str(scen), tmp_path / "two", 2, display=False)
-    same_rows(rows, two.result.rows, rel=1e-5)
+    same_rows(rows, two.result.rows, rel=1e-2)
 
 
 def _main(capsys, *argv):
