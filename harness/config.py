@@ -143,7 +143,8 @@ class Excitation(Section):
 
 class Failsafe(Section):
     """What the autopilot does when its horizontal estimate has gone unaided: no flow frame (no
-    velocity measurement for the oracle) updated it for ``flow_loss_s`` during the hold phase.
+    velocity measurement for the oracle) updated it for ``flow_loss_s``, counted once one has in
+    the air (a position had and lost, in the climb too) or from the hold's start (one never had).
     The flow chain counts a frame inside the altitude gate with quality at or above
     gains.flow.quality_min; the EKF a flow update it fused.  ``none`` flies on (the estimate
     dead-reckons until the vehicle is 10 m away: a flyaway); ``level`` holds the height with zero

@@ -105,7 +105,8 @@ class Status:
     t_fail_s: jnp.ndarray
     airborne: jnp.ndarray  # () bool, latched once the gear has cleared the ground
     # the loss-of-position failsafe (flight.failsafe): not a failure, the rollout flies on
-    unaided_s: jnp.ndarray     # () hold-phase time since a measurement last updated the horizontal estimate
+    ever_aided: jnp.ndarray    # () bool, airborne, a measurement has updated the horizontal estimate
+    unaided_s: jnp.ndarray     # () time since one last did (counted once ever_aided, or in the hold phase)
     failsafe: jnp.ndarray      # () bool, latched when unaided_s reached the trigger
     t_failsafe_s: jnp.ndarray  # () when
     h_failsafe_m: jnp.ndarray  # () the height estimate then (where a failsafe landing starts)
@@ -229,7 +230,7 @@ class Engine:
             sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad,
                                 excite_mps2=jnp.zeros(3), excite_tilt_rad=z, level=jnp.array(False)),
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False),
-                          unaided_s=z, failsafe=jnp.array(False), t_failsafe_s=z, h_failsafe_m=z,
+                          ever_aided=jnp.array(False), unaided_s=z, failsafe=jnp.array(False), t_failsafe_s=z, h_failsafe_m=z,
                           landed=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z,
@@ -339,13 +340,16 @@ class Engine:
         # ---- estimation
         est_state, e = est_pipeline.step(s.est, meas, p.est)
 
-        # ---- loss-of-position failsafe (flight.failsafe): hold-phase time with no measurement
-        # updating the horizontal estimate; at the trigger it latches, levels, and (land) descends.
+        # ---- loss-of-position failsafe (flight.failsafe): time with no measurement updating the
+        # horizontal estimate, counted once the estimate has been aided in the air (a position that
+        # was had and is lost) or from the hold's start (one never had); at the trigger it latches,
+        # levels, and (land) descends.
         f = p.flight
         fs = s.status
-        unaided = jnp.where(e.aided_xy | (t < f.hold_start_s), 0.0, fs.unaided_s + dt)
+        ever = fs.ever_aided | (e.aided_xy & fs.airborne)
+        unaided = jnp.where(e.aided_xy | ~(ever | (t >= f.hold_start_s)), 0.0, fs.unaided_s + dt)
         trigger = (f.failsafe_mode > 0) & ~fs.failsafe & fs.airborne & (unaided >= f.failsafe_loss_s)
-        fs = fs.replace(unaided_s=unaided, failsafe=fs.failsafe | trigger,
+        fs = fs.replace(ever_aided=ever, unaided_s=unaided, failsafe=fs.failsafe | trigger,
                         t_failsafe_s=jnp.where(trigger, t, fs.t_failsafe_s),
                         h_failsafe_m=jnp.where(trigger, e.h_m, fs.h_failsafe_m))
         landing = fs.failsafe & (f.failsafe_mode == FAILSAFE_LAND)

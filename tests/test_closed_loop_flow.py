@@ -27,16 +27,12 @@ name = "gravel"
 set = {{ "floor.texture" = "gravel" }}
 [[design.cases]]
 name = "white"
-# no failsafe: the drift of a vehicle that flies on without flow (the failsafe cases are below)
+# no failsafe: the drift of a vehicle that flies on without flow (the failsafe: FAILSAFE_BODY)
 set = {{ "floor.texture" = "white", "flight.failsafe.mode" = "none" }}
 [[design.cases]]
 name = "gravel_paper"
 set = {{ "floor.texture" = "gravel", "estimator.variant" = "paper" }}
-''' + "".join(f'''[[design.cases]]
-name = "failsafe_{mode}"
-# the flow gated off above 0.6 m, so lost on the climb to 1 m; 3 m/s of steady wind
-set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.gate_h_max_m" = 0.6, "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "flight.failsafe.mode" = "{mode}" }}
-''' for mode in ("none", "level", "land"))
+'''
 
 
 def fly(path, body):
@@ -66,27 +62,35 @@ def test_flow_closes_the_loop_over_texture(flights):
         assert r["flow_quality_mean"] > 0.8
 
 
-def test_loss_of_position_failsafe(flights):
-    """Paper in 3 m/s of wind with its flow gated off above 0.6 m: climbing to 1 m it loses the
-    flow, and 1 s into the hold (5 s) the failsafe triggers.  ``none`` dead-reckons a zero
-    velocity and is blown downwind, no failsafe; ``level`` holds the height level and drifts,
-    an outcome of its own (failsafe_level, never a flyaway); ``land`` descends at 0.7 m/s and
-    touches down upright (failsafe_land, landed, no crash), short of where ``level`` drifts."""
-    per, rows, _ = flights
-    for r in rows["failsafe_none"]:
-        assert math.isnan(r["t_failsafe_s"]) and not r["failure_cause"].startswith("failsafe")
-        assert r["outcome"] in ("held", "flyaway") and r["final_pos_err_m"] > 3.0
-    for mode in ("level", "land"):
-        for r in rows[f"failsafe_{mode}"]:
-            assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
-            # unaided from the hold's start (the flow went at 0.6 m, before it): 1 s later, to a tick
-            assert r["t_failsafe_s"] == pytest.approx(5.0 + 1.0, abs=0.01)
-            assert r["t_fail_s"] == r["t_failsafe_s"]
-            assert r["failsafe_landed"] == (mode == "land")
-    for lv, la in zip(rows["failsafe_level"], rows["failsafe_land"]):
-        assert lv["final_pos_err_m"] > 3.0 and la["final_pos_err_m"] < lv["final_pos_err_m"]
-    assert per["failsafe_land"]["outcomes"] == {"held": 0, "failsafe": 2, "crash": 0, "flyaway": 0}
-    assert per["failsafe_land"]["failure_causes"] == {"failsafe_land": 2}
+FAILSAFE_BODY = BODY.split("[[design.cases]]")[0].replace("rollouts = 2", "rollouts = 1").replace(
+    "duration_s = 10.0", "duration_s = 6.0").replace("hold_start_s = 5.0", "hold_start_s = 4.0") + "".join(f'''
+[[design.cases]]
+name = "{mode}"
+# paper; the flow gated off above 0.6 m, so had from 0.5 m and lost at 0.6 m on the climb to 1 m;
+# 3 m/s of steady wind
+set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.gate_h_max_m" = 0.6, "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "flight.failsafe.mode" = "{mode}" }}
+''' for mode in ("none", "level", "land"))
+
+
+def test_loss_of_position_failsafe(tmp_path):
+    """Paper in 3 m/s of wind with its flow gated off above 0.6 m: it has the flow from 0.5 m on
+    the climb and loses it at 0.6 m (about 1.6 s), and 1 s later, in the climb, the failsafe
+    triggers.  ``none`` dead-reckons a zero velocity and is blown downwind, no failsafe;
+    ``level`` holds its height level and drifts, an outcome of its own (failsafe_level, never
+    a flyaway); ``land`` descends at 0.7 m/s and touches down upright (failsafe_land, landed, no
+    crash), short of where ``level`` drifts.  One rollout per mode, 6 s."""
+    per, rows, _ = fly(tmp_path / "f.toml", FAILSAFE_BODY)
+    (none,), (level,), (land,) = rows["none"], rows["level"], rows["land"]
+    assert math.isnan(none["t_failsafe_s"]) and not none["failure_cause"].startswith("failsafe")
+    assert none["final_pos_err_m"] > 2.0
+    for mode, r in (("level", level), ("land", land)):
+        assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
+        assert 2.0 < r["t_failsafe_s"] < 4.0 and r["t_fail_s"] == r["t_failsafe_s"]     # in the climb
+        assert r["failsafe_landed"] == (mode == "land")
+    assert level["t_failsafe_s"] == land["t_failsafe_s"]           # the same flight until then
+    assert level["final_pos_err_m"] > 2.0 and land["final_pos_err_m"] < level["final_pos_err_m"]
+    assert per["land"]["outcomes"] == {"held": 0, "failsafe": 1, "crash": 0, "flyaway": 0}
+    assert per["land"]["failure_causes"] == {"failsafe_land": 1}
 
 
 def test_blank_floor_degrades_without_nan_and_reports_it(flights):

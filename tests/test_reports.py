@@ -77,8 +77,11 @@ def test_noise_groups_share_draws_across_estimators_only():
     conds = [{"case": "a", "estimator.variant": "paper", "wind.mean_speed_mps": 0.0},
              {"case": "b", "estimator.variant": "flow_only", "wind.mean_speed_mps": 0.0},
              {"case": "c", "gains.flow.q_px": 1.0, "wind.mean_speed_mps": 0.0},
-             {"case": "d", "estimator.variant": "paper", "wind.mean_speed_mps": 3.0}]
-    assert params.noise_groups(conds) == [0, 0, 0, 1]
+             {"case": "d", "estimator.variant": "paper", "wind.mean_speed_mps": 3.0},
+             {"case": "e", "flight.failsafe.mode": "level", "wind.mean_speed_mps": 0.0},
+             {"case": "f", "flight.failsafe.mode": "none", "wind.mean_speed_mps": 3.0},
+             {"case": "g", "flight.hold_start_s": 4.0, "wind.mean_speed_mps": 0.0}]
+    assert params.noise_groups(conds) == [0, 0, 0, 1, 0, 1, 2]
 
 
 def test_flat_views_are_the_aggregator_s_numbers():
