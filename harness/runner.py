@@ -386,7 +386,7 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     # unless it then crashed (the crash is its outcome); its hold metrics stop at the trigger.
     sim_failed = np.asarray(state.status.failed)
     fs = np.asarray(state.status.failsafe) & ~sim_failed
-    fs_cause = np.where(np.asarray(p.flight.failsafe_mode) == metrics.FAILSAFE_MODES.index("land"),
+    fs_cause = np.where(np.asarray(p.flight.failsafe_mode) == sim.FAILSAFE_LAND,
                         metrics.FAIL_FAILSAFE_LAND, metrics.FAIL_FAILSAFE_LEVEL)
     cause = np.where(fs, fs_cause, np.asarray(state.status.cause))
     cols = metrics.finalize(state.metrics, sim_failed | fs, cause)

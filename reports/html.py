@@ -158,7 +158,7 @@ def _summary(pg: Page, ents: list[Entry]) -> None:
     for e in ents:
         o = e.stats.overall
         body.append([esc(e.label), esc(e.run.description), str(len(e.run.conditions)), str(o["n"]),
-                     esc(_outcomes(o["outcomes"])), _cell(o["metrics"]["avg_pos_err_m"]),
+                     esc(stats.outcome_text(o["outcomes"])), _cell(o["metrics"]["avg_pos_err_m"]),
                      _fmt(o["metrics"]["max_pos_err_m"]["value"])])
     pg.table(["run", "description", "conditions", "rollouts", "outcomes", "avg pos err m", "max pos err m"], body,
              tid="summary-table")
@@ -167,11 +167,6 @@ def _summary(pg: Page, ents: list[Entry]) -> None:
          "hit the floor, tilted past 60 deg) or flyaway (10 m away).  Only held rollouts give values.  Intervals are 95% percentile bootstrap intervals over rollouts (scipy.stats.bootstrap) of "
          "the statistic shown (a pooled std's interval is of the pooled std); max position error is the worst "
          "rollout's, without an interval.")
-
-
-def _outcomes(o: dict[str, int]) -> str:
-    """The outcome classes of a group's rollouts: 'held 250, failsafe 4, crash 0, flyaway 2'."""
-    return ", ".join(f"{k} {v}" for k, v in o.items())
 
 
 def _causes(causes: dict[str, int]) -> str:
@@ -233,7 +228,7 @@ def _paper_table(pg: Page, ents: list[Entry]) -> None:
                     notes.append(cell_findings(row, c))
             if any(c["verdict"] != "holds" for c in row["cells"]):
                 notes += factor_findings(row, e.stats.factors)
-            body.append([esc(row["row"]), f'{row["n"]}: {esc(_outcomes(row["outcomes"]))}'] + cells)
+            body.append([esc(row["row"]), f'{row["n"]}: {esc(stats.outcome_text(row["outcomes"]))}'] + cells)
         pg.table(head, body, tid=_aid("paper-table", e.label))
         pg.p(f"From run {esc(e.label)} ({esc(e.run.path)}).  '~' is read as within a factor of 2.  A verdict is "
              "'holds' when the whole interval is inside the bound, 'fails' when it is wholly outside, "
@@ -269,7 +264,7 @@ def _condition_sections(pg: Page, ents: list[Entry]) -> None:
         t = stats.condition_table(per)
         head = ["condition"] + [f"{v}: avg pos err m" for v in t["columns"]]
         body = [[esc(_cond_name(r["condition"]))] + [
-            (_cell(r["cells"][v]) + f' <span class="ci">N={r["cells"][v]["n"]}: {esc(_outcomes(r["cells"][v]["outcomes"]))}</span>')
+            (_cell(r["cells"][v]) + f' <span class="ci">N={r["cells"][v]["n"]}: {esc(stats.outcome_text(r["cells"][v]["outcomes"]))}</span>')
             if v in r["cells"] else "-" for v in t["columns"]] for r in t["rows"]]
         pg.table(head, body, tid=_aid("conditions", e.label))
         x_key = next((k for k in keys if k != "case" and _numeric([c.get(k) for c in run.conditions])), None)

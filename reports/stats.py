@@ -143,17 +143,28 @@ def error_stats(x: np.ndarray) -> dict[str, float | None]:
             "std": float(x.std()), "min": float(x.min()), "max": float(x.max())}
 
 
+def outcome_counts(rows: Iterable[dict[str, Any]]) -> dict[str, int]:
+    """{held, failsafe, crash, flyaway: count} of rows (rundir.outcome of each failed row's cause)."""
+    out = dict.fromkeys(rundir.OUTCOMES, 0)
+    for r in rows:
+        out[rundir.outcome(r["failure_cause"] if r["failed"] else "")] += 1
+    return out
+
+
+def outcome_text(counts: dict[str, int]) -> str:
+    """'held 250, failsafe 4, crash 0, flyaway 2'."""
+    return ", ".join(f"{k} {v}" for k, v in counts.items())
+
+
 def group_stats(rows: Iterable[dict[str, Any]], metrics: Iterable[Metric] = METRICS) -> dict[str, Any]:
     """One group of rollouts: N, failures by cause, every metric's aggregate,
     and the rollouts' estimate errors as error_stats."""
     rs = list(rows)
     causes: dict[str, int] = {}
-    outcomes = dict.fromkeys(rundir.OUTCOMES, 0)
     for r in rs:
         if r["failed"]:
             causes[r["failure_cause"]] = causes.get(r["failure_cause"], 0) + 1
-        outcomes[rundir.outcome(r["failure_cause"] if r["failed"] else "")] += 1
-    return {"n": len(rs), "n_failed": sum(causes.values()), "failure_causes": causes, "outcomes": outcomes,
+    return {"n": len(rs), "n_failed": sum(causes.values()), "failure_causes": causes, "outcomes": outcome_counts(rs),
             "metrics": {m.name: aggregate(rs, m) for m in metrics},
             "estimate_errors": {k: error_stats(column_values(rs, k)) for k in ESTIMATE_ERRORS}}
 
@@ -369,10 +380,7 @@ def drift_law(rows: list[dict[str, Any]], metric: str = "final_pos_err_m") -> di
         for t in sorted({round(float(r["hold_s"]), 6) for r in rs if r.get("hold_s") is not None}):
             at = [r for r in rs if r.get("hold_s") is not None and round(float(r["hold_s"]), 6) == t]
             ok = [r[metric] for r in at if not r["failed"] and math.isfinite(r.get(metric, math.nan))]
-            outcomes = dict.fromkeys(rundir.OUTCOMES, 0)
-            for r in at:
-                outcomes[rundir.outcome(r["failure_cause"] if r["failed"] else "")] += 1
-            per.append({"hold_s": t, "n": len(at), "outcomes": outcomes,
+            per.append({"hold_s": t, "n": len(at), "outcomes": outcome_counts(at),
                         "mean": float(np.mean(ok)) if ok else None,
                         "geo_mean": float(np.exp(np.mean(np.log(np.maximum(ok, 1e-12))))) if ok else None})
         out["variants"][v] = {"fit": _loglog_fit(T, e), "per_hold": per}

@@ -109,7 +109,7 @@ def markdown_table(rs: stats.RunStats) -> str:
 def failure_text(group: dict[str, Any]) -> str:
     """'3 failed (flyaway: 1, failsafe_land: 2); outcomes held 61, failsafe 2, crash 0, flyaway 1'."""
     causes = ", ".join(f"{k}: {v}" for k, v in group["failure_causes"].items())
-    outcomes = ", ".join(f"{k} {v}" for k, v in group.get("outcomes", {}).items())
+    outcomes = stats.outcome_text(group.get("outcomes", {}))
     return (f"{group['n_failed']} failed" + (f" ({causes})" if causes else "")
             + (f"; outcomes {outcomes}" if outcomes else ""))
 

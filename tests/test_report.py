@@ -155,7 +155,7 @@ def test_the_report_s_numbers_are_the_statistics_of_the_run(runs, tmp_path):
     summary_rows = {r[0]: r for r in _table(page, "summary-table")}
     for run in data:
         o = stats.overall_stats(run.rows)
-        assert summary_rows[run.name][3:7] == [str(o["n"]), html._outcomes(o["outcomes"]), _cell_text(o["metrics"]["avg_pos_err_m"]),
+        assert summary_rows[run.name][3:7] == [str(o["n"]), stats.outcome_text(o["outcomes"]), _cell_text(o["metrics"]["avg_pos_err_m"]),
                                                html._fmt(o["metrics"]["max_pos_err_m"]["value"])]
 
 
