@@ -231,6 +231,28 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
     return jnp.where(cp.adc_levels > 0, jnp.round(dn * (cp.adc_levels / 255.0)) * (255.0 / jnp.maximum(cp.adc_levels, 1.0)), dn)
 
 
+def axis_floor_point(qpos, cam_pos_b):
+    """Where the optical axis (body -z) meets the floor z = 0: (point (3,) m world, ok ()
+    bool: the camera is above the floor and looks down).  jnp; the flat floor only (a box
+    top under the axis is not seen)."""
+    R = frames.quat_wxyz_to_rotmat(qpos[3:7])
+    c_w = qpos[:3] + R @ cam_pos_b
+    axis = -R[:, 2]
+    ok = (axis[2] < -1e-3) & (c_w[2] > 0)
+    return c_w + axis * (c_w[2] / jnp.where(ok, -axis[2], 1.0)), ok
+
+
+def image_offset_px(qpos, cam_pos_b, f_px, pt_w):
+    """A world point's image position relative to the principal point, (col, row) px (image u
+    along body +x, v along body -y), and whether it is in front of the camera.  jnp."""
+    R = frames.quat_wxyz_to_rotmat(qpos[3:7])
+    b = R.T @ (pt_w - (qpos[:3] + R @ cam_pos_b))       # body frame
+    x_c, y_c, z_c = b[0], -b[1], -b[2]                  # camera = diag(1, -1, -1) body
+    ok = z_c > 1e-3
+    z = jnp.where(ok, z_c, 1.0)
+    return f_px * jnp.stack([x_c / z, y_c / z]), ok
+
+
 def camera_pose_world(qpos: np.ndarray, cam_pos_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R body -> world (3, 3), camera centre (3,) m world), numpy float64 (the
     OpenCV reference renderer's side of the camera model)."""

@@ -247,14 +247,15 @@ def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> si
 def noise_groups(conditions: list[dict]) -> list[int]:
     """Common-random-number index of each condition: conditions whose values
     differ only in the flight software (``estimator.*``, ``gains.*``,
-    ``flight.failsafe.*``, the case name) fly the same world, so their rollout
+    ``flight.failsafe.*``, the flow sensor's processing ``flow.*``, the case
+    name) fly the same world, so their rollout
     r draws the same wind, IMU biases and sensor noise streams, and variants
     are compared on paired flights."""
     ids: dict[tuple, int] = {}
     out = []
     for values in conditions:
         world = tuple(sorted((k, repr(v)) for k, v in values.items()
-                             if k != "case" and not k.startswith(("estimator.", "gains.", "flight.failsafe."))))
+                             if k != "case" and not k.startswith(("estimator.", "gains.", "flight.failsafe.", "flow."))))
         out.append(ids.setdefault(world, len(ids)))
     return out
 

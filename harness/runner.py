@@ -323,7 +323,8 @@ def _rows(pl: Plan, where: list[tuple[int, int]], cols: dict[str, np.ndarray]) -
         row = {"condition": ci, "noise_group": pl.noise[ci], "rollout": r, "seed": pl.seed,
                "estimator": conds[ci][1].estimator.variant}
         row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
-        row.update({k: (v[i].item() if hasattr(v[i], "item") else v[i]) for k, v in cols.items()})
+        row.update({k: (v[i].tolist() if np.ndim(v[i]) else v[i].item() if hasattr(v[i], "item") else v[i])
+                    for k, v in cols.items()})
         rows.append(row)
     return rows
 
@@ -419,6 +420,14 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     cols["f_px"] = np.asarray(p.camera.f_px, np.float64)
     cols["frame_dt_s"] = np.asarray(p.est.flow.frame_dt_s, np.float64)
     cols["camera_z_b_m"] = np.asarray(p.camera.pos_b_m[..., 2], np.float64)   # the camera's body z (below the CG: < 0)
+    cols["alt_sp_m"] = np.asarray(p.flight.h_set_m, np.float64)
+    # the flow's tracking histogram (metrics.flow_track_add): airborne frames and tracked frames per
+    # metrics.FLOW_BIN_PX bin of true image motion, lists of metrics.FLOW_BINS (stats.flow_ceiling)
+    if st.camera:
+        track = np.asarray(state.flow_track).astype(np.int64)
+        cols["flow_track_n"], cols["flow_track_ok"] = track[:, 0], track[:, 1]
+        cols["flow_track_bin_px"] = np.full(qpos.shape[0], metrics.FLOW_BIN_PX)
+        cols["max_flow_px"] = np.asarray(p.flow.max_flow_px, np.float64)
     cols["hold_s"] = st.n_steps * st.dt_s - np.asarray(p.flight.hold_start_s, np.float64)   # the hold phase's length
     return cols
 

@@ -133,6 +133,9 @@ class SimState:
     n_camera_on: jnp.ndarray       # () frames with the flow-scaling height estimate inside the flow gate
     rp_last_frame_rad: jnp.ndarray  # (2,) true roll, pitch at the last frame
     dframe_rp: metrics.Welford      # (2,) true roll, pitch change between frames in the hold, rad
+    axis_pt_w: jnp.ndarray          # (3,) m world, the floor point under the optical axis at the last frame
+    axis_ok: jnp.ndarray            # () bool, that frame looked down at the floor
+    flow_track: jnp.ndarray         # (2, metrics.FLOW_BINS) airborne frames, tracked frames, by true flow
 
 
 # Per-sensor streams: one key each, split once from the rollout key
@@ -235,6 +238,7 @@ class Engine:
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z,
             rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
+            axis_pt_w=jnp.zeros(3), axis_ok=jnp.array(False), flow_track=jnp.zeros((2, metrics.FLOW_BINS), jnp.float32),
         )
 
     def frame_key(self, frame_idx, p: Params):
@@ -280,9 +284,17 @@ class Engine:
         rp = frames.quat_wxyz_to_euler(s.data.qpos[3:7])[:2]
         t = (frame_idx + 1).astype(jnp.float32) * (self.static.every_cam * self.static.dt_s)
         in_hold = (t >= p.flight.hold_start_s) & (s.n_frames > 0)
+        # The true image motion at the principal point since the last frame: where last frame's
+        # axis point on the floor is now (the flow ceiling's histogram, metrics.flow_track_add).
+        q = s.data.qpos
+        true_px, ahead = camera.image_offset_px(q, p.camera.pos_b_m, p.camera.f_px, s.axis_pt_w)
+        axis_pt, looks_down = camera.axis_floor_point(q, p.camera.pos_b_m)
+        track_on = s.status.airborne & on & (s.n_frames > 0) & ahead & looks_down & s.axis_ok   # frames the flow chain uses
         new = s.replace(held=held, flow_quality_sum=s.flow_quality_sum + quality, n_frames=s.n_frames + 1.0,
                         n_camera_on=s.n_camera_on + on.astype(jnp.float32), rp_last_frame_rad=rp,
-                        dframe_rp=metrics.welford_add(s.dframe_rp, rp - s.rp_last_frame_rad, in_hold))
+                        dframe_rp=metrics.welford_add(s.dframe_rp, rp - s.rp_last_frame_rad, in_hold),
+                        axis_pt_w=axis_pt, axis_ok=looks_down,
+                        flow_track=metrics.flow_track_add(s.flow_track, true_px, flow_px, quality, track_on))
         return _freeze(s.status.failed, s, new)
 
     def step(self, s: SimState, k, p: Params) -> SimState:
@@ -547,7 +559,7 @@ def _freeze(cond, old: SimState, new: SimState) -> SimState:
     est = new.est.replace(altitude=new.est.altitude.replace(
         n_rejected_total=w(old.est.altitude.n_rejected_total, new.est.altitude.n_rejected_total)))
     keep = ("metrics", "n_sonar_valid", "n_sonar", "flow_quality_sum", "n_frames", "n_camera_on",
-            "rp_last_frame_rad", "dframe_rp")
+            "rp_last_frame_rad", "dframe_rp", "axis_pt_w", "axis_ok", "flow_track")
     return new.replace(data=data, est=est, **{f: w(getattr(old, f), getattr(new, f)) for f in keep})
 
 

@@ -361,6 +361,80 @@ def _variance_law_of(pg: Page, e: Entry) -> None:
     pg.plot(fig)
 
 
+def _flow_ceiling(pg: Page, ents: list[Entry]) -> None:
+    pg.h(2, "The flow's speed ceiling", "flow-ceiling")
+    shown = False
+    for e in ents:
+        cl = stats.flow_ceiling(e.run.rows, e.run.conditions)
+        if not cl:
+            continue
+        shown = True
+        pg.h(3, e.label)
+        body = []
+        for c in cl:
+            lb = {"measured": "", "lower": ">= ", "upper": "<= "}[c["bound"]]
+            ci = c["ceiling_mps_ci95"]
+            body.append([esc(_cond_name(c["values"])), f"{lb}{_fmt(c['ceiling_px'], 2)}",
+                         f'{lb}{_fmt(c["ceiling_mps"], 2)} <span class="ci">[{_fmt(ci[0], 2)}, {_fmt(ci[1], 2)}]</span>',
+                         _fmt(c["design_ceiling_mps"], 2), _fmt(c["tracked_below"]), _fmt(c["frames_beyond"]),
+                         f'{c["frames"]} <span class="ci">N={c["n"]}: {esc(stats.outcome_text(c["outcomes"]))}</span>'])
+        pg.table(["condition", "ceiling px/frame", "ceiling m/s [95% CI]", "design (max_flow_px) m/s",
+                  "tracked below", "frames beyond", "frames"], body, tid=_aid("flow-ceiling", e.label))
+        n_low = sum(c["bound"] == "lower" for c in cl)
+        n_up = sum(c["bound"] == "upper" for c in cl)
+        pg.p(f"Run {e.label}: the first bin of true image motion (0.5 px/frame wide, judged on at least "
+             f"{stats.CEILING_MIN_FRAMES} airborne frames) where fewer than {stats.CEILING_TRACKED:.0%} of the frames are "
+             "tracked (a region kept and the flow within max(0.5 px, 25%) of the truth), in m/s at the hold's camera "
+             f"height.  {n_low} of {len(cl)} condition(s) never reached their ceiling (a lower bound, marked >=); "
+             f"in {n_up} the slowest judged bin was already lost (an upper bound, marked <=).")
+    if not shown:
+        pg.p("No run in this report has camera frames.")
+
+
+def _drift_law(pg: Page, ents: list[Entry]) -> None:
+    pg.h(2, "The drift law", "drift-law")
+    shown = [e for e in ents if len(stats.hold_lengths(e.run.rows)) >= 3]
+    if not shown:
+        pg.p("No run in this report flies three or more hold lengths (scenarios/hold_time.toml).")
+        return
+    for e in shown:
+        law = stats.drift_law(e.run.rows)
+        pg.h(3, e.label)
+        body, fig = [], {"data": [], "layout": {"title": {"text": f"{e.label}: final position error against hold length"},
+                                                "height": 400, "xaxis": {"type": "log", "title": {"text": "hold [s]"}},
+                                                "yaxis": {"type": "log", "title": {"text": "final pos err [m]"}}}}
+        for v, d in law["variants"].items():
+            f = d["fit"]
+            ci = f["b_ci95"]
+            for ph in d["per_hold"]:
+                body.append([esc(v), _fmt(ph["hold_s"], 1), _fmt(ph["mean"]), _fmt(ph["geo_mean"]),
+                             f'{ph["n"]}: {esc(stats.outcome_text(ph["outcomes"]))}',
+                             _fmt(f["b"]) if ph is d["per_hold"][0] else "",
+                             (f"[{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci else "-") if ph is d["per_hold"][0] else ""])
+            pts = [(ph["hold_s"], ph["geo_mean"]) for ph in d["per_hold"] if ph["geo_mean"]]
+            fig["data"].append({"type": "scatter", "mode": "markers", "name": f"{v} (geometric mean)",
+                                "x": [p_[0] for p_ in pts], "y": [p_[1] for p_ in pts]})
+            if f["b"] is not None and pts:
+                xs = [pts[0][0], pts[-1][0]]
+                fig["data"].append({"type": "scatter", "mode": "lines", "name": f"{v} fit b = {f['b']:.2f}",
+                                    "x": xs, "y": [math.exp(f["a"]) * x ** f["b"] for x in xs]})
+        pg.table(["estimator", "hold s", "mean m", "geometric mean m", "rollouts: outcomes", "exponent b", "95% CI"],
+                 body, tid=_aid("drift-law", e.label))
+        words = []
+        for v, d in law["variants"].items():
+            f = d["fit"]
+            if f["b"] is None:
+                words.append(f"{v}: too few held rollouts to fit")
+                continue
+            lo, hi = f["b_ci95"]
+            kind = ("a random walk (1/2)" if lo <= 0.5 <= hi else "a constant bias (1)" if lo <= 1.0 <= hi
+                    else "neither 1/2 nor 1")
+            words.append(f"{v}: b = {_fmt(f['b'])} [{_fmt(lo)}, {_fmt(hi)}] over {f['n']} held rollouts, consistent with {kind}")
+        pg.p(f"Run {e.label}: the final horizontal offset of held rollouts fitted as a T^b over the hold's length T "
+             f"(OLS in log-log, Student-t interval).  " + "; ".join(words) + ".")
+        pg.plot(fig)
+
+
 def _trajectories(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Trajectories (top view)", "trajectories")
     shown = False
@@ -483,12 +557,15 @@ def build(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | No
     pg = Page()
     pg.parts.append('<nav>' + "".join(f'<a href="#{a}">{t}</a>' for a, t in (
         ("summary", "Summary"), ("paper-table", "Paper table"), ("conditions", "Conditions"),
-        ("variance-law", "Variance law"), ("trajectories", "Trajectories"), ("frames", "Frames"),
+        ("variance-law", "Variance law"), ("flow-ceiling", "Flow ceiling"), ("drift-law", "Drift law"),
+        ("trajectories", "Trajectories"), ("frames", "Frames"),
         ("estimators", "Estimators"), ("gains", "Gain fitting"), ("provenance", "Provenance"))) + "</nav>")
     _summary(pg, ents)
     _paper_table(pg, ents)
     _condition_sections(pg, ents)
     _variance_law(pg, ents)
+    _flow_ceiling(pg, ents)
+    _drift_law(pg, ents)
     _trajectories(pg, ents)
     _frames(pg, ents)
     _estimators(pg, ents)
@@ -521,6 +598,11 @@ def exports(runs: list[RunData] | list[Entry], run_stats: list[stats.RunStats | 
         if "camera.binning" in stats.swept_keys(run.conditions):
             law = stats.variance_law(run.rows, run.conditions)
             out[f"{e.label}.variance_law"] = {k: v for k, v in law.items() if k != "points"}
+        ceiling = stats.flow_ceiling(run.rows, run.conditions)
+        if ceiling:
+            out[f"{e.label}.flow_ceiling"] = ceiling
+        if len(stats.hold_lengths(run.rows)) >= 3:
+            out[f"{e.label}.drift_law"] = stats.drift_law(run.rows)
         out[f"{e.label}.variant_factors"] = e.stats.factors
         if e.stats.gains_factors:
             out[f"{e.label}.gains_factors"] = e.stats.gains_factors
@@ -540,6 +622,14 @@ def _csv_rows(name: str, table: Any) -> tuple[list[str], list[list]] | None:
         head = ["row", "n", "n_failed", "column", "value", "ci95_low", "ci95_high", "median", "bound", "verdict"]
         body = [[r["row"], r["n"], r["n_failed"], c["column"], c["value"], *(c["ci95"] or [None, None]), c["median"],
                  c["bound"], c["verdict"]] for r in table for c in r["cells"]]
+        return head, body
+    if name.endswith(".flow_ceiling"):
+        head = ["condition", "values", "estimator", "n", "frames", "ceiling_px", "ceiling_px_ci95_low",
+                "ceiling_px_ci95_high", "bound", "ceiling_mps", "ceiling_mps_ci95_low", "ceiling_mps_ci95_high",
+                "design_ceiling_mps", "tracked_below", "frames_beyond"]
+        body = [[c["condition"], json.dumps(c["values"], default=str), c["estimator"], c["n"], c["frames"], c["ceiling_px"],
+                 *c["ceiling_px_ci95"], c["bound"], c["ceiling_mps"], *c["ceiling_mps_ci95"], c["design_ceiling_mps"],
+                 c["tracked_below"], c["frames_beyond"]] for c in table]
         return head, body
     if name.endswith((".variant_factors", ".gains_factors")):
         head = ["variant", "reference", "metric", "condition", "factor", "ci95_low", "ci95_high", "paired"]

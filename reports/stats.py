@@ -12,6 +12,7 @@ Failed rollouts are counted in every aggregate and excluded from its value."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Any, Callable, Iterable
 
@@ -361,7 +362,81 @@ def condition_table(per_condition: list[dict[str, Any]], metric: str = "avg_pos_
     return {"metric": metric, "columns": variants, "rows": list(rows.values())}
 
 
+# ---- the flow's speed ceiling -------------------------------------------------
+
+CEILING_MIN_FRAMES = 30     # a bin of true image motion is judged on at least this many frames
+CEILING_TRACKED = 0.5       # ... and is past the ceiling where fewer than this fraction are tracked
+
+
+def _hist(v) -> np.ndarray:
+    """A row's histogram list (in memory) or its JSON text (as read from Parquet)."""
+    return np.asarray(json.loads(v) if isinstance(v, str) else v, np.float64)
+
+
+def _ceiling_bin(n: np.ndarray, ok: np.ndarray) -> tuple[int, str]:
+    """(bin index, bound): the first bin with enough frames whose tracked fraction is below
+    CEILING_TRACKED, "measured" where a judged bin below it was tracked, "upper" where it is
+    the first judged bin (the ceiling is at or below it); with no such bin, one past the last
+    judged bin and "lower" (the ceiling is above it)."""
+    judged = n >= CEILING_MIN_FRAMES
+    lost = judged & (ok < CEILING_TRACKED * n)
+    if lost.any():
+        k = int(np.argmax(lost))
+        return k, "measured" if judged[:k].any() else "upper"
+    return (int(np.nonzero(judged)[0][-1]) + 1 if judged.any() else 0), "lower"
+
+
+def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
+                 n_resamples: int = 500, seed: int = 0) -> list[dict[str, Any]]:
+    """The flow's measured speed ceiling per condition, from the rows' tracking histograms
+    (``flow_track_n`` / ``flow_track_ok``: airborne camera frames and tracked ones per
+    ``flow_track_bin_px`` bin of true image motion at the principal point; tracked: the flow
+    sensor kept a region and its output lies within max(0.5 px, 25%) of the truth; airborne
+    frames inside the flow chain's height gate, see harness/metrics.py).  Every rollout's frames
+    are pooled, failed ones too (their frames up to the failure are what the flow saw).  The
+    ceiling is the lower edge of the first bin judged on >= CEILING_MIN_FRAMES frames where
+    fewer than CEILING_TRACKED of them are tracked, in px/frame and in m/s at the hold's camera
+    height (v = u h_cam / (f dt), h_cam = alt_sp_m + camera_z_b_m).  ``bound``: "measured"
+    where a slower judged bin was tracked; "upper" where the first judged bin is already lost
+    (the vehicle never flew slowly enough: the ceiling is at or below it); "lower" where no
+    judged bin is lost (the ceiling is above the fastest judged bin).  Its 95% interval is a
+    percentile bootstrap over rollouts.  The design ceiling beside it is flow.max_flow_px at the
+    same height."""
+    out = []
+    rng = np.random.default_rng(seed)
+    for (ci, values), rs in zip(enumerate(conditions), rows_by_condition(rows, len(conditions))):
+        rs = [r for r in rs if r.get("flow_track_n") is not None]
+        if not rs:
+            continue
+        n = np.stack([_hist(r["flow_track_n"]) for r in rs])
+        ok = np.stack([_hist(r["flow_track_ok"]) for r in rs])
+        w = float(rs[0]["flow_track_bin_px"])
+        k, bound = _ceiling_bin(n.sum(0), ok.sum(0))
+        idx = rng.integers(0, len(rs), (n_resamples, len(rs)))
+        boot = np.array([_ceiling_bin(n[i].sum(0), ok[i].sum(0))[0] for i in idx], np.float64) * w
+        r0 = rs[0]
+        h_cam = float(r0["alt_sp_m"]) + float(r0["camera_z_b_m"])
+        mps = h_cam / (float(r0["f_px"]) * float(r0["frame_dt_s"]))   # m/s per px/frame
+        tot, tot_ok = n.sum(0), ok.sum(0)
+        below = slice(0, k)
+        out.append({"condition": ci, "values": values, "estimator": r0["estimator"], "n": len(rs),
+                    "frames": int(tot.sum()), "ceiling_px": k * w, "bound": bound,
+                    "ceiling_px_ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+                    "ceiling_mps": k * w * mps,
+                    "ceiling_mps_ci95": [float(np.percentile(boot, 2.5)) * mps, float(np.percentile(boot, 97.5)) * mps],
+                    "design_ceiling_mps": float(r0["max_flow_px"]) * mps,
+                    "tracked_below": float(tot_ok[below].sum() / tot[below].sum()) if tot[below].sum() else None,
+                    "frames_beyond": float(tot[k:].sum() / tot.sum()) if tot.sum() else None,
+                    "outcomes": outcome_counts(rs)})
+    return out
+
+
 # ---- the drift law -----------------------------------------------------------
+
+def hold_lengths(rows: Iterable[dict[str, Any]]) -> list[float]:
+    """The distinct hold-phase lengths (s) of the rows, ascending."""
+    return sorted({round(float(r["hold_s"]), 6) for r in rows if r.get("hold_s") is not None})
+
 
 def drift_law(rows: list[dict[str, Any]], metric: str = "final_pos_err_m") -> dict[str, Any]:
     """How a dead-reckoned hover's error grows with the hold's length, per estimator: OLS of
@@ -377,7 +452,7 @@ def drift_law(rows: list[dict[str, Any]], metric: str = "final_pos_err_m") -> di
         T = np.array([r["hold_s"] for r in held], np.float64)
         e = np.array([r[metric] for r in held], np.float64)
         per = []
-        for t in sorted({round(float(r["hold_s"]), 6) for r in rs if r.get("hold_s") is not None}):
+        for t in hold_lengths(rs):
             at = [r for r in rs if r.get("hold_s") is not None and round(float(r["hold_s"]), 6) == t]
             ok = [r[metric] for r in at if not r["failed"] and math.isfinite(r.get(metric, math.nan))]
             per.append({"hold_s": t, "n": len(at), "outcomes": outcome_counts(at),

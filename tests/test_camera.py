@@ -289,3 +289,23 @@ def test_texture_description_in_physical_units():
     g1, g2 = (textures.describe(textures.make("gravel", 1.0, contrast=c), 1.0) for c in (1.0, 0.1))
     assert g2["rms_contrast"] == pytest.approx(0.1 * g1["rms_contrast"], rel=1e-3)
     assert g2["feature_m"] == pytest.approx(g1["feature_m"], rel=1e-3)
+
+
+@pytest.mark.parametrize("move, rpy1", [((0.004, 0.0, 0.0), (0.0, 0.0, 0.0)), ((0.0, -0.003, 0.0), (0.0, 0.0, 0.0)),
+                                        ((0.0, 0.0, 0.0), (0.0, 0.004, 0.0)), ((0.002, 0.002, 0.01), (0.003, 0.0, 0.0))])
+def test_true_image_motion_is_the_rendered_shift(move, rpy1):
+    """camera.image_offset_px of the last frame's axis point on the floor (the flow ceiling's
+    truth, harness/sim.py take_flow) is the shift of the rendered image between the two poses
+    (phase correlation of the frames): translation, pitch and roll, signs and magnitude, to
+    0.05 px."""
+    tile = textures.make("noise", 1.0, feature_m=0.05)
+    q0 = qpos(0.0, 0.0, 1.0)
+    q1 = qpos(move[0], move[1], 1.0 + move[2], rpy1)
+    pt, ok = camera.axis_floor_point(jnp.asarray(q0), jnp.asarray(CAM_B))
+    true_px, ahead = camera.image_offset_px(jnp.asarray(q1), jnp.asarray(CAM_B), jnp.float32(F), pt)
+    assert bool(ok) and bool(ahead)
+    assert np.asarray(pt)[2] == pytest.approx(0.0, abs=1e-6)
+    win = cv2.createHanningWindow((W, H), cv2.CV_64F)
+    (su, sv), _ = cv2.phaseCorrelate(render(tile, q0).astype(np.float64), render(tile, q1).astype(np.float64), win)
+    assert np.hypot(*true_px) > 1.0                   # a shift the check can see
+    assert float(true_px[0]) == pytest.approx(su, abs=0.05) and float(true_px[1]) == pytest.approx(sv, abs=0.05)

@@ -60,6 +60,13 @@ def test_flow_closes_the_loop_over_texture(flights):
         # the gate: camera on from 0.5 m in the climb, so most but not all frames
         assert 0.7 < r["camera_on_frac"] < 1.0
         assert r["flow_quality_mean"] > 0.8
+        # the flow ceiling's histogram (metrics.flow_track_add): every frame inside the gate is
+        # binned by its true image motion, slow in still air, and the flow reports nearly all of
+        # them (a sign or scale error in the truth, or the frames' order, would lose them)
+        n, ok = np.asarray(r["flow_track_n"]), np.asarray(r["flow_track_ok"])
+        assert n.sum() == pytest.approx(r["camera_on_frac"] * 100 * 10.0, abs=2)   # 100 Hz x 10 s
+        assert n[int(2.0 / r["flow_track_bin_px"]):].sum() == 0
+        assert ok.sum() / n.sum() > 0.97, (ok.sum(), n.sum())
 
 
 FAILSAFE_BODY = BODY.split("[[design.cases]]")[0].replace("rollouts = 2", "rollouts = 1").replace(

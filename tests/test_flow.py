@@ -218,3 +218,30 @@ def test_liang_barsky_rejects_a_person_walking_through_the_view():
     assert err["off"] > 0.1
     assert err["reject"] < 0.5 * err["off"]
     assert err["clip"] < err["off"]
+
+
+def test_tracking_histogram_counts_what_the_flow_reports():
+    """metrics.flow_track_add on the real chain (renderer, region LK, Liang-Barsky): frame pairs
+    1 m up with the camera moved so that the true image motion is 2.2, 6.2 and 12.2 px/frame
+    (camera.image_offset_px).  With FP.max_flow_px = 10 the first two are tracked in their bins
+    and the third is counted but lost (every region out of range: quality 0)."""
+    from harness import camera, metrics
+    from test_camera import CAM_B
+    tile = textures.make("gravel", 1.0)
+    q0 = qpos(0.1, 0.2, 1.0)
+    pt, _ = camera.axis_floor_point(jnp.asarray(q0), jnp.asarray(CAM_B))
+    hist = jnp.zeros((2, metrics.FLOW_BINS), jnp.float32)
+    bins = []
+    for px in (2.2, 6.2, 12.2):
+        dx = px * 0.96 / F                     # camera height 0.96 m
+        q1 = qpos(0.1 - dx, 0.2, 1.0)          # backwards: the floor moves along +u
+        true_px, _ = camera.image_offset_px(jnp.asarray(q1), jnp.asarray(CAM_B), jnp.float32(F), pt)
+        assert float(true_px[0]) == pytest.approx(px, abs=1e-3) and abs(float(true_px[1])) < 1e-3
+        meas, quality, *_ = _frame_flow(jnp.asarray(render(tile, q0)), jnp.asarray(render(tile, q1)), FP)
+        hist = metrics.flow_track_add(hist, true_px, meas, quality, jnp.array(True))
+        bins.append(int(px / metrics.FLOW_BIN_PX))
+    h = np.asarray(hist)
+    assert h[0].sum() == 3 and all(h[0, k] == 1 for k in bins)
+    assert [h[1, k] for k in bins] == [1, 1, 0]
+    # a frame that does not count (outside the gate) is not binned
+    assert np.array_equal(np.asarray(metrics.flow_track_add(hist, true_px, meas, quality, jnp.array(False))), h)

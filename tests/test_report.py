@@ -45,8 +45,8 @@ def test_report_sections_tables_and_escaping(runs, tmp_path):
     out = tmp_path / "report.html"
     html.write(data, out)
     page = out.read_text()
-    for anchor in ("summary", "paper-table", "conditions", "variance-law", "trajectories", "frames", "estimators",
-                   "gains", "provenance"):
+    for anchor in ("summary", "paper-table", "conditions", "variance-law", "flow-ceiling", "drift-law", "trajectories",
+                   "frames", "estimators", "gains", "provenance"):
         assert f'id="{anchor}"' in page
     assert "Proposed Hybrid System (Indoor)" in page and "Optical Flow Only (No Altitude Hold)" in page
     assert "exponent b" in page and "data:image/png;base64," in page
@@ -152,6 +152,12 @@ def test_the_report_s_numbers_are_the_statistics_of_the_run(runs, tmp_path):
         for td, c in zip(tr[2:], row["cells"]):
             assert td.startswith(_cell_text(c) + " paper"), (td, c)
             assert td.endswith(f'{c["bound"]}: {c["verdict"]}')
+    ceiling = stats.flow_ceiling(paper.rows, paper.conditions)
+    assert len(ceiling) == 3 and all(c["frames"] > 0 for c in ceiling)
+    _same(json.loads((tmp_path / "tables" / "paper_table.flow_ceiling.json").read_text()), ceiling)
+    for tr, c in zip(_table(page, "flow-ceiling-paper_table"), ceiling):
+        lb = {"measured": "", "lower": ">= ", "upper": "<= "}[c["bound"]]
+        assert tr[1] == lb + html._fmt(c["ceiling_px"], 2) and tr[3] == html._fmt(c["design_ceiling_mps"], 2)
     summary_rows = {r[0]: r for r in _table(page, "summary-table")}
     for run in data:
         o = stats.overall_stats(run.rows)
@@ -211,3 +217,24 @@ def test_two_runs_of_one_scenario_get_two_tables(runs, tmp_path):
         assert body[1][2].startswith(_cell_text(stats.paper_table(rs.conditions)[1]["cells"][0]))
         values.append(got[1]["metrics"]["avg_pos_err_m"]["value"])
     assert values[1] == pytest.approx(2 * values[0])
+
+
+def test_drift_law_section_is_the_fit_of_the_run(runs, tmp_path):
+    """A run that flies three hold lengths gets the drift-law section: its table is
+    stats.drift_law of the run's rows (the paper run's rows given hold lengths 8, 30 and 60 s by
+    condition), and the tables/ JSON is the same fit."""
+    import dataclasses
+    paper = rundir.read_run(runs[0])
+    rows = [dict(r, hold_s=(8.0, 30.0, 60.0)[r["condition"]]) for r in paper.rows]
+    run = dataclasses.replace(paper, rows=rows)
+    out = tmp_path / "report.html"
+    html.write([run], out)
+    law = stats.drift_law(rows)
+    _same(json.loads((tmp_path / "tables" / "paper_table.drift_law.json").read_text()), law)
+    body = _table(out.read_text(), "drift-law-paper_table")
+    expect = [(v, ph) for v, d in law["variants"].items() for ph in d["per_hold"]]
+    assert len(body) == len(expect) == sum(len(d["per_hold"]) for d in law["variants"].values())
+    for tr, (v, ph) in zip(body, expect):
+        assert tr[:3] == [v, html._fmt(ph["hold_s"], 1), html._fmt(ph["mean"])]
+        assert tr[4] == f'{ph["n"]}: {stats.outcome_text(ph["outcomes"])}'
+    assert "No run in this report flies three" not in out.read_text()

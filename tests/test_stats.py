@@ -186,3 +186,50 @@ def test_drift_law_recovers_the_exponent(b_true):
     per = law["variants"]["paper"]["per_hold"]
     assert [p["hold_s"] for p in per] == [8.0, 30.0, 60.0, 120.0]
     assert all(p["outcomes"] == {"held": 32, "failsafe": 1, "crash": 0, "flyaway": 0} for p in per)
+
+
+def _track_rows(p_tracked, frames_per_bin, n=40, cond=0, seed=0, **extra):
+    """Rows whose tracking histograms draw each bin's tracked frames as Binomial(frames, p(bin))."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(n):
+        nb = np.asarray(frames_per_bin)
+        ok = rng.binomial(nb, np.asarray(p_tracked))
+        rows.append({"condition": cond, "rollout": i, "estimator": "paper", "failed": False, "failure_cause": "",
+                     "flow_track_n": nb.tolist(), "flow_track_ok": ok.tolist(), "flow_track_bin_px": 0.5,
+                     "alt_sp_m": 1.0, "camera_z_b_m": -0.04, "f_px": 667.0, "frame_dt_s": 0.01, "max_flow_px": 8.0,
+                     **extra})
+    return rows
+
+
+def test_flow_ceiling_finds_the_bin_where_tracking_is_lost():
+    """Synthetic histograms: frames in every bin up to 12 px/frame, tracked with p = 0.98 below
+    7.5 px and 0.1 from there.  The ceiling is 7.5 px/frame ("measured"), its bootstrap interval
+    is that bin, and at 0.96 m, 100 Hz, f = 667 px it is 7.5 x 0.96 x 100 / 667 m/s.  A condition
+    that never flew past 3 px is a lower bound (>= 3.5 px); one whose slowest judged bin is lost
+    an upper bound.  Rows read back from Parquet (JSON text) give the same answer."""
+    import json
+    nb = np.zeros(48, int)
+    nb[:24] = 5                                       # 40 rollouts x 5 frames = 200 a bin, 0 .. 12 px
+    p = np.where(np.arange(48) < 15, 0.98, 0.1)
+    rows = _track_rows(p, nb)
+    slow = np.zeros(48, int)
+    slow[:7] = 5
+    rows += _track_rows(p, slow, cond=1, seed=1)
+    fast = np.zeros(48, int)
+    fast[20:24] = 5
+    rows += _track_rows(p, fast, cond=2, seed=2)
+    conds = [{"wind.mean_speed_mps": v} for v in (4.0, 0.0, 6.0)]
+    c0, c1, c2 = stats.flow_ceiling(rows, conds)
+    assert (c0["ceiling_px"], c0["bound"], c0["ceiling_px_ci95"]) == (7.5, "measured", [7.5, 7.5])
+    assert c0["ceiling_mps"] == pytest.approx(7.5 * 0.96 * 100 / 667.0)
+    assert c0["design_ceiling_mps"] == pytest.approx(8.0 * 0.96 * 100 / 667.0)
+    assert c0["tracked_below"] == pytest.approx(0.98, abs=0.01) and c0["frames_beyond"] == pytest.approx(9 / 24)
+    assert (c1["ceiling_px"], c1["bound"]) == (3.5, "lower")
+    assert (c2["ceiling_px"], c2["bound"]) == (10.0, "upper")
+    for r in rows:
+        r["flow_track_n"], r["flow_track_ok"] = json.dumps(r["flow_track_n"]), json.dumps(r["flow_track_ok"])
+    assert [c["ceiling_px"] for c in stats.flow_ceiling(rows, conds)] == [7.5, 3.5, 10.0]
+    # too few frames to judge a bin: it is skipped, not read as lost
+    thin = _track_rows(np.where(np.arange(48) < 10, 0.98, 0.0), np.where(np.arange(48) < 24, 5, 0), n=5)
+    assert stats.flow_ceiling(thin, conds[:1])[0]["bound"] == "lower"
