@@ -70,10 +70,10 @@ def ceiling_md(cl) -> str:
     mark = {"measured": "", "lower": ">= ", "upper": "<= "}
     body = [[_name(c["values"]), c["n"], c["frames"], mark[c["bound"]] + _f(c["ceiling_px"], 1),
              mark[c["bound"]] + _f(c["ceiling_mps"], 2) + f' [{_f(c["ceiling_mps_ci95"][0], 2)}, {_f(c["ceiling_mps_ci95"][1], 2)}]',
-             _f(c["design_ceiling_mps"], 2), _f(c["tracked_below"]), _f(c["frames_beyond"]),
+             _f(c["design_ceiling_mps"], 2), _f(c["tracked_below"]), _f(c["frames_beyond"]), _f(c["wrong_used_beyond"]),
              stats.outcome_text(c["outcomes"])] for c in cl]
     return _md(["condition", "N", "frames", "ceiling px/frame", "ceiling m/s [95% CI]", "design m/s", "tracked below",
-                "frames beyond", "outcomes"], body)
+                "frames beyond", "used though wrong, beyond", "outcomes"], body)
 
 
 def drift_md(law) -> str:
@@ -88,19 +88,23 @@ def drift_md(law) -> str:
 
 
 def case_factors(run) -> list[dict]:
-    """Every design case's paired factor (avg_pos_err_m) to the first case, on shared noise draws."""
+    """Every design case's paired factor (avg_pos_err_m) to the first case, per grid point, on
+    shared noise draws.  The grid's keys are those that vary within a case; the rest (the
+    keys the cases set) are what the factor compares."""
     cases = [c.get("case") for c in run.conditions]
-    if None in cases or len(cases) < 2:
+    if None in cases or len(set(cases)) < 2:
         return []
+    grid = {k for name in set(cases) for k in {k for c in run.conditions if c["case"] == name for k in c}
+            if k != "case" and len({repr(c.get(k)) for c in run.conditions if c["case"] == name}) > 1}
     return stats.paired_factors(run.rows, run.conditions, lambda ci, r: run.conditions[ci]["case"],
-                                lambda k: True, cases[0])
+                                lambda k: k not in grid, cases[0])
 
 
 def factors_md(fs) -> str:
-    body = [[f["variant"], f["reference"], f'{f["n"][0]} / {f["n"][1]}', f'{f["failed"][0]} / {f["failed"][1]}',
+    body = [[f["variant"], f["reference"], _name(f["condition"]), f'{f["n"][0]} / {f["n"][1]}', f'{f["failed"][0]} / {f["failed"][1]}',
              _f(f["factor"], 2) + (f' [{_f(f["ci95"][0], 2)}, {_f(f["ci95"][1], 2)}]' if f["ci95"] else ""),
              "paired" if f["paired"] else "unpaired"] for f in fs]
-    return _md(["case", "to", "N", "failed", "factor avg pos err [95% CI]", ""], body)
+    return _md(["case", "to", "at", "N", "failed", "factor avg pos err [95% CI]", ""], body)
 
 
 def one(path: Path, out: Path, tag: str) -> Path:

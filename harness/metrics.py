@@ -28,24 +28,27 @@ TOUCHDOWN_TILT_COS = float(np.cos(np.deg2rad(30.0)))
 
 
 # The flow's tracking histogram (the speed ceiling, issue 17): every airborne camera frame inside
-# the flow chain's height gate is binned by the true image motion at the principal point since the previous frame (px/frame),
-# and counted as tracked when the flow sensor reported it: some region kept and the output
-# within max(FLOW_TRACK_ABS_PX, FLOW_TRACK_REL x the truth) of it.
+# the flow chain's height gate is binned by the true image motion at the principal point since
+# the previous frame (px/frame); counted as used where the estimator takes it (quality at or
+# above gains.flow.quality_min), and as tracked where it is used and within
+# max(FLOW_TRACK_ABS_PX, FLOW_TRACK_REL x the truth) of it.  Used but not tracked is a wrong
+# measurement the estimator took (past the ceiling, a saturated or aliased flow).
 FLOW_BIN_PX = 0.5
 FLOW_BINS = 48                  # 0 .. 24 px/frame; the last bin holds everything faster
 FLOW_TRACK_ABS_PX = 0.5
-FLOW_TRACK_REL = 0.25
+FLOW_TRACK_REL = 0.10           # a flow 10% off is a 10% velocity error: not tracked
 
 
-def flow_track_add(hist, true_px, meas_px, quality, on):
-    """hist (2, FLOW_BINS) frames, tracked frames; true_px, meas_px (2,) px/frame; quality ();
-    on () bool, the frame counts."""
+def flow_track_add(hist, true_px, meas_px, quality, quality_min, on):
+    """hist (3, FLOW_BINS) frames, used frames, tracked frames; true_px, meas_px (2,) px/frame;
+    quality (), quality_min () the estimator's threshold; on () bool, the frame counts."""
     mag = jnp.linalg.norm(true_px)
     k = jnp.minimum((mag / FLOW_BIN_PX).astype(jnp.int32), FLOW_BINS - 1)
     tol = jnp.maximum(FLOW_TRACK_ABS_PX, FLOW_TRACK_REL * mag)
-    ok = (quality > 0) & (jnp.linalg.norm(meas_px - true_px) <= tol)
+    used = (quality > 0) & (quality >= quality_min)
+    ok = used & (jnp.linalg.norm(meas_px - true_px) <= tol)
     hot = (jnp.arange(FLOW_BINS) == k) & on
-    return hist + jnp.stack([hot, hot & ok]).astype(hist.dtype)
+    return hist + jnp.stack([hot, hot & used, hot & ok]).astype(hist.dtype)
 
 
 @pytree

@@ -421,12 +421,15 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     cols["frame_dt_s"] = np.asarray(p.est.flow.frame_dt_s, np.float64)
     cols["camera_z_b_m"] = np.asarray(p.camera.pos_b_m[..., 2], np.float64)   # the camera's body z (below the CG: < 0)
     cols["alt_sp_m"] = np.asarray(p.flight.h_set_m, np.float64)
-    # the flow's tracking histogram (metrics.flow_track_add): airborne frames and tracked frames per
-    # metrics.FLOW_BIN_PX bin of true image motion, lists of metrics.FLOW_BINS (stats.flow_ceiling)
+    # the flow's tracking histogram (metrics.flow_track_add): frames in the gate, frames the estimator
+    # used and frames it used and was right about, per metrics.FLOW_BIN_PX bin of true image motion,
+    # lists of metrics.FLOW_BINS (stats.flow_ceiling)
     if st.camera:
         track = np.asarray(state.flow_track).astype(np.int64)
-        cols["flow_track_n"], cols["flow_track_ok"] = track[:, 0], track[:, 1]
+        cols["flow_track_n"], cols["flow_track_used"], cols["flow_track_ok"] = track[:, 0], track[:, 1], track[:, 2]
         cols["flow_track_bin_px"] = np.full(qpos.shape[0], metrics.FLOW_BIN_PX)
+        cols["flow_track_abs_px"] = np.full(qpos.shape[0], metrics.FLOW_TRACK_ABS_PX)
+        cols["flow_track_rel"] = np.full(qpos.shape[0], metrics.FLOW_TRACK_REL)
         cols["max_flow_px"] = np.asarray(p.flow.max_flow_px, np.float64)
     cols["hold_s"] = st.n_steps * st.dt_s - np.asarray(p.flight.hold_start_s, np.float64)   # the hold phase's length
     return cols

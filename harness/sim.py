@@ -135,7 +135,7 @@ class SimState:
     dframe_rp: metrics.Welford      # (2,) true roll, pitch change between frames in the hold, rad
     axis_pt_w: jnp.ndarray          # (3,) m world, the floor point under the optical axis at the last frame
     axis_ok: jnp.ndarray            # () bool, that frame looked down at the floor
-    flow_track: jnp.ndarray         # (2, metrics.FLOW_BINS) airborne frames, tracked frames, by true flow
+    flow_track: jnp.ndarray         # (3, metrics.FLOW_BINS) frames in the gate, used, tracked, by true flow
 
 
 # Per-sensor streams: one key each, split once from the rollout key
@@ -238,7 +238,7 @@ class Engine:
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z,
             rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
-            axis_pt_w=jnp.zeros(3), axis_ok=jnp.array(False), flow_track=jnp.zeros((2, metrics.FLOW_BINS), jnp.float32),
+            axis_pt_w=jnp.zeros(3), axis_ok=jnp.array(False), flow_track=jnp.zeros((3, metrics.FLOW_BINS), jnp.float32),
         )
 
     def frame_key(self, frame_idx, p: Params):
@@ -294,7 +294,7 @@ class Engine:
                         n_camera_on=s.n_camera_on + on.astype(jnp.float32), rp_last_frame_rad=rp,
                         dframe_rp=metrics.welford_add(s.dframe_rp, rp - s.rp_last_frame_rad, in_hold),
                         axis_pt_w=axis_pt, axis_ok=looks_down,
-                        flow_track=metrics.flow_track_add(s.flow_track, true_px, flow_px, quality, track_on))
+                        flow_track=metrics.flow_track_add(s.flow_track, true_px, flow_px, quality, nav.quality_min, track_on))
         return _freeze(s.status.failed, s, new)
 
     def step(self, s: SimState, k, p: Params) -> SimState:

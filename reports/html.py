@@ -377,14 +377,18 @@ def _flow_ceiling(pg: Page, ents: list[Entry]) -> None:
             body.append([esc(_cond_name(c["values"])), f"{lb}{_fmt(c['ceiling_px'], 2)}",
                          f'{lb}{_fmt(c["ceiling_mps"], 2)} <span class="ci">[{_fmt(ci[0], 2)}, {_fmt(ci[1], 2)}]</span>',
                          _fmt(c["design_ceiling_mps"], 2), _fmt(c["tracked_below"]), _fmt(c["frames_beyond"]),
+                         _fmt(c["wrong_used_beyond"]),
                          f'{c["frames"]} <span class="ci">N={c["n"]}: {esc(stats.outcome_text(c["outcomes"]))}</span>'])
         pg.table(["condition", "ceiling px/frame", "ceiling m/s [95% CI]", "design (max_flow_px) m/s",
-                  "tracked below", "frames beyond", "frames"], body, tid=_aid("flow-ceiling", e.label))
+                  "tracked below", "frames beyond", "used though wrong, beyond", "frames"], body,
+                 tid=_aid("flow-ceiling", e.label))
         n_low = sum(c["bound"] == "lower" for c in cl)
         n_up = sum(c["bound"] == "upper" for c in cl)
-        pg.p(f"Run {e.label}: the first bin of true image motion (0.5 px/frame wide, judged on at least "
+        c0 = cl[0]
+        pg.p(f"Run {e.label}: the first bin of true image motion ({_fmt(c0['bin_px'], 2)} px/frame wide, judged on at least "
              f"{stats.CEILING_MIN_FRAMES} airborne frames) where fewer than {stats.CEILING_TRACKED:.0%} of the frames are "
-             "tracked (a region kept and the flow within max(0.5 px, 25%) of the truth), in m/s at the hold's camera "
+             f"tracked (a region kept and the flow within max({_fmt(c0['tol_abs_px'], 2)} px, {_fmt(c0['tol_rel'], 2)} x) of the "
+             "truth), in m/s at the hold's camera "
              f"height.  {n_low} of {len(cl)} condition(s) never reached their ceiling (a lower bound, marked >=); "
              f"in {n_up} the slowest judged bin was already lost (an upper bound, marked <=).")
     if not shown:
@@ -626,10 +630,10 @@ def _csv_rows(name: str, table: Any) -> tuple[list[str], list[list]] | None:
     if name.endswith(".flow_ceiling"):
         head = ["condition", "values", "estimator", "n", "frames", "ceiling_px", "ceiling_px_ci95_low",
                 "ceiling_px_ci95_high", "bound", "ceiling_mps", "ceiling_mps_ci95_low", "ceiling_mps_ci95_high",
-                "design_ceiling_mps", "tracked_below", "frames_beyond"]
+                "design_ceiling_mps", "tracked_below", "frames_beyond", "wrong_used_beyond"]
         body = [[c["condition"], json.dumps(c["values"], default=str), c["estimator"], c["n"], c["frames"], c["ceiling_px"],
                  *c["ceiling_px_ci95"], c["bound"], c["ceiling_mps"], *c["ceiling_mps_ci95"], c["design_ceiling_mps"],
-                 c["tracked_below"], c["frames_beyond"]] for c in table]
+                 c["tracked_below"], c["frames_beyond"], c["wrong_used_beyond"]] for c in table]
         return head, body
     if name.endswith((".variant_factors", ".gains_factors")):
         head = ["variant", "reference", "metric", "condition", "factor", "ci95_low", "ci95_high", "paired"]

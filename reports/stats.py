@@ -391,8 +391,9 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
     """The flow's measured speed ceiling per condition, from the rows' tracking histograms
     (``flow_track_n`` / ``flow_track_ok``: airborne camera frames and tracked ones per
     ``flow_track_bin_px`` bin of true image motion at the principal point; tracked: the flow
-    sensor kept a region and its output lies within max(0.5 px, 25%) of the truth; airborne
-    frames inside the flow chain's height gate, see harness/metrics.py).  Every rollout's frames
+    sensor kept a region and its output lies within max(flow_track_abs_px, flow_track_rel x the
+    truth) of the truth; airborne frames inside the flow chain's height gate, see
+    harness/metrics.py).  Every rollout's frames
     are pooled, failed ones too (their frames up to the failure are what the flow saw).  The
     ceiling is the lower edge of the first bin judged on >= CEILING_MIN_FRAMES frames where
     fewer than CEILING_TRACKED of them are tracked, in px/frame and in m/s at the hold's camera
@@ -401,7 +402,11 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
     (the vehicle never flew slowly enough: the ceiling is at or below it); "lower" where no
     judged bin is lost (the ceiling is above the fastest judged bin).  Its 95% interval is a
     percentile bootstrap over rollouts.  The design ceiling beside it is flow.max_flow_px at the
-    same height."""
+    same height; ``tracked_below`` is the tracked fraction of the frames below the ceiling, and
+    ``frames_beyond`` the fraction at or past it (none for a lower bound), and
+    ``wrong_used_beyond`` the fraction of those the estimator used though they were wrong (rows
+    with ``flow_track_used``): past its ceiling the flow does not fall silent, it reports a
+    wrong motion with some quality."""
     out = []
     rng = np.random.default_rng(seed)
     for (ci, values), rs in zip(enumerate(conditions), rows_by_condition(rows, len(conditions))):
@@ -410,6 +415,8 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
             continue
         n = np.stack([_hist(r["flow_track_n"]) for r in rs])
         ok = np.stack([_hist(r["flow_track_ok"]) for r in rs])
+        used = (np.stack([_hist(r["flow_track_used"]) for r in rs]).sum(0)
+                if all(r.get("flow_track_used") is not None for r in rs) else None)
         w = float(rs[0]["flow_track_bin_px"])
         k, bound = _ceiling_bin(n.sum(0), ok.sum(0))
         idx = rng.integers(0, len(rs), (n_resamples, len(rs)))
@@ -425,8 +432,11 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
                     "ceiling_mps": k * w * mps,
                     "ceiling_mps_ci95": [float(np.percentile(boot, 2.5)) * mps, float(np.percentile(boot, 97.5)) * mps],
                     "design_ceiling_mps": float(r0["max_flow_px"]) * mps,
+                    "bin_px": w, "tol_abs_px": r0.get("flow_track_abs_px"), "tol_rel": r0.get("flow_track_rel"),
                     "tracked_below": float(tot_ok[below].sum() / tot[below].sum()) if tot[below].sum() else None,
-                    "frames_beyond": float(tot[k:].sum() / tot.sum()) if tot.sum() else None,
+                    "frames_beyond": float(tot[k:].sum() / tot.sum()) if tot.sum() and bound != "lower" else None,
+                    "wrong_used_beyond": (float((used - tot_ok)[k:].sum() / tot[k:].sum())
+                                          if used is not None and tot[k:].sum() and bound != "lower" else None),
                     "outcomes": outcome_counts(rs)})
     return out
 

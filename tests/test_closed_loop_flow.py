@@ -64,6 +64,7 @@ def test_flow_closes_the_loop_over_texture(flights):
         # binned by its true image motion, slow in still air, and the flow reports nearly all of
         # them (a sign or scale error in the truth, or the frames' order, would lose them)
         n, ok = np.asarray(r["flow_track_n"]), np.asarray(r["flow_track_ok"])
+        assert np.all(ok <= np.asarray(r["flow_track_used"])) and np.all(np.asarray(r["flow_track_used"]) <= n)
         assert n.sum() == pytest.approx(r["camera_on_frac"] * 100 * 10.0, abs=2)   # 100 Hz x 10 s
         assert n[int(2.0 / r["flow_track_bin_px"]):].sum() == 0
         assert ok.sum() / n.sum() > 0.97, (ok.sum(), n.sum())

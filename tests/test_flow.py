@@ -223,14 +223,18 @@ def test_liang_barsky_rejects_a_person_walking_through_the_view():
 def test_tracking_histogram_counts_what_the_flow_reports():
     """metrics.flow_track_add on the real chain (renderer, region LK, Liang-Barsky): frame pairs
     1 m up with the camera moved so that the true image motion is 2.2, 6.2 and 12.2 px/frame
-    (camera.image_offset_px).  With FP.max_flow_px = 10 the first two are tracked in their bins
-    and the third is counted but lost (every region out of range: quality 0)."""
+    (camera.image_offset_px).  The first two are tracked in their bins.  The third is past what
+    single-level LK converges to from a zero start (its 30 px window; measured: 9.2 px reads 6.5,
+    12.2 reads 2.7, 16.2 reads 0.3, every region valid, quality 1): the estimator would use it
+    (quality above gains.flow.quality_min) though it is wrong, so it is counted as used and not
+    tracked.  This is why the flow past its ceiling does not fall silent and the loss-of-position
+    failsafe does not see it (README, "Findings")."""
     from harness import camera, metrics
     from test_camera import CAM_B
     tile = textures.make("gravel", 1.0)
     q0 = qpos(0.1, 0.2, 1.0)
     pt, _ = camera.axis_floor_point(jnp.asarray(q0), jnp.asarray(CAM_B))
-    hist = jnp.zeros((2, metrics.FLOW_BINS), jnp.float32)
+    hist = jnp.zeros((3, metrics.FLOW_BINS), jnp.float32)
     bins = []
     for px in (2.2, 6.2, 12.2):
         dx = px * 0.96 / F                     # camera height 0.96 m
@@ -238,10 +242,17 @@ def test_tracking_histogram_counts_what_the_flow_reports():
         true_px, _ = camera.image_offset_px(jnp.asarray(q1), jnp.asarray(CAM_B), jnp.float32(F), pt)
         assert float(true_px[0]) == pytest.approx(px, abs=1e-3) and abs(float(true_px[1])) < 1e-3
         meas, quality, *_ = _frame_flow(jnp.asarray(render(tile, q0)), jnp.asarray(render(tile, q1)), FP)
-        hist = metrics.flow_track_add(hist, true_px, meas, quality, jnp.array(True))
+        hist = metrics.flow_track_add(hist, true_px, meas, quality, jnp.float32(0.3), jnp.array(True))
         bins.append(int(px / metrics.FLOW_BIN_PX))
     h = np.asarray(hist)
     assert h[0].sum() == 3 and all(h[0, k] == 1 for k in bins)
-    assert [h[1, k] for k in bins] == [1, 1, 0]
+    assert [h[1, k] for k in bins] == [1, 1, 1] and [h[2, k] for k in bins] == [1, 1, 0]
     # a frame that does not count (outside the gate) is not binned
-    assert np.array_equal(np.asarray(metrics.flow_track_add(hist, true_px, meas, quality, jnp.array(False))), h)
+    assert np.array_equal(np.asarray(metrics.flow_track_add(hist, true_px, meas, quality, jnp.float32(0.3),
+                                                            jnp.array(False))), h)
+    # a wrong flow of good quality is used but not tracked; one below quality_min is neither
+    wrong = metrics.flow_track_add(jnp.zeros_like(hist), jnp.asarray([6.2, 0.0]), jnp.asarray([2.0, 0.0]),
+                                   jnp.float32(0.8), jnp.float32(0.3), jnp.array(True))
+    weak = metrics.flow_track_add(jnp.zeros_like(hist), jnp.asarray([6.2, 0.0]), jnp.asarray([6.2, 0.0]),
+                                  jnp.float32(0.2), jnp.float32(0.3), jnp.array(True))
+    assert np.asarray(wrong).sum(1).tolist() == [1, 1, 0] and np.asarray(weak).sum(1).tolist() == [1, 0, 0]

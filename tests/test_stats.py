@@ -195,8 +195,10 @@ def _track_rows(p_tracked, frames_per_bin, n=40, cond=0, seed=0, **extra):
     for i in range(n):
         nb = np.asarray(frames_per_bin)
         ok = rng.binomial(nb, np.asarray(p_tracked))
+        used = ok + rng.binomial(nb - ok, 0.5)         # half the lost frames used though wrong
         rows.append({"condition": cond, "rollout": i, "estimator": "paper", "failed": False, "failure_cause": "",
-                     "flow_track_n": nb.tolist(), "flow_track_ok": ok.tolist(), "flow_track_bin_px": 0.5,
+                     "flow_track_n": nb.tolist(), "flow_track_ok": ok.tolist(), "flow_track_used": used.tolist(), "flow_track_bin_px": 0.5,
+                     "flow_track_abs_px": 0.5, "flow_track_rel": 0.1,
                      "alt_sp_m": 1.0, "camera_z_b_m": -0.04, "f_px": 667.0, "frame_dt_s": 0.01, "max_flow_px": 8.0,
                      **extra})
     return rows
@@ -225,10 +227,14 @@ def test_flow_ceiling_finds_the_bin_where_tracking_is_lost():
     assert c0["ceiling_mps"] == pytest.approx(7.5 * 0.96 * 100 / 667.0)
     assert c0["design_ceiling_mps"] == pytest.approx(8.0 * 0.96 * 100 / 667.0)
     assert c0["tracked_below"] == pytest.approx(0.98, abs=0.01) and c0["frames_beyond"] == pytest.approx(9 / 24)
+    tot = lambda k: np.sum([r[k] for r in rows if r["condition"] == 0], 0)[15:]
+    assert c0["wrong_used_beyond"] == pytest.approx((tot("flow_track_used") - tot("flow_track_ok")).sum() / tot("flow_track_n").sum())
+    assert 0.35 < c0["wrong_used_beyond"] < 0.55 and c1["wrong_used_beyond"] is None
     assert (c1["ceiling_px"], c1["bound"]) == (3.5, "lower")
     assert (c2["ceiling_px"], c2["bound"]) == (10.0, "upper")
     for r in rows:
-        r["flow_track_n"], r["flow_track_ok"] = json.dumps(r["flow_track_n"]), json.dumps(r["flow_track_ok"])
+        for k in ("flow_track_n", "flow_track_ok", "flow_track_used"):
+            r[k] = json.dumps(r[k])
     assert [c["ceiling_px"] for c in stats.flow_ceiling(rows, conds)] == [7.5, 3.5, 10.0]
     # too few frames to judge a bin: it is skipped, not read as lost
     thin = _track_rows(np.where(np.arange(48) < 10, 0.98, 0.0), np.where(np.arange(48) < 24, 5, 0), n=5)
