@@ -68,7 +68,8 @@ def paper_md(rs: stats.RunStats) -> str:
 
 def ceiling_md(cl) -> str:
     mark = {"measured": "", "lower": ">= ", "upper": "<= "}
-    body = [[_name(c["values"]), c["n"], c["frames"], mark[c["bound"]] + _f(c["ceiling_px"], 1),
+    body = [[_name(c["values"]), c["n"], c["frames"], mark[c["bound"]] + _f(c["ceiling_px"], 1)
+             + (f' (from {_f(c["ceiling_px_between"][0], 1)})' if c["ceiling_px_between"] else ""),
              mark[c["bound"]] + _f(c["ceiling_mps"], 2) + f' [{_f(c["ceiling_mps_ci95"][0], 2)}, {_f(c["ceiling_mps_ci95"][1], 2)}]',
              _f(c["design_ceiling_mps"], 2), _f(c["tracked_below"]), _f(c["frames_beyond"]), _f(c["wrong_used_beyond"]),
              stats.outcome_text(c["outcomes"])] for c in cl]

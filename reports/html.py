@@ -374,7 +374,9 @@ def _flow_ceiling(pg: Page, ents: list[Entry]) -> None:
         for c in cl:
             lb = {"measured": "", "lower": ">= ", "upper": "<= "}[c["bound"]]
             ci = c["ceiling_mps_ci95"]
-            body.append([esc(_cond_name(c["values"])), f"{lb}{_fmt(c['ceiling_px'], 2)}",
+            btw = c["ceiling_px_between"]
+            body.append([esc(_cond_name(c["values"])), f"{lb}{_fmt(c['ceiling_px'], 2)}"
+                         + (f' <span class="ci">(from {_fmt(btw[0], 2)})</span>' if btw else ""),
                          f'{lb}{_fmt(c["ceiling_mps"], 2)} <span class="ci">[{_fmt(ci[0], 2)}, {_fmt(ci[1], 2)}]</span>',
                          _fmt(c["design_ceiling_mps"], 2), _fmt(c["tracked_below"]), _fmt(c["frames_beyond"]),
                          _fmt(c["wrong_used_beyond"]),

@@ -400,7 +400,9 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
     height (v = u h_cam / (f dt), h_cam = alt_sp_m + camera_z_b_m).  ``bound``: "measured"
     where a slower judged bin was tracked; "upper" where the first judged bin is already lost
     (the vehicle never flew slowly enough: the ceiling is at or below it); "lower" where no
-    judged bin is lost (the ceiling is above the fastest judged bin).  Its 95% interval is a
+    judged bin is lost (the ceiling is above the fastest judged bin).  ``ceiling_px_between``
+    (measured only): the top edge of the fastest tracked judged bin below it and the ceiling,
+    the interval the bins resolve (wide where the bins between had too few frames to judge).  Its 95% interval is a
     percentile bootstrap over rollouts.  The design ceiling beside it is flow.max_flow_px at the
     same height; ``tracked_below`` is the tracked fraction of the frames below the ceiling, and
     ``frames_beyond`` the fraction at or past it (none for a lower bound), and
@@ -425,9 +427,13 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
         h_cam = float(r0["alt_sp_m"]) + float(r0["camera_z_b_m"])
         mps = h_cam / (float(r0["f_px"]) * float(r0["frame_dt_s"]))   # m/s per px/frame
         tot, tot_ok = n.sum(0), ok.sum(0)
+        # the resolution: the ceiling lies above the fastest judged bin below it that was tracked
+        kept = np.nonzero((tot[:k] >= CEILING_MIN_FRAMES) & (tot_ok[:k] >= CEILING_TRACKED * tot[:k]))[0]
+        lo = (int(kept[-1]) + 1) * w if kept.size else 0.0
         below = slice(0, k)
         out.append({"condition": ci, "values": values, "estimator": r0["estimator"], "n": len(rs),
                     "frames": int(tot.sum()), "ceiling_px": k * w, "bound": bound,
+                    "ceiling_px_between": [lo, k * w] if bound == "measured" else None,
                     "ceiling_px_ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
                     "ceiling_mps": k * w * mps,
                     "ceiling_mps_ci95": [float(np.percentile(boot, 2.5)) * mps, float(np.percentile(boot, 97.5)) * mps],

@@ -157,7 +157,8 @@ def test_the_report_s_numbers_are_the_statistics_of_the_run(runs, tmp_path):
     _same(json.loads((tmp_path / "tables" / "paper_table.flow_ceiling.json").read_text()), ceiling)
     for tr, c in zip(_table(page, "flow-ceiling-paper_table"), ceiling):
         lb = {"measured": "", "lower": ">= ", "upper": "<= "}[c["bound"]]
-        assert tr[1] == lb + html._fmt(c["ceiling_px"], 2) and tr[3] == html._fmt(c["design_ceiling_mps"], 2)
+        btw = f' (from {html._fmt(c["ceiling_px_between"][0], 2)})' if c["ceiling_px_between"] else ""
+        assert tr[1] == lb + html._fmt(c["ceiling_px"], 2) + btw and tr[3] == html._fmt(c["design_ceiling_mps"], 2)
     summary_rows = {r[0]: r for r in _table(page, "summary-table")}
     for run in data:
         o = stats.overall_stats(run.rows)

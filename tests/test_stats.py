@@ -224,6 +224,7 @@ def test_flow_ceiling_finds_the_bin_where_tracking_is_lost():
     conds = [{"wind.mean_speed_mps": v} for v in (4.0, 0.0, 6.0)]
     c0, c1, c2 = stats.flow_ceiling(rows, conds)
     assert (c0["ceiling_px"], c0["bound"], c0["ceiling_px_ci95"]) == (7.5, "measured", [7.5, 7.5])
+    assert c0["ceiling_px_between"] == [7.5, 7.5] and c1["ceiling_px_between"] is None
     assert c0["ceiling_mps"] == pytest.approx(7.5 * 0.96 * 100 / 667.0)
     assert c0["design_ceiling_mps"] == pytest.approx(8.0 * 0.96 * 100 / 667.0)
     assert c0["tracked_below"] == pytest.approx(0.98, abs=0.01) and c0["frames_beyond"] == pytest.approx(9 / 24)
