@@ -433,9 +433,10 @@ def _drift_law(pg: Page, ents: list[Entry]) -> None:
                 words.append(f"{v}: too few held rollouts to fit")
                 continue
             lo, hi = f["b_ci95"]
-            kind = ("a random walk (1/2)" if lo <= 0.5 <= hi else "a constant bias (1)" if lo <= 1.0 <= hi
-                    else "neither 1/2 nor 1")
-            words.append(f"{v}: b = {_fmt(f['b'])} [{_fmt(lo)}, {_fmt(hi)}] over {f['n']} held rollouts, consistent with {kind}")
+            kinds = [name for b0, name in ((0.0, "no growth (0)"), (0.5, "a random walk (1/2)"),
+                                           (1.0, "a constant bias (1)")) if lo <= b0 <= hi]
+            kind = ("consistent with " + " or ".join(kinds)) if kinds else "consistent with none of 0, 1/2 and 1"
+            words.append(f"{v}: b = {_fmt(f['b'])} [{_fmt(lo)}, {_fmt(hi)}] over {f['n']} held rollouts, {kind}")
         pg.p(f"Run {e.label}: the final horizontal offset of held rollouts fitted as a T^b over the hold's length T "
              f"(OLS in log-log, Student-t interval).  " + "; ".join(words) + ".")
         pg.plot(fig)

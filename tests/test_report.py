@@ -239,3 +239,22 @@ def test_drift_law_section_is_the_fit_of_the_run(runs, tmp_path):
         assert tr[:3] == [v, html._fmt(ph["hold_s"], 1), html._fmt(ph["mean"])]
         assert tr[4] == f'{ph["n"]}: {stats.outcome_text(ph["outcomes"])}'
     assert "No run in this report flies three" not in out.read_text()
+
+
+def test_drift_law_words_name_every_exponent_inside_the_interval():
+    """The section's sentence names each of 0, 1/2 and 1 that the fitted interval contains
+    (synthetic rows: error ~ T^0.5 with scatter, 24 rollouts per hold length)."""
+    import numpy as np
+    from reports.html import Page, _drift_law, Entry
+    rng = np.random.default_rng(3)
+    rows = [{"condition": i, "rollout": r, "estimator": "paper", "hold_s": T, "failed": False, "failure_cause": "",
+             "final_pos_err_m": 0.01 * T ** 0.5 * np.exp(0.2 * rng.standard_normal())}
+            for i, T in enumerate((8.0, 30.0, 60.0, 120.0)) for r in range(24)]
+    run = rundir.Run(path=Path("x"), name="hold", description="", key=None, rows=rows,
+                     conditions=[{"sim.duration_s": T} for T in (8.0, 30.0, 60.0, 120.0)], traces={}, provenance={})
+    pg = Page()
+    _drift_law(pg, [Entry("hold", run, stats.RunStats(overall={}, conditions=[], factors=[]))])
+    text = " ".join(pg.parts)
+    fit = stats.drift_law(rows)["variants"]["paper"]["fit"]
+    assert fit["b_ci95"][0] < 0.5 < fit["b_ci95"][1] and fit["b_ci95"][0] > 0.0
+    assert "consistent with a random walk (1/2)" in text and "no growth" not in text
