@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -24,26 +23,11 @@ sys.path.insert(0, str(ROOT))
 
 from harness import rundir  # noqa: E402
 from reports import stats  # noqa: E402
-
-
-def _f(v, nd=3):
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return f"{v:.{nd}f}"
-
-
-def _ci(agg, nd=3):
-    ci = agg.get("ci95")
-    return _f(agg.get("value"), nd) + (f" [{_f(ci[0], nd)}, {_f(ci[1], nd)}]" if ci else "")
+from reports.summary import _fmt as _f, _with_ci as _ci, markdown as _md  # noqa: E402
 
 
 def _name(values):
     return ", ".join(f"{k}={v}" for k, v in values.items()) or "all"
-
-
-def _md(head, body):
-    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-                     + ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in body])
 
 
 def conditions_md(rs: stats.RunStats) -> str:

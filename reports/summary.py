@@ -99,11 +99,15 @@ def text_table(rs: stats.RunStats) -> str:
     return "\n".join([line(head), line(["-" * x for x in w])] + [line(r) for r in body])
 
 
-def markdown_table(rs: stats.RunStats) -> str:
-    head, body = table_rows(rs)
+def markdown(head: list[str], body: list[list[Any]]) -> str:
+    """A Markdown table (cells as text, '|' escaped)."""
     md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    md += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in body]
+    md += ["| " + " | ".join(str(c).replace("|", "\\|") for c in r) + " |" for r in body]
     return "\n".join(md)
+
+
+def markdown_table(rs: stats.RunStats) -> str:
+    return markdown(*table_rows(rs))
 
 
 def failure_text(group: dict[str, Any]) -> str:
