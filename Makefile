@@ -27,7 +27,7 @@ sweep: $(STAMP)
 	$(VENV)/bin/harness report $$dirs --out runs/default-set/report.html
 
 # The scenario reference page, generated from the schema, and the flight-log topic table,
-# generated from harness/flightlog.py (tests check both are current).
+# generated from harness/experiment/flightlog.py (tests check both are current).
 docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
 	$(PY) -c "from harness import flightlog; flightlog.update_doc('docs/flight-logs.md')"

@@ -40,13 +40,14 @@ SIZES = {
 
 
 def _load(sets):
-    from harness import config
+    from harness.scenario import config
     return config.load(SCENARIO, ["design.cases=[]", "estimator.variant=paper", "output.trace_rollouts=[]"] + sets)
 
 
 def _inputs(sc, batch):
     """Params (batch) of the indoor condition and its texture bank."""
-    from harness import params, runner
+    from harness.engine import params
+    from harness.experiment import runner
     eng = runner.engine(params.static_of(sc))
     p = params.batch_params([(0, sc, 0, batch)], batch, sc.seed, eng.geo)
     bank, _ = params.texture_bank([sc])
@@ -58,7 +59,7 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3) -> dict:
     second run is the figure)."""
     import jax
     import jax.numpy as jnp
-    from harness import sim
+    from harness.engine import sim
     sc, _ = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"])
     eng, p, bank = _inputs(sc, batch)
     idx = jnp.zeros(0, jnp.int32)
@@ -88,7 +89,7 @@ def sweep_progress(batch: int, duration_s: float, n_runs: int = 2) -> dict:
     directories, n_runs times; the compile is reused after the first): the
     throughput its progress display shows (flight-s over the batch's run
     time, compile excluded), each run and the best."""
-    from harness import sweep
+    from harness.experiment import sweep
     sets = [f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
     sc, raw = _load(sets)
     figs = []
@@ -111,8 +112,8 @@ def stages(batch: int) -> dict:
     import jax
     import jax.numpy as jnp
     from estimators import flow as est_flow
-    from harness import camera, vehicle
-    from harness.vehicle import mjx
+    from harness.world import camera, vehicle
+    from harness.world.vehicle import mjx
     sc, _ = _load([f"rollouts={batch}", "sim.duration_s=2.0", "flight.hold_start_s=1.0"])
     eng, p, bank = _inputs(sc, batch)
     s = jax.jit(jax.vmap(eng.init))(p)
@@ -227,7 +228,8 @@ os.sched_setaffinity(0, {{sorted(os.sched_getaffinity(0))[0]}})
 import cv2; cv2.setNumThreads(1)
 sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
 import bench
-from harness import reference, runner
+from harness.engine import reference
+from harness.experiment import runner
 sc, _ = bench._load(["rollouts={rollouts}", "sim.duration_s={duration_s}", "flight.hold_start_s={min(1.0, duration_s / 2)}"])
 eng, p, bank = bench._inputs(sc, {rollouts})
 import jax, numpy as np
@@ -254,7 +256,7 @@ print(json.dumps({{"rollouts": {rollouts}, "duration_s": {duration_s}, "compile_
 
 def machine() -> dict:
     import jax
-    from harness import rundir
+    from harness.experiment import rundir
     model = rundir.fingerprint()["cpu"]
     vers = {}
     for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "opencv-python-headless", "numpy"):
@@ -439,7 +441,7 @@ def section(res: dict) -> str:
         L.append(f"**Memory.** Device limit {_fmt(mem['bytes_limit'] / 2**30)} GiB, peak in use "
                  f"{_fmt((mem['peak_bytes_in_use'] or 0) / 2**30)} GiB; XLA's memory analysis gives up to "
                  f"{_fmt(per / 2**20)} MiB per rollout, so the sweep's 60% budget fits about {_fmt(fit)} rollouts "
-                 "in one batch (harness/runner.py _fit_batches).\n")
+                 "in one batch (harness/experiment/runner.py _fit_batches).\n")
     return "\n".join(L)
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from harness import rundir  # noqa: E402
+from harness.experiment import rundir  # noqa: E402
 from reports import stats  # noqa: E402
 from reports.summary import _fmt as _f, _with_ci as _ci, markdown as _md  # noqa: E402
 

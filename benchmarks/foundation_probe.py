@@ -8,7 +8,9 @@ import time, sys, json
 import jax
 import jax.numpy as jnp
 print("devices", jax.devices(), "jax", jax.__version__, flush=True)
-from harness import config, params, runner
+from harness.scenario import config
+from harness.engine import params
+from harness.experiment import runner
 from reports import summary
 for n in [int(x) for x in sys.argv[1:]]:
     sc, raw = config.load("scenarios/hover.toml", [f"rollouts={n}", "output.trace_rollouts=[]"])

@@ -4,7 +4,9 @@ args are --set overrides, e.g. rollouts=1024.  Reads the gravel atlas from
 import json, time
 import jax, jax.numpy as jnp, numpy as np
 print("devices", jax.devices(), "jax", jax.__version__, flush=True)
-from harness import config, params, runner
+from harness.scenario import config
+from harness.engine import params
+from harness.experiment import runner
 from reports import summary
 try:
     import cv2  # noqa: F401  (textures are made here)

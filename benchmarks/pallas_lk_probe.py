@@ -42,7 +42,7 @@ CEN = jnp.asarray(flow.region_centres(H, W, REGION))
 
 def make_tile():
     try:
-        from harness import textures
+        from harness.world import textures
         t = textures.make("gravel", 1.0)
         say("tile: harness gravel", t.shape)
         return np.asarray(t, np.float32) * 255.0

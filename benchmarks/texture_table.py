@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from harness import textures  # noqa: E402
+from harness.world import textures  # noqa: E402
 
 CONTRASTS = (0.05, 0.1, 0.2, 0.4, 1.0)
 print("| texture | feature m | " + " | ".join(f"RMS contrast at {c:g}" for c in CONTRASTS) + " |")

@@ -3,11 +3,13 @@
     python benchmarks/variants_probe.py paper ekf flow_only paper:imu.accel_bias_sigma=0.0 ...
 
 A spec is VARIANT[:key=value,...].  On a machine without OpenCV it reads the gravel
-atlas from .whl/bank_gravel.npy (made with harness.textures on one that has it)."""
+atlas from .whl/bank_gravel.npy (made with harness.world.textures on one that has it)."""
 import json, sys, time
 import jax, jax.numpy as jnp, numpy as np
 print("devices", jax.devices(), "jax", jax.__version__, flush=True)
-from harness import config, params, runner
+from harness.scenario import config
+from harness.engine import params
+from harness.experiment import runner
 from reports import summary
 try:
     import cv2  # noqa: F401  (textures are made here)

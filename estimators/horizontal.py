@@ -4,7 +4,7 @@ Every horizontal estimator fills the same slot: a horizontal velocity in the
 world frame (ENU) and a position obtained by integrating it (dead reckoning,
 as in the seed: "these velocities are integrated ... to estimate horizontal
 position").  ``oracle`` takes a velocity measurement that already is the true
-velocity plus noise (harness/sensors.py makes it).  ``paper`` is the seed's
+velocity plus noise (harness/world/sensors.py makes it).  ``paper`` is the seed's
 pipeline on the flight controller: a Kalman filter on the raw flow (A = I,
 H = I), rotation compensation, scaling to metric velocity with the sonar
 height, the altitude gate, then dead reckoning.

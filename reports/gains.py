@@ -10,12 +10,13 @@ import math
 
 import numpy as np
 
+from reports.cells import aid as _aid, cell as _cell, cond_name as _cond_name, esc, fmt as _fmt
+
 GAIN_COLUMNS = (("avg_pos_err_m", "avg pos err m"), ("max_pos_err_m", "max pos err m"),
                 ("alt_std_m", "alt std m"), ("rollpitch_std_deg", "roll/pitch std deg"))
 
 
 def section(pg, ents) -> None:
-    from reports.html import esc
     pg.h(2, "Gain fitting", "gains")
     tuned = [e for e in ents if e.run.tune]
     if not tuned:
@@ -27,7 +28,6 @@ def section(pg, ents) -> None:
 
 
 def _one(pg, e, esc) -> None:
-    from reports.html import _aid, _cell, _cond_name, _fmt
     t = e.run.tune
     tm = t.get("timing_s", {})
     pg.h(3, f"{e.label}: gains fitted on {t['scenario']}")
@@ -136,7 +136,6 @@ def _one(pg, e, esc) -> None:
 def _verdict(f: dict, t: dict) -> str:
     """One sentence from the paired factor; when the tuned set is not better,
     which constraint binds and which plant limits (from tune.json)."""
-    from reports.html import _cond_name, esc
     fac, ci = f["factor"], f["ci95"]
     where = esc(_cond_name(f["condition"]))
     pct = (1 - fac) * 100

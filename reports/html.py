@@ -6,52 +6,29 @@ Every text that comes from a scenario file is escaped.  Each run is one
 or with the run directory's name when two runs share a scenario), and carries
 its :class:`stats.RunStats`, computed once and used by every section and
 table.  What the report states about a run is computed from that run's rows;
-it holds no canned findings.  Reads run directories only (harness.rundir);
+it holds no canned findings.  Reads run directories only (harness.experiment.rundir);
 never runs the simulator."""
 from __future__ import annotations
 
 import base64
 import csv
-import html
 import io
 import json
 import dataclasses
 import math
-import re
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
-from harness import rundir  # the run directory's file formats (no simulator)
+from harness.experiment import rundir  # the run directory's file formats (no simulator)
 from reports import gains, stats
+from reports.cells import aid as _aid, cell as _cell, cond_name as _cond_name, esc, fmt as _fmt, safe as _safe
 
 RunData = rundir.Run     # what the report reads: a finished run directory
 
 MAX_TRAJ_PER_RUN = 16        # top-view trajectories per run (the traced rollouts, by condition)
 TRAJ_POINTS = 400            # samples kept per trajectory
-
-
-def esc(x: Any) -> str:
-    return html.escape(str(x), quote=True)
-
-
-def _fmt(v: float | None, nd: int = 3) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return f"{v:.{nd}g}" if abs(v) < 1e-3 and v != 0 else f"{v:.{nd}f}"
-
-
-def _cell(agg: dict[str, Any], nd: int = 3) -> str:
-    ci = agg.get("ci95")
-    s = _fmt(agg.get("value"), nd)
-    if ci:
-        s += f' <span class="ci">[{_fmt(ci[0], nd)}, {_fmt(ci[1], nd)}]</span>'
-    return s
-
-
-def _cond_name(values: dict[str, Any]) -> str:
-    return ", ".join(f"{k}={v}" for k, v in values.items()) or "all"
 
 
 class Page:
@@ -115,10 +92,6 @@ class Entry:
     stats: stats.RunStats
 
 
-def _safe(x: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", x).strip("_") or "run"
-
-
 def labels(runs: list[RunData]) -> list[str]:
     """A label per run, unique within the report and safe as a file name: the
     scenario name, or "name@directory" where runs share a scenario name (two
@@ -143,11 +116,6 @@ def entries(runs: list[RunData], run_stats: list[stats.RunStats | None] | None =
 
 def _is_paper_table(run: RunData) -> bool:
     return any(c.get("case") in ("indoor", "flow_only") for c in run.conditions)
-
-
-def _aid(kind: str, label: str) -> str:
-    """A table's element id: kind and run label."""
-    return f"{kind}-{_safe(label)}"
 
 
 # ---- sections ---------------------------------------------------------------

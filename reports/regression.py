@@ -1,6 +1,6 @@
 """The regression gate's statistics: a baseline from a run's rows, and a
 comparison of new rows with it.  Rows and dicts only; never runs the
-simulator (harness_cli/gate.py does, and does the file I/O).
+simulator (harness/apps/gate.py does, and does the file I/O).
 
 The baseline and the candidate fly the same seeds (rollout r of noise group
 g draws fold_in(fold_in(key(seed), g), r) whatever its batch), so they fly
@@ -88,7 +88,7 @@ def build(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], *, reaso
 
     reason: why it was (re)generated (required, non-empty); commit: the
     commit it was made at; platform: what the exact check needs to match
-    (harness.rundir.fingerprint); scenario: name, sha256 of the resolved
+    (harness.experiment.rundir.fingerprint); scenario: name, sha256 of the resolved
     scenario, seed, rollouts; paired: the paired check's tolerance and its
     provenance (:func:`learn`; an update keeps the previous baseline's)."""
     if not reason.strip():

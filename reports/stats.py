@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 from scipy import stats
 
-from harness import rundir
+from harness.experiment import rundir
 
 N_RESAMPLES = 2000
 
@@ -393,7 +393,7 @@ def flow_ceiling(rows: list[dict[str, Any]], conditions: list[dict[str, Any]],
     ``flow_track_bin_px`` bin of true image motion at the principal point; tracked: the flow
     sensor kept a region and its output lies within max(flow_track_abs_px, flow_track_rel x the
     truth) of the truth; airborne frames inside the flow chain's height gate, see
-    harness/metrics.py).  Every rollout's frames
+    harness/world/metrics.py).  Every rollout's frames
     are pooled, failed ones too (their frames up to the failure are what the flow saw).  The
     ceiling is the lower edge of the first bin judged on >= CEILING_MIN_FRAMES frames where
     fewer than CEILING_TRACKED of them are tracked, in px/frame and in m/s at the hold's camera

@@ -4,7 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from harness import config
+from harness.scenario import config
 
 HARNESS = Path(sys.executable).parent / "harness"   # the console script, wherever the CLI's module lives
 

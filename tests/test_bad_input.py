@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from harness import config
+from harness.scenario import config
 
 from scenario_cli import HARNESS, harness, write  # noqa: F401
 

@@ -7,7 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from harness import config, params, sensors, vehicle
+from harness.scenario import config
+from harness.engine import params
+from harness.world import sensors, vehicle
 
 SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")
 P = params.condition_params(SC, vehicle.geometry(vehicle.load_mjmodel(500))).baro

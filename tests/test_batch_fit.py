@@ -1,4 +1,4 @@
-"""The accelerator batch-size fitter (harness/runner.py: plan -> _fit_batches)
+"""The accelerator batch-size fitter (harness/experiment/runner.py: plan -> _fit_batches)
 without an accelerator: a device that reports a memory limit, and compiled
 executables whose memory analysis grows with the batch as XLA's does (a fixed
 part plus bytes per rollout).  The fitted batches must fit the budget, be as
@@ -11,7 +11,8 @@ import types
 import jax
 import pytest
 
-from harness import config, runner
+from harness.scenario import config
+from harness.experiment import runner
 
 GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
 FIXED_B, PER_ROLLOUT_B = 50e6, 2e6          # the fake executable's memory model

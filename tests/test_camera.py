@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from estimators import frames
-from harness import camera, textures, vehicle
+from harness.world import camera, textures, vehicle
 
 W, H, F = 188, 120, 666.7
 CAM_B = np.array([0.0, 0.0, -0.04], np.float32)
@@ -143,7 +143,7 @@ def test_unreadable_texture_file_is_a_clear_error(tmp_path):
 def test_texture_atlases_are_cached_by_content(tmp_path, monkeypatch):
     """The atlas cache returns the atlas OpenCV made, without OpenCV (what a
     GPU machine without it flies), and an image file is keyed by its bytes."""
-    from harness import params
+    from harness.engine import params
     monkeypatch.setattr(params, "TEXTURE_CACHE", tmp_path / "cache")
     key = ("gravel", 1.0, 1.0, 0.125, 0.1, 0)
     made = params._atlas_cached(key)
@@ -295,7 +295,7 @@ def test_texture_description_in_physical_units():
                                         ((0.0, 0.0, 0.0), (0.0, 0.004, 0.0)), ((0.002, 0.002, 0.01), (0.003, 0.0, 0.0))])
 def test_true_image_motion_is_the_rendered_shift(move, rpy1):
     """camera.image_offset_px of the last frame's axis point on the floor (the flow ceiling's
-    truth, harness/sim.py take_flow) is the shift of the rendered image between the two poses
+    truth, harness/engine/sim.py take_flow) is the shift of the rendered image between the two poses
     (phase correlation of the frames): translation, pitch and roll, signs and magnitude, to
     0.05 px."""
     tile = textures.make("noise", 1.0, feature_m=0.05)

@@ -8,7 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from harness import config, runner, sensors
+from harness.scenario import config
+from harness.experiment import runner
+from harness.world import sensors
 from reports import summary
 
 GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
@@ -152,7 +154,8 @@ ROWS_SCRIPT = """
 import json, sys
 import jax
 jax.config.update("jax_numpy_dtype_promotion", "strict")   # as tests/conftest.py: the same compile-cache key
-from harness import config, runner
+from harness.scenario import config
+from harness.experiment import runner
 sc, raw = config.load(sys.argv[1])
 rows = runner.run(sc, raw, sys.argv[1]).rows
 json.dump(rows, sys.stdout, default=lambda o: o.item())
@@ -401,7 +404,7 @@ def engine_pair(tmp_path_factory):
     "blow": ...}."""
     import jax
     import jax.numpy as jnp
-    from harness import params, sim
+    from harness.engine import params, sim
     p_ = scenario(tmp_path_factory.mktemp("engines"),
                   BASE.replace("duration_s = 16.0", "duration_s = 1.5").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
                   + '[[disturbance.pulses]]\nstart_s = 1.0\nduration_s = 0.01\nforce_n = [0.0, 0.0, 0.0]\n'
@@ -428,7 +431,7 @@ def engine_pair(tmp_path_factory):
 
 def test_a_nan_in_one_rollout_never_reaches_another(engine_pair):
     """The frozen-rollout path selects only the body's state and the row counts
-    (harness/sim.py _freeze): a rollout whose physics blows up to inf/NaN
+    (harness/engine/sim.py _freeze): a rollout whose physics blows up to inf/NaN
     leaves the other rollouts of its batch bit-identical to a batch without
     it, and its own frozen state stays finite.  The camera loop (paper) so
     the frame path's freeze is covered too."""
@@ -446,7 +449,7 @@ def test_a_nan_in_one_rollout_never_reaches_another(engine_pair):
 
 def test_engine_backend_switches_give_the_same_numbers(engine_pair):
     """Engine.run's two backend choices change how, not what, it computes
-    (harness/sim.py): the CPU draws each frame's pixel noise a period ahead
+    (harness/engine/sim.py): the CPU draws each frame's pixel noise a period ahead
     (noise_ahead), a GPU carries the frames as uint8 (frames_u8, exact with an
     8-bit ADC).  The CPU's setting (ahead, float32) and the other one (noise in
     the render, uint8) fly the same paper flight, every state leaf and record
@@ -467,7 +470,7 @@ def test_camera_on_counts_the_flow_chains_gate(tmp_path, variant):
     the gate."""
     import jax
     import jax.numpy as jnp
-    from harness import params, sim
+    from harness.engine import params, sim
     sc, _ = config.load(scenario(tmp_path, BASE + f'[estimator]\nvariant = "{variant}"\n'), ["rollouts=1"])
     eng = sim.Engine(params.static_of(sc))
     p = jax.tree_util.tree_map(lambda x: x[0], params.batch_params([(0, sc, 0, 1)], 1, sc.seed, eng.geo))

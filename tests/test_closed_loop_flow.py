@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from harness import config, runner
+from harness.scenario import config
+from harness.experiment import runner
 from reports import summary
 
 GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")

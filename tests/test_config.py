@@ -3,7 +3,7 @@ ends in one clear line and exit code 2 (never a traceback)."""
 
 import pytest
 
-from harness import config
+from harness.scenario import config
 
 
 from scenario_cli import HARNESS, harness, write  # noqa: F401
@@ -152,11 +152,12 @@ def test_reference_page_is_current(root):
 
 
 def test_duplicated_facts_have_one_home():
-    """Texture kinds (harness.textures), the sonar mount (the MJCF) and the rest
+    """Texture kinds (harness.world.textures), the sonar mount (the MJCF) and the rest
     height (sim.rest_height_m) are each stated once; what reads them agrees."""
     import jax.numpy as jnp
     import numpy as np
-    from harness import params, sim, textures, vehicle
+    from harness.engine import params, sim
+    from harness.world import textures, vehicle
     for kind in textures.KINDS:
         assert config.Floor(texture=kind).texture == kind and kind in config.Floor.model_fields["texture"].description
     assert config.MJCF_PATH == vehicle.MJCF_PATH

@@ -1,4 +1,4 @@
-"""The cascaded controller's loops (harness/control.py) open loop, against
+"""The cascaded controller's loops (harness/world/control.py) open loop, against
 the frame conventions, the gains' closed forms and MuJoCo's own actuator
 forces: hover equilibrium, the direction of the tilt toward a position
 error at any heading, the altitude loop's limits, the attitude loop's
@@ -13,7 +13,9 @@ import pytest
 
 from estimators import frames
 from estimators.pipeline import Estimate
-from harness import config, control, params, vehicle
+from harness.scenario import config
+from harness.world import control, vehicle
+from harness.engine import params
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
 SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")

@@ -1,4 +1,4 @@
-"""Flight logs (harness/flightlog.py) and replay (harness/replay.py): a
+"""Flight logs (harness/experiment/flightlog.py) and replay (harness/apps/replay.py): a
 recorded rollout is a standard, checked MCAP file; replaying it with the same
 estimator reproduces the closed loop's estimates; bad input is refused in one
 line or skipped by the documented rule."""
@@ -18,7 +18,8 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from harness import flightlog, replay
+from harness.experiment import flightlog
+from harness.apps import replay
 
 ROOT = Path(__file__).resolve().parent.parent
 # What replaying a recording must reproduce: the closed loop's estimates within
@@ -101,7 +102,7 @@ def test_structure(recorded):
 
 def test_recording_keeps_the_numbers(recorded, tmp_path):
     """The same sweep without recording gives the same rows, value for value."""
-    from harness import rundir
+    from harness.experiment import rundir
     r = _harness(*SWEEP, "--out", str(tmp_path / "plain"))
     assert r.returncode == 0, r.stderr
     a, b = rundir.read_run(recorded[0].parent.parent).rows, rundir.read_run(tmp_path / "plain").rows
@@ -135,7 +136,7 @@ def test_sensor_rates(recorded):
     log = flightlog.read(recorded[0], tuple(flightlog.TOPICS))
     t = log.times
     assert len(t["/imu"]) == N_TICKS + 1 and np.all(np.diff(t["/imu"]) == 2_000_000)
-    from harness import config
+    from harness.scenario import config
     sc, _ = config.load("scenarios/smoke.toml")
     son = sc.sonar.rate_hz
     every = 500 // son

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from estimators import flow
-from harness import textures
+from harness.world import textures
 from test_camera import F, H, W, qpos, render
 
 FP = flow.FlowParams(min_eig=jnp.float32(1.0), max_flow_px=jnp.float32(10.0), lb_k=jnp.float32(3.0),
@@ -229,7 +229,7 @@ def test_tracking_histogram_counts_what_the_flow_reports():
     (quality above gains.flow.quality_min) though it is wrong, so it is counted as used and not
     tracked.  This is why the flow past its ceiling does not fall silent and the loss-of-position
     failsafe does not see it (README, "Findings")."""
-    from harness import camera, metrics
+    from harness.world import camera, metrics
     from test_camera import CAM_B
     tile = textures.make("gravel", 1.0)
     q0 = qpos(0.1, 0.2, 1.0)

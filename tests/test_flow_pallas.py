@@ -10,7 +10,7 @@ import pytest
 from scipy import ndimage
 
 from estimators import flow, flow_pallas
-from harness import textures
+from harness.world import textures
 
 H, W = 120, 188
 CENTRES = jnp.asarray(flow.region_centres(H, W, 30))

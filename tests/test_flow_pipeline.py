@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from estimators import flow, horizontal
-from harness import config, params, textures, vehicle
+from harness.scenario import config
+from harness.engine import params
+from harness.world import textures, vehicle
 from test_camera import CAM_B, F, H, W, qpos, render
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))

@@ -1,4 +1,4 @@
-"""docs/foxglove-layout.json against the flight-log format (harness.flightlog).
+"""docs/foxglove-layout.json against the flight-log format (harness.experiment.flightlog).
 
 The layout is Foxglove's layout JSON (configById / globalVariables / userNodes /
 playbackConfig / layout, the last a react-mosaic tree of panel ids).  Every
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from harness import flightlog
-from harness.flightlog import TOPICS, schema_of
+from harness.experiment import flightlog
+from harness.experiment.flightlog import TOPICS, schema_of
 
 LAYOUT_PATH = Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json"
 FRAMES = {flightlog.WORLD, flightlog.BODY, flightlog.BODY_EST, flightlog.CAMERA}

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from harness import vehicle
-from harness.vehicle import mjx
+from harness.world import vehicle
+from harness.world.vehicle import mjx
 
 # Stated tolerance over 1 s (500 steps), max over the whole flight: position
 # 1e-5 m, attitude 1e-5 rad, velocity 2e-5 m/s, rotor thrust 1e-5 N.  The

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from harness import config, reference, runner
+from harness.scenario import config
+from harness.engine import reference
+from harness.experiment import runner
 
 METRICS = ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "vel_est_rmse_mps",
            "pos_est_rmse_m", "alt_est_rmse_m", "att_est_rmse_deg", "flow_quality_mean", "camera_on_frac")
@@ -77,7 +79,7 @@ def test_opencv_frame_matches_the_jax_frame():
     within the sensor noise (both add shot and read noise)."""
     import jax
     import jax.numpy as jnp
-    from harness import params
+    from harness.engine import params
     sc, raw = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=paper"])
     st = params.static_of(sc)
     ref = reference.ReferenceEngine(st)

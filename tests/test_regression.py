@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from harness_cli import gate as regress
+from harness.apps import gate as regress
 from reports import regression
 
 PLAT = {"cpu": "x", "lock_sha256": "abc"}
@@ -281,7 +281,7 @@ def test_the_committed_baseline_records_commit_reason_tolerance_and_matches_the_
     """tests/baselines/regression.json: made by `make regress-update`, for the
     shipped regression scenario, with every one of its conditions and the
     paired tolerance with its provenance (what was measured, where)."""
-    from harness import config
+    from harness.scenario import config
     doc = json.loads((root / "tests" / "baselines" / "regression.json").read_text())
     assert doc["format"] == regression.FORMAT
     assert len(doc["commit"]) >= 40 and doc["reason"].strip()

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from harness import config
-from harness_cli import outputs
-from harness import rundir
+from harness.scenario import config
+from harness.apps import outputs
+from harness.experiment import rundir
 from reports import html, stats
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"

@@ -73,7 +73,7 @@ def test_paired_flights_narrow_the_factor_interval():
 
 
 def test_noise_groups_share_draws_across_estimators_only():
-    from harness import params
+    from harness.engine import params
     conds = [{"case": "a", "estimator.variant": "paper", "wind.mean_speed_mps": 0.0},
              {"case": "b", "estimator.variant": "flow_only", "wind.mean_speed_mps": 0.0},
              {"case": "c", "gains.flow.q_px": 1.0, "wind.mean_speed_mps": 0.0},

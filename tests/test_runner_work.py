@@ -5,7 +5,9 @@ import pickle
 
 import numpy as np
 
-from harness import config, params, runner
+from harness.scenario import config
+from harness.engine import params
+from harness.experiment import runner
 
 SMOKE = config.SCENARIO_DIR / "smoke.toml"
 SHORT = ["rollouts=70", "sim.duration_s=1.5", "flight.hold_start_s=1.0", "flight.takeoff_at_s=0.2"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from estimators import frames
-from harness import sensors, vehicle
+from harness.world import sensors, vehicle
 
 ALPHA = math.radians(15.0)
 NO_BOXES = vehicle.Boxes(center_xy_m=jnp.zeros((0, 2)), half_xy_m=jnp.zeros((0, 2)),
@@ -136,7 +136,8 @@ def test_transducer_ranges_from_its_mount(offset_m):
 def test_mount_offset_key_moves_the_sensor_and_the_estimators_together():
     # `--set sonar.mount_offset_m=0.1` once moved only the estimators' offset and left the simulated
     # sonar at the MJCF's site: a silent 6 cm height bias.  Both now come from the one key.
-    from harness import config, params as hp
+    from harness.scenario import config
+    from harness.engine import params as hp
     geo = vehicle.geometry(vehicle.load_mjmodel(500))
     for off in (config.Sonar().mount_offset_m, 0.1):
         sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", [f"sonar.mount_offset_m={off}"])

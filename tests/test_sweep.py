@@ -13,7 +13,8 @@ import time
 
 import pytest
 
-from harness import config, rundir, sweep
+from harness.scenario import config
+from harness.experiment import rundir, sweep
 
 GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
 # Oracle hover (no camera): four batches of one 30 s rollout, ~2 s each on a CPU.
@@ -171,12 +172,12 @@ def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, refe
     that the test makes kill its worker (as a crashed node would; injected
     here by monkeypatch, not in the backend) is retried."""
     ray = pytest.importorskip("ray")
-    from harness import ray_backend
+    from harness.experiment import ray_backend
     marker = str(tmp_path / "killed")
 
     def kills_its_first_worker(pl, b, marker=marker):   # pickled by value into the workers
         import os as os_
-        from harness import runner as runner_
+        from harness.experiment import runner as runner_
         try:
             fd = os_.open(marker, os_.O_CREAT | os_.O_EXCL | os_.O_WRONLY)
         except FileExistsError:
@@ -222,7 +223,7 @@ def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
 
 
 def _main(capsys, *argv):
-    from harness_cli import main
+    from harness.cli import main
     rc = main.main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return rc, out, err

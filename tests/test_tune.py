@@ -10,7 +10,10 @@ import tomllib
 import numpy as np
 import pytest
 
-from harness import config, control, runner, tune
+from harness.scenario import config
+from harness.world import control
+from harness.experiment import runner
+from harness.apps import tune
 from reports import stats
 from tests.scenario_cli import harness, write
 
@@ -108,7 +111,8 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned, tmp_path
     tune.json's models and margins) from the run it describes."""
     d, p, out, r = tuned
     assert r.returncode == 0, r.stderr[-3000:]
-    from harness import params, rundir, sweep
+    from harness.engine import params
+    from harness.experiment import rundir, sweep
     from reports import html
     src = d / "work" / "compare.toml"
     sc, raw = config.load(src, ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])

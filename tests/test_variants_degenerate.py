@@ -8,7 +8,9 @@ import pytest
 
 from estimators import pipeline
 from estimators.variants import VARIANTS
-from harness import config, params, vehicle
+from harness.scenario import config
+from harness.engine import params
+from harness.world import vehicle
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
 SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")

@@ -1,4 +1,4 @@
-"""The forces harness/vehicle.py adds to MuJoCo, against closed forms."""
+"""The forces harness/world/vehicle.py adds to MuJoCo, against closed forms."""
 import math
 
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimators import frames
-from harness import vehicle
+from harness.world import vehicle
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
 NO_BOXES = vehicle.Boxes(center_xy_m=jnp.zeros((0, 2)), half_xy_m=jnp.zeros((0, 2)),
@@ -99,7 +99,7 @@ def test_mixer_inverts_the_allocation(u):
     thrusts, applies exactly that collective thrust along body z and that
     body torque (roll, pitch from the rotor positions, yaw from the MJCF's
     reaction-torque gears): an independent route, not the matrix restated."""
-    from harness import control
+    from harness.world import control
     M = control.mixer_inverse(np.asarray(GEO.rotor_pos_b), np.asarray(GEO.rotor_spin), float(GEO.torque_per_thrust_m))
     f = M @ np.asarray(u)
     assert np.all(f > 0)
@@ -122,7 +122,7 @@ def test_per_rollout_airframe_reaches_mjx():
     actuator's ctrlrange; the lag follows each tau)."""
     import jax
     import mujoco
-    from harness.vehicle import mjx
+    from harness.world.vehicle import mjx
     m = vehicle.load_mjmodel(500)
     bid = GEO.body_id
     cases = [dict(mass_kg=1.1, inertia_kgm2=[0.015, 0.017, 0.03], motor_tau_s=0.015, thrust_max_n=9.0),

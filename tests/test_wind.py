@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from harness import wind
+from harness.world import wind
 
 DT = 0.002
 

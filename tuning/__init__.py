@@ -12,5 +12,5 @@ neither the simulator, the shell nor plotting (tests/test_layers.py):
   squares (Odelson, Rajamani, Rawlings, Automatica 2006).
 
 The shell that flies the identification rollouts and writes the gains file is
-``harness/tune.py``; the report's section is ``reports/tuning.py``.
+``harness/apps/tune.py``; the report's section is ``reports/tuning.py``.
 """

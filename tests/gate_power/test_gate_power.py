@@ -19,7 +19,7 @@ import sys
 
 import pytest
 
-from harness_cli import gate
+from harness.apps import gate
 
 # (--set overrides, metrics of which at least one must fail the paired check)
 FAILING = {

@@ -25,8 +25,8 @@ import numpy as np
 
 from estimators import frames
 from estimators.struct import pytree
-from harness import textures
-from harness.vehicle import Boxes
+from harness.world import textures
+from harness.world.vehicle import Boxes
 
 
 @pytree

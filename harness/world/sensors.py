@@ -9,7 +9,7 @@ import jax.numpy as jnp
 
 from estimators import frames
 from estimators.struct import pytree
-from harness.vehicle import Boxes
+from harness.world.vehicle import Boxes
 
 GRAVITY_W = (0.0, 0.0, -9.81)
 N_RIM = 32  # rays on the cone rim used against box tops

@@ -12,12 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from harness import paths
 from estimators import altitude, attitude, ekf, horizontal
 from estimators import flow as est_flow
 from estimators import pipeline as est_pipeline
 from estimators.variants import VARIANTS
-from harness import camera, control, metrics, sensors, sim, textures, vehicle, wind
-from harness.config import Scenario
+from harness.world import camera, control, metrics, sensors, textures, vehicle, wind
+from harness.engine import sim
+from harness.scenario.config import Scenario
 
 GRAVITY = sim.GRAVITY_MPS2
 
@@ -66,7 +68,7 @@ def texture_key(sc: Scenario) -> tuple:
     return (fl.texture, fl.tile_m, fl.contrast, fl.checker_m, fl.feature_m, fl.texture_seed)
 
 
-TEXTURE_CACHE = Path(__file__).resolve().parent.parent / ".cache" / "textures"
+TEXTURE_CACHE = paths.CACHE_DIR / "textures"
 
 
 def _atlas_cached(k: tuple) -> np.ndarray:

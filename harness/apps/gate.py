@@ -4,7 +4,7 @@ each condition's metrics with tests/baselines/regression.json
 (reports/regression.py holds the statistics), or rewrite that baseline.
 It joins the simulator and the statistics, so it lives above both.
 
-``python -m harness_cli.gate learn LABEL=RUN_DIR ...`` (re)learns the paired
+``python -m harness.apps.gate learn LABEL=RUN_DIR ...`` (re)learns the paired
 check's tolerance from runs of the unchanged code (other batch sizes, the
 rollout axis sharded, other platforms) and writes it into the baseline."""
 from __future__ import annotations
@@ -15,10 +15,12 @@ import json
 import sys
 from pathlib import Path
 
-from harness import config, rundir, sweep
+from harness.scenario import config
+from harness.experiment import rundir, sweep
 from reports import regression
+from harness import paths
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = paths.ROOT
 SCENARIO = ROOT / "scenarios" / "regression.toml"
 BASELINE = ROOT / "tests" / "baselines" / "regression.json"
 
@@ -95,7 +97,7 @@ def gate(scenario: Path = SCENARIO, sets: list[str] = (), baseline: Path = BASEL
         print(f"baseline written: {baseline} ({len(conds)} conditions x {sc.rollouts} rollouts, "
               f"{doc['n_checks']} checks; commit {doc['commit']}; reason: {doc['reason']})")
         print("paired tolerance: " + (f"kept from the previous baseline ({paired['tolerance']:.2g})" if paired else
-                                      "none (learn one: python -m harness_cli.gate learn LABEL=RUN_DIR ...)"))
+                                      "none (learn one: python -m harness.apps.gate learn LABEL=RUN_DIR ...)"))
         return 0
     cmp = regression.compare(base, rows, conds, platform=plat, scenario=info)
     rundir.write_json(res.out / "regression.json",
@@ -161,7 +163,7 @@ def run_rows(path: Path) -> tuple[list[dict], str]:
 
 
 def learn_main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m harness_cli.gate learn",
+    ap = argparse.ArgumentParser(prog="python -m harness.apps.gate learn",
                                  description="learn the paired check's tolerance from runs of the unchanged code")
     ap.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR", help="a run directory (or JSON of rows) of the "
                     "regression scenario flown by the baseline's code elsewhere (batch size, sharding, platform)")
@@ -205,4 +207,4 @@ def learn_main(argv: list[str]) -> int:
 if __name__ == "__main__":
     if sys.argv[1:2] == ["learn"]:
         sys.exit(learn_main(sys.argv[2:]))
-    sys.exit("usage: python -m harness_cli.gate learn LABEL=RUN_DIR ... (the gate itself: harness regress)")
+    sys.exit("usage: python -m harness.apps.gate learn LABEL=RUN_DIR ... (the gate itself: harness regress)")

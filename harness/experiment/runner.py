@@ -1,7 +1,7 @@
 """Fly a scenario: expand its design, plan batches (one compiled shape per
 group of conditions, batches of a fixed size within a group), fly each batch
 as one jitted call, and return one row per rollout.  No files here: the run
-directory, resume and backends are :mod:`harness.sweep`."""
+directory, resume and backends are :mod:`harness.experiment.sweep`."""
 from __future__ import annotations
 
 import dataclasses
@@ -13,14 +13,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from harness import paths
 from estimators import flow as est_flow
-from harness import config, metrics, params, rundir, sim
+from harness.scenario import config
+from harness.world import metrics
+from harness.engine import params, sim
+from harness.experiment import rundir
 
-ENGINES = ("mjx", "reference")   # the vectorised MJX engine; the per-rollout CPU reference (harness/reference.py)
+ENGINES = ("mjx", "reference")   # the vectorised MJX engine; the per-rollout CPU reference (harness/engine/reference.py)
 _ENGINES: dict[sim.Static, sim.Engine] = {}
 _REFERENCE: dict[sim.Static, Any] = {}
 _COMPILED: dict[tuple, Any] = {}
-CACHE_DIR = Path(__file__).resolve().parent.parent / ".cache" / "jax"
+CACHE_DIR = paths.CACHE_DIR / "jax"
 CPU_BATCH_ROLLOUTS = 256      # on a CPU memory is not the limit: batches this size keep resume fine-grained
 MAX_BATCH_ROLLOUTS = 65536
 MEMORY_FRACTION = 0.6         # of the accelerator's free memory one batch may use
@@ -72,7 +76,7 @@ class Plan:
     seed: int
     trace_rollouts: tuple[int, ...]
     engine: str = "mjx"                              # one of ENGINES
-    record_rollouts: tuple[int, ...] = ()            # rollouts recorded for a flight log (harness/flightlog.py)
+    record_rollouts: tuple[int, ...] = ()            # rollouts recorded for a flight log (harness/experiment/flightlog.py)
     # Each group's texture bank, made on first use (not pickled: a Ray worker makes its own).
     _banks: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
@@ -99,7 +103,7 @@ def check_engine(conds: list[tuple[dict, config.Scenario]], engine: str) -> None
     if engine not in ENGINES:
         raise config.ScenarioError(f"--engine: {engine!r} is not one of {', '.join(ENGINES)}")
     if engine == "reference":
-        from harness import reference
+        from harness.engine import reference
         for _, csc in conds:
             reference.check_supported(csc)
 
@@ -331,7 +335,7 @@ def _rows(pl: Plan, where: list[tuple[int, int]], cols: dict[str, np.ndarray]) -
 
 def _run_batch_reference(pl: Plan, b: Batch) -> BatchResult:
     """The batch's rollouts one at a time on the reference engine (no traces)."""
-    from harness import reference
+    from harness.engine import reference
     for s in b.slices:
         reference.check_supported(pl.conditions[s.cond][1])
     static = engine_of(pl, b).static

@@ -32,7 +32,7 @@ import numpy as np
 TILE_PX = 512
 N_LEVELS = 10  # 512 .. 1 texel
 PHOTOS = ("grass", "gravel", "brick")  # scikit-image's photographs (skimage.data)
-KINDS = ("checker", "noise", "white") + PHOTOS  # the schema (harness.config) reads them from here
+KINDS = ("checker", "noise", "white") + PHOTOS  # the schema (harness.scenario.config) reads them from here
 
 
 class TextureError(Exception):

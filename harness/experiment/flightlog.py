@@ -13,7 +13,7 @@ Lichtblick draw them.  ``log_time`` is in nanoseconds.
 
 Time stamps of a recording: tick k's sensor samples (taken at simulation
 time k dt) have ``log_time = (k + 1) dt``; log time 0 carries the samples the
-estimator is initialised from (:meth:`harness.sim.Engine.init`).  So a
+estimator is initialised from (:meth:`harness.engine.sim.Engine.init`).  So a
 recording's log time is simulation time plus one physics period, and every
 message is stamped at the tick on which the estimator took it (the flow of
 camera frame f is taken on the tick after the frame).
@@ -334,8 +334,8 @@ def tick_ns(k: np.ndarray | int, physics_hz: int):
 
 def write_rollout(path: Path, rec: dict[str, Any], geo: Geometry, metadata: dict[str, dict[str, str]],
                   image_every: int, fail_names: tuple[str, ...]) -> dict[str, int]:
-    """One recorded rollout (harness.sim.Engine.run's records for one rollout,
-    as harness.runner.BatchResult.records holds them) as an MCAP file at
+    """One recorded rollout (harness.engine.sim.Engine.run's records for one rollout,
+    as harness.experiment.runner.BatchResult.records holds them) as an MCAP file at
     `path` (written to a temporary name and renamed).  Returns the message
     count per topic."""
     path = Path(path)
@@ -362,7 +362,7 @@ def write_rollout(path: Path, rec: dict[str, Any], geo: Geometry, metadata: dict
     t_tick = tick_ns(np.arange(n_ticks), geo.physics_hz)
     init = rec["init"]
     put("/scene", 0, scene_msg(geo))
-    # the estimator's initial samples (harness.sim.Engine.init), at log time 0
+    # the estimator's initial samples (harness.engine.sim.Engine.init), at log time 0
     put("/imu", 0, {"gyro": _list(init.gyro_rps), "accel": _list(init.accel_mps2)})
     put("/mag", 0, {"field": _list(init.mag)})
     put("/range", 0, {"distance": float(init.sonar_range_m), "valid": bool(init.sonar_valid)})

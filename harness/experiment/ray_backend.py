@@ -1,12 +1,12 @@
 """Ray backend for sweeps: one task per batch, each worker on its own
 accelerator when the cluster has GPUs.  The driver writes the batch files
-(harness.sweep), so a batch is finished only once its result is back; a task
+(harness.experiment.sweep), so a batch is finished only once its result is back; a task
 whose worker dies is retried by Ray (max_retries)."""
 from __future__ import annotations
 
 import os
 
-from harness import runner
+from harness.experiment import runner
 
 MAX_RETRIES = 3
 # Passed on to the workers, so they share this machine's compilation cache and platform choice.

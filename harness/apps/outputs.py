@@ -8,7 +8,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from harness import config, rundir, sweep
+from harness.scenario import config
+from harness.experiment import rundir, sweep
 
 
 class ReportError(Exception):
@@ -41,7 +42,7 @@ def write(res: sweep.SweepResult, sc: config.Scenario):
 
 
 def sweep_and_report(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, **kw):
-    """harness.sweep.sweep, then :func:`write`: (SweepResult, paths written, RunStats)."""
+    """harness.experiment.sweep.sweep, then :func:`write`: (SweepResult, paths written, RunStats)."""
     res = sweep.sweep(sc, raw, source, out, **kw)
     written, rs = write(res, sc)
     return res, written, rs

@@ -12,7 +12,7 @@ is one estimator step (dt from its time stamps); a /range, /flow, /mag,
 is at or after its own (its validity mask is True on that step), and held
 afterwards as a driver holds it.  The first /imu message, with the latest
 /mag and /range at or before it, initialises the filters, as
-``harness.sim.Engine.init`` does.  Parameters that the log does not carry
+``harness.engine.sim.Engine.init`` does.  Parameters that the log does not carry
 come from a scenario: the one the recording embedded, or ``--scenario``,
 or ``scenarios/hover.toml``; ``--set`` reaches every key of it.
 """
@@ -33,9 +33,11 @@ import numpy as np
 from estimators import flow as est_flow
 from estimators import frames as est_frames
 from estimators import pipeline
-from harness import config, flightlog, params
+from harness.scenario import config
+from harness.experiment import flightlog
+from harness.engine import params
 from estimators.variants import VARIANTS
-from harness.flightlog import LogError
+from harness.experiment.flightlog import LogError
 
 DEFAULT_SCENARIO = config.SCENARIO_DIR / "hover.toml"
 DEFAULT_VARIANT = "paper"       # for a log that embeds no scenario (hover.toml's own is the oracle)
@@ -109,7 +111,7 @@ def load_scenario(log: flightlog.Log, overrides: list[str], estimator: str | Non
 
 @functools.lru_cache(maxsize=1)
 def _geometry():
-    from harness import vehicle
+    from harness.world import vehicle
     return vehicle.geometry(vehicle.load_mjmodel(500))
 
 

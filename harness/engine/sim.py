@@ -24,8 +24,8 @@ from estimators import flow as est_flow
 from estimators import frames, horizontal
 from estimators import pipeline as est_pipeline
 from estimators.struct import pytree, tree_where
-from harness import camera, control, metrics, sensors, vehicle, wind
-from harness.vehicle import mjx
+from harness.world import camera, control, metrics, sensors, vehicle, wind
+from harness.world.vehicle import mjx
 
 
 @dataclasses.dataclass(frozen=True)
@@ -580,11 +580,11 @@ def _trace(s: SimState, idx, t):
         "h_sp_m": g(s.sp.h_m), "thrust_n": g(s.data.act), "sonar_range_m": g(s.held.sonar_range_m),
         "wind_mps": g(s.wind_w), "failed": g(s.status.failed), "failsafe": g(s.status.failsafe),
         "flow_px": g(s.held.flow_px), "flow_quality": g(s.held.flow_quality),
-        # the loops' own signals, for identification (harness/tune.py)
+        # the loops' own signals, for identification (harness/apps/tune.py)
         "sonar_valid": g(s.held.sonar_valid), "est_h_dot_mps": g(s.estimate.h_dot_mps),
         "thrust_cmd_n": g(s.ctrl.thrust_n), "tilt_sp_rad": g(s.ctrl.tilt_sp), "motor_cmd_n": g(s.ctrl.motor_cmd_n),
         "excite_mps2": g(s.sp.excite_mps2), "excite_tilt_rad": g(s.sp.excite_tilt_rad),
-        # for the flight log (harness/flightlog.py)
+        # for the flight log (harness/experiment/flightlog.py)
         "quat_wxyz": q[:, 3:7], "est_quat_wxyz": g(s.estimate.quat_wxyz), "est_rate_rps": g(s.estimate.rate_rps),
         "flow_filtered_px": g(s.est.flow.flow_x), "alt_kf_x": g(s.est.altitude.x),
         "alt_kf_rejected": g(s.est.altitude.n_rejected_total), "fail_cause": g(s.status.cause),

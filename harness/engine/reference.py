@@ -6,17 +6,17 @@ a time on the CPU, as a Python loop around MuJoCo's C engine and OpenCV.
 * frames: the floor texture warped by the camera-to-floor homography with
   ``cv2.warpPerspective`` (wrapping borders tile the floor), at the mip level
   of the nadir footprint (two levels blended), then the same photometry as
-  harness/camera.py (illumination, shot and read noise, ADC) drawn with numpy;
+  harness/world/camera.py (illumination, shot and read noise, ADC) drawn with numpy;
 * flow: ``cv2.calcOpticalFlowPyrLK`` at the region centres (window = region,
   ``levels - 1`` pyramid levels, ``iters`` iterations); a region is textured
   when its structure tensor's smaller eigenvalue per pixel (central
   differences, as in estimators/flow.py) exceeds ``flow.min_eig``;
 * everything else is the MJX engine's own code for one rollout, jitted:
   sensors, estimators, controller, wind and wrench
-  (:meth:`harness.sim.Engine.before_physics`), failure and metrics
-  (:meth:`~harness.sim.Engine.after_physics`), the Liang-Barsky filter and
+  (:meth:`harness.engine.sim.Engine.before_physics`), failure and metrics
+  (:meth:`~harness.engine.sim.Engine.after_physics`), the Liang-Barsky filter and
   averaging (:func:`estimators.flow.sensor_output`) and the frame hand-over
-  (:meth:`~harness.sim.Engine.take_flow`).
+  (:meth:`~harness.engine.sim.Engine.take_flow`).
 
 It is the cross-check of the vectorised engine (tests/test_reference.py) and
 the baseline of every throughput figure (benchmarks/bench.py).  Not
@@ -35,7 +35,9 @@ import numpy as np
 
 from estimators import flow as est_flow
 from estimators.struct import pytree
-from harness import camera, config, sim, textures, vehicle
+from harness.world import camera, textures, vehicle
+from harness.scenario import config
+from harness.engine import sim
 
 
 class ReferenceError(config.ScenarioError):

@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from harness import config, rundir, runner
+from harness.scenario import config
+from harness.experiment import rundir, runner
 
 GRAVITY = 9.81
 
@@ -173,7 +174,7 @@ def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: config.Sc
 @functools.lru_cache(maxsize=1)
 def _nominal():
     """The MJCF airframe's geometry (nominal mass and thrust limit), read once."""
-    from harness import vehicle
+    from harness.world import vehicle
     return vehicle.geometry(vehicle.load_mjmodel(500))
 
 

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from harness import config
+from harness.scenario import config
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -90,7 +90,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_run(a) -> int:
-    from harness import runner
+    from harness.experiment import runner
     from reports import stats, summary
     sc, raw = config.load(a.scenario, a.set)
     result = runner.run(sc, raw, a.scenario, engine=a.engine)
@@ -119,15 +119,15 @@ def _record_set(a) -> list[str]:
 
 
 def cmd_sweep(a) -> int:
-    from harness import sweep
-    from harness_cli import outputs
+    from harness.experiment import sweep
+    from harness.apps import outputs
     from reports import summary
     sc, raw = config.load(a.scenario, _record_set(a))
     if a.batch_rollouts is not None and a.batch_rollouts < 1:
         raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
     backend = sweep.local_backend
     if a.ray:
-        from harness import ray_backend
+        from harness.experiment import ray_backend
         backend = ray_backend.backend(a.ray)
     res, written, rs = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
                                                 backend=backend, engine=a.engine)
@@ -162,7 +162,7 @@ def cmd_list(a) -> int:
 
 
 def cmd_report(a) -> int:
-    from harness import rundir
+    from harness.experiment import rundir
     from reports import html
     if a.out is None and len(a.run_dirs) > 1:
         raise config.ScenarioError("report: --out is needed for more than one RUN_DIR")
@@ -174,7 +174,7 @@ def cmd_report(a) -> int:
 
 
 def cmd_rundir(a) -> int:
-    from harness import runner, sweep
+    from harness.experiment import runner, sweep
     sc, raw = config.load(a.scenario, _record_set(a))
     if a.batch_rollouts is not None and a.batch_rollouts < 1:
         raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
@@ -185,7 +185,7 @@ def cmd_rundir(a) -> int:
 
 
 def cmd_regress(a) -> int:
-    from harness_cli import gate
+    from harness.apps import gate
     if a.update and a.reason is None:
         raise config.ScenarioError("regress --update: --reason is required (make regress-update MSG=\"why\")")
     return gate.gate(a.scenario or gate.SCENARIO, a.set, a.baseline or gate.BASELINE, a.out,
@@ -193,8 +193,9 @@ def cmd_regress(a) -> int:
 
 
 def cmd_tune(a) -> int:
-    from harness import rundir, tune
-    from harness_cli import outputs
+    from harness.experiment import rundir
+    from harness.apps import tune
+    from harness.apps import outputs
     sets = list(a.set)
     if a.loops is not None:
         loops = [x.strip() for x in a.loops.split(",") if x.strip()]
@@ -243,7 +244,8 @@ def cmd_tune(a) -> int:
 
 
 def cmd_replay(a) -> int:
-    from harness import flightlog, replay
+    from harness.experiment import flightlog
+    from harness.apps import replay
     from reports import summary
     logs = replay.logs_in(a.logs)
     many = len(logs) > 1
@@ -291,11 +293,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"harness: error: {getattr(e, 'filename', '') or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
     except Exception as e:  # a texture file that exists but is not an image
-        from harness.flightlog import LogError
-        from harness.rundir import RunDirError
-        from harness.textures import TextureError
-        from harness_cli.gate import BaselineError
-        from harness_cli.outputs import ReportError
+        from harness.experiment.flightlog import LogError
+        from harness.experiment.rundir import RunDirError
+        from harness.world.textures import TextureError
+        from harness.apps.gate import BaselineError
+        from harness.apps.outputs import ReportError
         if isinstance(e, (RunDirError, BaselineError, ReportError, LogError)):
             print(f"harness: error: {e}", file=sys.stderr)
             return 2

@@ -23,21 +23,22 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import tomli_w
+from harness import paths
 
 if TYPE_CHECKING:      # file formats only: reading a run directory needs no scenario schema (nor textures)
-    from harness import config
+    from harness.scenario import config
 
 # The numeric packages whose versions decide a rollout's numbers (in the run key and the platform fingerprint).
 CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
 # What provenance.json records: those, and the packages that read, check and store the rows.
 PACKAGES = CODE_PACKAGES + ("scipy", "pydantic", "pyarrow")
-LOCK = Path(__file__).resolve().parent.parent / "requirements.lock"
+LOCK = paths.LOCK
 # Instruction-set extensions that change XLA's CPU code (and so float results).
 ISA = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_bf16",
        "avx512_fp16", "avx512_vnni", "amx_tile")
 
 
-# A row's outcome class, from its failure_cause (harness/metrics.py FAIL_CAUSES): held (no cause),
+# A row's outcome class, from its failure_cause (harness/world/metrics.py FAIL_CAUSES): held (no cause),
 # failsafe (the loss-of-position failsafe took over), crash (nan, hit_floor, tilt_over_60deg), flyaway.
 OUTCOMES = ("held", "failsafe", "crash", "flyaway")
 
@@ -77,7 +78,7 @@ def git_commit(ignore: tuple[str, ...] = ()) -> str:
     """HEAD, with "-dirty" when tracked files (other than `ignore`, paths
     from the repository root) have uncommitted changes; "unknown" outside git."""
     try:
-        root = Path(__file__).resolve().parent.parent
+        root = paths.ROOT
         out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
         changed = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
                                  capture_output=True, text=True, timeout=5).stdout.splitlines()
@@ -196,7 +197,7 @@ def trace_path(out: Path, i: int) -> Path:
 
 
 def mcap_path(out: Path, cond: int, rollout: int) -> Path:
-    """The flight log of a recorded rollout (output.record_rollouts; harness/flightlog.py)."""
+    """The flight log of a recorded rollout (output.record_rollouts; harness/experiment/flightlog.py)."""
     return Path(out) / "mcap" / f"{cond:03d}-{rollout:04d}.mcap"
 
 
@@ -231,7 +232,7 @@ class Run:
     tune: dict[str, Any] | None = None          # TUNE_FILE, where harness tune --compare flew the run
 
 
-# What harness tune leaves (harness/tune.py): its fits, designs and noise fit;
+# What harness tune leaves (harness/apps/tune.py): its fits, designs and noise fit;
 # copied into the comparison's run directory so the report can show them.
 TUNE_FILE = "tune.json"
 

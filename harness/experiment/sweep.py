@@ -9,7 +9,7 @@ whose file checks out and recomputes the rest, including damaged ones, so an
 interrupted sweep ends with the rows of an uninterrupted one.
 
 Backends: this process (one or several local devices, the rollout axis
-sharded by :mod:`harness.runner`) or a Ray cluster, one task per batch."""
+sharded by :mod:`harness.experiment.runner`) or a Ray cluster, one task per batch."""
 from __future__ import annotations
 
 import dataclasses
@@ -24,11 +24,13 @@ from typing import Callable, Iterator
 import jax
 import numpy as np
 
-from harness import config, rundir, runner
-from harness.rundir import RunDirError, batch_path, trace_path  # the run directory's format lives in rundir
+from harness.scenario import config
+from harness.experiment import rundir, runner
+from harness.experiment.rundir import RunDirError, batch_path, trace_path  # the run directory's format lives in rundir
+from harness import paths
 
 CODE_DIRS = ("harness", "estimators")
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = paths.ROOT
 
 
 def code_version() -> str:
@@ -230,7 +232,9 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
 
 def write_logs(out: Path, pl: runner.Plan, records: dict, sc: config.Scenario, key: str) -> list[Path]:
     """A batch's recorded rollouts as MCAP flight logs, RUN_DIR/mcap/CCC-RRRR.mcap."""
-    from harness import flightlog, metrics, params
+    from harness.experiment import flightlog
+    from harness.world import metrics
+    from harness.engine import params
     paths = []
     prov = rundir.provenance(sc, dt.datetime.now(dt.timezone.utc), dt.datetime.now(dt.timezone.utc),
                              [str(d) for d in jax.devices()])

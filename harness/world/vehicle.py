@@ -27,10 +27,11 @@ with contextlib.redirect_stdout(io.StringIO()):
     # would corrupt `harness run --json`.
     from mujoco import mjx
 
+from harness import paths
 from estimators import frames
 from estimators.struct import pytree
 
-MJCF_PATH = Path(__file__).resolve().parent / "assets" / "quadrotor.xml"
+MJCF_PATH = paths.MJCF_PATH
 ROTOR_SITES = ("rotor1", "rotor2", "rotor3", "rotor4")
 GEAR_SITES = ("gear1", "gear2", "gear3", "gear4")
 

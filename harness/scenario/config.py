@@ -23,10 +23,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_core import PydanticCustomError
 
 from estimators.variants import VARIANTS
-from harness import textures
+from harness.world import textures
+from harness import paths
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-MJCF_PATH = Path(__file__).resolve().parent / "assets" / "quadrotor.xml"   # = harness.vehicle.MJCF_PATH
+SCENARIO_DIR = paths.SCENARIO_DIR
+MJCF_PATH = paths.MJCF_PATH
 
 
 class ScenarioError(Exception):
@@ -170,7 +171,7 @@ class Flight(Section):
 
 
 class Vehicle(Section):
-    # None: the MJCF's value (harness/assets/quadrotor.xml, with its sources).
+    # None: the MJCF's value (harness/world/assets/quadrotor.xml, with its sources).
     # The controller always assumes the MJCF airframe.
     mass_kg: float | None = F(None, gt=0.2, hi=10, unit="kg", doc="airframe mass (MJCF: 1.4)")
     inertia_kgm2: Vec3 | None = Field(None, description="principal inertia, body FLU (MJCF: 0.0211, 0.0219, 0.0366) [kg m^2]")
@@ -747,7 +748,7 @@ def _range_text(info) -> str:
 def _type_text(ann) -> str:
     import re
     text = repr(ann).replace("typing.", "").replace("annotated_types.", "")
-    text = text.replace("<class '", "").replace("'>", "").replace("harness.config.", "")
+    text = text.replace("<class '", "").replace("'>", "").replace("harness.scenario.config.", "")
     text = re.sub(r"Annotated\[([^,\]]+(?:\[[^\]]*\])?), Len\(min_length=(\d+), max_length=\2\)\]", r"\1 (\2)", text)
     text = re.sub(r"Optional\[(.*)\]$", r"\1 or None", text)
     return text.replace(" | ", " or ")
@@ -758,7 +759,7 @@ def reference_markdown() -> str:
     default, allowed range, unit and meaning (``harness reference``)."""
     from pydantic_core import PydanticUndefined
     lines = ["# Scenario reference", "",
-             "Generated from the schema in `harness/config.py` by `harness reference` "
+             "Generated from the schema in `harness/scenario/config.py` by `harness reference` "
              "(`make docs`); a test keeps it current.  Units are in brackets; angles are "
              "degrees in files and radians inside.  `required` keys have no default in code: "
              "the shipped files set them in `scenarios/gains/default.toml`.", ""]
