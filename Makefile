@@ -30,7 +30,7 @@ sweep: $(STAMP)
 # generated from harness/experiment/flightlog.py (tests check both are current).
 docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
-	$(PY) -c "from harness import flightlog; flightlog.update_doc('docs/flight-logs.md')"
+	$(PY) -c "from harness.experiment import flightlog; flightlog.update_doc('docs/flight-logs.md')"
 
 # Two workers, one test file each at a time (the 2-core CI machine: XLA compiles one
 # program per core); `make test PYTEST_ARGS=` runs it in one process.
