@@ -26,11 +26,13 @@ sweep: $(STAMP)
 	  dirs="$$dirs $$($(VENV)/bin/harness rundir scenarios/$$s.toml $(SWEEP_ARGS))"; done; \
 	$(VENV)/bin/harness report $$dirs --out runs/default-set/report.html
 
-# The scenario reference page, generated from the schema, and the flight-log topic table,
-# generated from harness/experiment/flightlog.py (tests check both are current).
+# The scenario reference page, generated from the schema, the flight-log topic table,
+# generated from harness/experiment/flightlog.py, and the rollout row's columns from
+# harness/experiment/row.py (tests check all three are current).
 docs: $(STAMP)
 	$(VENV)/bin/harness reference --out docs/scenario-reference.md
 	$(PY) -c "from harness.experiment import flightlog; flightlog.update_doc('docs/flight-logs.md')"
+	$(PY) -c "from harness.experiment import row; open('docs/rollout-row.md', 'w').write(row.markdown())"
 
 # Two workers, one test file each at a time (the 2-core CI machine: XLA compiles one
 # program per core); `make test PYTEST_ARGS=` runs it in one process.

@@ -40,8 +40,8 @@ SIZES = {
 
 
 def _load(sets):
-    from harness.scenario import config
-    return config.load(SCENARIO, ["design.cases=[]", "estimator.variant=paper", "output.trace_rollouts=[]"] + sets)
+    from harness import scenario
+    return scenario.load(SCENARIO, ["design.cases=[]", "estimator.variant=paper", "output.trace_rollouts=[]"] + sets)
 
 
 def _inputs(sc, batch):
@@ -60,7 +60,7 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3) -> dict:
     import jax
     import jax.numpy as jnp
     from harness.engine import sim
-    sc, _ = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"])
+    sc = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]).spec
     eng, p, bank = _inputs(sc, batch)
     idx = jnp.zeros(0, jnp.int32)
     t0 = time.perf_counter()
@@ -91,11 +91,11 @@ def sweep_progress(batch: int, duration_s: float, n_runs: int = 2) -> dict:
     time, compile excluded), each run and the best."""
     from harness.experiment import sweep
     sets = [f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
-    sc, raw = _load(sets)
+    scn = _load(sets)
     figs = []
     for _ in range(n_runs):
         with tempfile.TemporaryDirectory() as d:
-            res = sweep.sweep(sc, raw, str(SCENARIO), Path(d) / "run", batch_rollouts=batch, display=False)
+            res = sweep.sweep(scn, Path(d) / "run", batch_rollouts=batch, display=False)
         figs.append(res.progress.flight_s_per_s)
     return {"batch": batch, "duration_s": duration_s, "flight_s_per_s": max(figs), "runs_flight_s_per_s": figs}
 
@@ -114,7 +114,7 @@ def stages(batch: int) -> dict:
     from estimators import flow as est_flow
     from harness.world import camera, vehicle
     from harness.world.vehicle import mjx
-    sc, _ = _load([f"rollouts={batch}", "sim.duration_s=2.0", "flight.hold_start_s=1.0"])
+    sc = _load([f"rollouts={batch}", "sim.duration_s=2.0", "flight.hold_start_s=1.0"]).spec
     eng, p, bank = _inputs(sc, batch)
     s = jax.jit(jax.vmap(eng.init))(p)
     st = eng.static
@@ -230,7 +230,7 @@ sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!
 import bench
 from harness.engine import reference
 from harness.experiment import runner
-sc, _ = bench._load(["rollouts={rollouts}", "sim.duration_s={duration_s}", "flight.hold_start_s={min(1.0, duration_s / 2)}"])
+sc = bench._load(["rollouts={rollouts}", "sim.duration_s={duration_s}", "flight.hold_start_s={min(1.0, duration_s / 2)}"]).spec
 eng, p, bank = bench._inputs(sc, {rollouts})
 import jax, numpy as np
 ref = reference.ReferenceEngine(eng.static)

@@ -97,7 +97,7 @@ def labels(runs: list[RunData]) -> list[str]:
     scenario name, or "name@directory" where runs share a scenario name (two
     sweeps of one scenario), numbered where even that repeats."""
     names = [_safe(r.name) for r in runs]
-    out = [n if names.count(n) == 1 else f"{n}@{_safe(r.path.name)}" for n, r in zip(names, runs)]
+    out = [n if names.count(n) == 1 else f"{n}@{_safe(r.path.name if r.path else str(i))}" for i, (n, r) in enumerate(zip(names, runs))]
     seen: dict[str, int] = {}
     for i, lab in enumerate(out):
         if out.count(lab) > 1:

@@ -191,3 +191,48 @@ def replay_table(results: list[dict[str, Any]]) -> str:
     w = [max(len(h), *(len(row[i]) for row in body)) if body else len(h) for i, h in enumerate(head)]
     line = lambda cells: "  ".join(c.rjust(w[i]) if i > 2 else c.ljust(w[i]) for i, c in enumerate(cells)).rstrip()
     return "\n".join([line(head), line(["-" * x for x in w])] + [line(row) for row in body])
+
+
+# ---- the command line's printouts (harness/cli/main.py prints these) ---------------------------
+
+def run_text(rs: stats.RunStats, spec) -> str:
+    """`harness run`'s text: the header line, the table, failures and the variant factors."""
+    lines = [f"{spec.name}: {rs.overall['n']} rollouts x {spec.sim.duration_s:g} s "
+             f"(hold from {spec.flight.hold_start_s:g} s), estimator {spec.estimator.variant}", text_table(rs)]
+    if rs.overall["n_failed"]:
+        lines.append(f"failures: {failure_text(rs.overall)}, excluded from the values")
+    return "\n".join(lines + all_factor_lines(rs))
+
+
+def sweep_text(run, rs: stats.RunStats, written: list[Path] | None = None, recorded: bool = False) -> str:
+    """`harness sweep`'s text: the table, the factors, what was flown and where it went.
+    `run`: the rundir.Run the sweep returned (batches_flown/reused set)."""
+    out = Path(run.path)
+    lines = [text_table(rs), *all_factor_lines(rs),
+             f"batches: {len(run.batches_flown or [])} flown, {len(run.batches_reused or [])} reused",
+             f"results: {out / 'results'}"]
+    if recorded:
+        logs = sorted((out / "mcap").glob("*.mcap"))
+        lines.append(f"flight logs: {out / 'mcap'} ({len(logs)} MCAP files; `harness replay` reads them)")
+    if written is not None and out / "report.html" in written:      # only what was written (no plotly: no report)
+        lines.append(f"report:  {out / 'report.html'}")
+    return "\n".join(lines)
+
+
+def tune_text(res) -> str:
+    """`harness tune`'s text from its harness.api.TuneResult: per loop the gains before and after and the
+    worst sensitivity peak over the identified plants, per filter the fitted noises, the time, the files."""
+    lines = []
+    for loop, d in res.designs.items():
+        worst = max(m["ms"] for m in d["margins_tuned"])
+        lines.append(f"{loop}: " + ", ".join(f"{k} {d['start'][k]:.3g} -> {d['tuned'][k]:.3g}" for k in d["tuned"])
+                     + f"; max Ms over {len(d['plants'])} plants {worst:.3f} ({d['status']}, {d['iterations']} iterations)")
+    for k, v in res.noises.items():
+        lines.append(f"{k}: " + (", ".join(f"{n} {x:.4g}" for n, x in v["values"].items()) if "values" in v
+                                 else f"not fitted ({v['error']})")
+                     + (f"; not written ({v['not_written']})" if v.get("not_written") and "values" in v else ""))
+    tm = res.timing_s
+    lines.append(f"time: flights {tm['flights']:.1f} s, identification {tm['identification']:.1f} s, design "
+                 f"{tm['design']:.1f} s, noise fit {tm['noise_fit']:.1f} s, total {tm['total']:.1f} s")
+    lines += [f"gains:   {res.gains_path}", f"details: {res.details_path}", f"compare: {res.compare_scenario}"]
+    return "\n".join(lines)

@@ -4,7 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from harness.scenario import config
+from harness import scenario
 
 HARNESS = Path(sys.executable).parent / "harness"   # the console script, wherever the CLI's module lives
 
@@ -16,7 +16,7 @@ def harness(*args, cwd, timeout=120):
 def write(tmp_path, text, name="s.toml"):
     """A scenario file in tmp_path that includes a copy of the shipped gains."""
     (tmp_path / "gains").mkdir(exist_ok=True)
-    (tmp_path / "gains" / "default.toml").write_text((config.SCENARIO_DIR / "gains" / "default.toml").read_text())
+    (tmp_path / "gains" / "default.toml").write_text((scenario.SCENARIO_DIR / "gains" / "default.toml").read_text())
     p = tmp_path / name
     p.write_text('include = ["gains/default.toml"]\n' + text)
     return p

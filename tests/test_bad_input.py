@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.scenario import config
+from harness import scenario
 
 from scenario_cli import HARNESS, harness, write  # noqa: F401
 
@@ -91,14 +91,15 @@ def test_texture_paths_are_relative_to_the_file_that_names_them(tmp_path, root):
     # an included file's path: relative to the included file (run from elsewhere)
     r = harness("validate", str(p), cwd=root)
     assert r.returncode == 0, r.stderr
-    sc, _ = config.load(p)
+    sc = scenario.load(p).spec
     assert Path(sc.floor.texture) == sub / "inc" / "inner.png"
     # the scenario's own path: relative to the scenario file, in [floor] and in a design
     q = write(sub, '[floor]\ntexture = "top.png"\n[design]\ngrid = { "floor.texture" = ["top.png", "inc/inner.png", "checker"] }\n',
               name="q.toml")
-    sc, raw = config.load(q)
+    scn = scenario.load(q)
+    sc = scn.spec
     assert Path(sc.floor.texture) == sub / "top.png"
-    got = [c.floor.texture for _, c in config.conditions(sc, raw, str(q))]
+    got = [c.floor.texture for _, c in scn.conditions]
     assert [Path(t) for t in got[:2]] == [sub / "top.png", sub / "inc" / "inner.png"] and got[2] == "checker"
     # a --set path: relative to the working directory
     r = harness("validate", str(q), "--set", "floor.texture=inc/inner.png", cwd=sub)
@@ -138,7 +139,7 @@ def test_integral_float_for_an_int_field_is_accepted(tmp_path):
                         "[flight]\naltitude_setpoint_m = 1\n")
     r = harness("validate", str(p), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    sc, _ = config.load(p, ["rollouts=4.0"])
+    sc = scenario.load(p, ["rollouts=4.0"]).spec
     assert type(sc.sim.physics_hz) is int and sc.sim.physics_hz == 500 and sc.rollouts == 4
     assert sc.output.trace_rollouts == [0, 1] and all(type(i) is int for i in sc.output.trace_rollouts)
 
@@ -180,4 +181,4 @@ def test_flow_region_count_matches_the_flow_sensor():
     from estimators import flow
     for H, W in ((120, 188), (30, 47), (1, 1), (10, 10), (11, 40)):
         for r in (8, 9, 30, 200):
-            assert config.flow_regions(H, W, r) == len(flow.region_centres(H, W, r)), (H, W, r)
+            assert scenario.flow_regions(H, W, r) == len(flow.region_centres(H, W, r)), (H, W, r)

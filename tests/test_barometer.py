@@ -7,11 +7,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from harness.scenario import config
+from harness import scenario
 from harness.engine import params
 from harness.world import sensors, vehicle
 
-SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")
+SC = scenario.load(scenario.SCENARIO_DIR / "hover.toml").spec
 P = params.condition_params(SC, vehicle.geometry(vehicle.load_mjmodel(500))).baro
 
 

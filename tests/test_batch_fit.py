@@ -11,10 +11,10 @@ import types
 import jax
 import pytest
 
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import runner
 
-GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+GAINS = str(scenario.SCENARIO_DIR / "gains" / "default.toml")
 FIXED_B, PER_ROLLOUT_B = 50e6, 2e6          # the fake executable's memory model
 LIMIT_B, IN_USE_B = 1.2e9, 0.2e9
 
@@ -57,13 +57,13 @@ def _scenario(tmp_path, rollouts):
     p.write_text(f'include = ["{GAINS}"]\nname = "fit"\nseed = 1\nrollouts = {rollouts}\n[sim]\nduration_s = 2.0\n'
                  '[flight]\nhold_start_s = 1.0\n[[design.cases]]\nname = "a"\n'
                  '[[design.cases]]\nname = "b"\nset = { "sonar.spike_prob" = 0.1 }\n')
-    sc, raw = config.load(p)
-    return sc, raw, str(p)
+    scn = scenario.load(p)
+    return scn
 
 
 def _fit_1200(tmp_path):
-    sc, raw, src = _scenario(tmp_path, 600)                  # one group of 1200 rollouts
-    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    scn = _scenario(tmp_path, 600)                  # one group of 1200 rollouts
+    pl = runner.plan(scn, batch_rollouts=4096)
     sizes = {b.size for b in pl.batches}
     assert len(sizes) == 1                                   # one compiled shape per group
     return pl, sizes.pop(), runner.MEMORY_FRACTION * (LIMIT_B - IN_USE_B)   # budget 600 MB
@@ -86,17 +86,17 @@ def test_fitter_cuts_a_group_to_what_the_budget_allows(tmp_path, fake_accelerato
 
 
 def test_a_group_that_fits_is_left_alone_and_small_groups_not_measured(tmp_path, fake_accelerator):
-    sc, raw, src = _scenario(tmp_path, 100)                  # 200 rollouts: 450 MB, under the budget
-    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    scn = _scenario(tmp_path, 100)                  # 200 rollouts: 450 MB, under the budget
+    pl = runner.plan(scn, batch_rollouts=4096)
     assert [b.size for b in pl.batches] == [200] and fake_accelerator == [200]
     fake_accelerator.clear()
-    sc, raw, src = _scenario(tmp_path, 20)                   # 40 rollouts: never cut below 64, not measured
-    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    scn = _scenario(tmp_path, 20)                   # 40 rollouts: never cut below 64, not measured
+    pl = runner.plan(scn, batch_rollouts=4096)
     assert [b.size for b in pl.batches] == [40] and fake_accelerator == []
 
 
 def test_fitter_never_cuts_below_its_floor(tmp_path, fake_accelerator, monkeypatch):
     monkeypatch.setattr(FakeDevice, "memory_stats", lambda self: {"bytes_limit": 0.3e9, "bytes_in_use": 0.2e9})
-    sc, raw, src = _scenario(tmp_path, 600)
-    pl = runner.plan(sc, raw, src, batch_rollouts=4096)
+    scn = _scenario(tmp_path, 600)
+    pl = runner.plan(scn, batch_rollouts=4096)
     assert {b.size for b in pl.batches} == {runner.MIN_FITTED_ROLLOUTS}

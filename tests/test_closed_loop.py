@@ -8,15 +8,15 @@ import sys
 import numpy as np
 import pytest
 
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import runner
 from harness.world import sensors
 from reports import summary
 
-GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+GAINS = str(scenario.SCENARIO_DIR / "gains" / "default.toml")
 
 
-def scenario(tmp_path, body, name="t.toml"):
+def write_scenario(tmp_path, body, name="t.toml"):
     p = tmp_path / name
     p.write_text(f'include = ["{GAINS}"]\n' + body)
     return p
@@ -75,9 +75,10 @@ set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "vehicle.rotor_
 
 @pytest.fixture(scope="module")
 def cases(tmp_path_factory):
-    p = scenario(tmp_path_factory.mktemp("cl"), BASE + CASES)
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
+    p = write_scenario(tmp_path_factory.mktemp("cl"), BASE + CASES)
+    scn = scenario.load(p)
+    sc, raw = scn.spec, scn.tree
+    res = runner.run(scn)
     by_name = {}
     for ci, values in enumerate(res.conditions):
         rows = [r for r in res.rows if r["condition"] == ci]
@@ -154,10 +155,11 @@ ROWS_SCRIPT = """
 import json, sys
 import jax
 jax.config.update("jax_numpy_dtype_promotion", "strict")   # as tests/conftest.py: the same compile-cache key
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import runner
-sc, raw = config.load(sys.argv[1])
-rows = runner.run(sc, raw, sys.argv[1]).rows
+scn = scenario.load(sys.argv[1])
+sc, raw = scn.spec, scn.tree
+rows = runner.run(scn).rows
 json.dump(rows, sys.stdout, default=lambda o: o.item())
 """
 
@@ -172,9 +174,10 @@ def _canon(rows):
 def small(tmp_path_factory):
     """3 rollouts of the baseline (a batch of another size than `cases`) and
     of two other airframe masses, traced."""
-    p = scenario(tmp_path_factory.mktemp("small"), SMALL)
-    sc, raw = config.load(p)
-    return sc, p, runner.run(sc, raw, str(p))
+    p = write_scenario(tmp_path_factory.mktemp("small"), SMALL)
+    scn = scenario.load(p)
+    sc = scn.spec
+    return sc, p, runner.run(scn)
 
 
 def test_same_seed_same_numbers_in_another_process(small, root):
@@ -324,14 +327,15 @@ def test_box_step_makes_the_range_jump_and_the_filter_follows(tmp_path):
     the floor: the range jumps, the filter rejects the first samples, then
     re-initialises on the new level, and the height hold then keeps the slant
     range to the box edge (not the height above the floor) at the setpoint."""
-    p = scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 4") + """
+    p = write_scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 4") + """
 [[world.boxes]]
 center_m = [1.2, 0.0]
 size_m = [2.0, 2.0]
 height_m = 0.2
 """ + '[output]\ntrace_rollouts = [0, 1, 2, 3]\n')
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
+    scn = scenario.load(p)
+    sc = scn.spec
+    res = runner.run(scn)
     assert summary.summarize(res.rows)["n_failed"] == 0
     off, h_set, reset = sc.sonar.mount_offset_m, sc.flight.altitude_setpoint_m, sc.gains.altitude_kf.reset_count
     saw_box = 0
@@ -377,9 +381,9 @@ set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 1.0, force_n = [0.
 name = "blowup"
 set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.01, force_n = [3e38, 0.0, 0.0] }] }
 """
-    p = scenario(tmp_path, body)
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
+    p = write_scenario(tmp_path, body)
+    scn = scenario.load(p)
+    res = runner.run(scn)
     per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
     assert per["none"]["n_failed"] == 0
     assert per["flip"]["failure_causes"] == {"tilt_over_60deg": 8}
@@ -405,11 +409,11 @@ def engine_pair(tmp_path_factory):
     import jax
     import jax.numpy as jnp
     from harness.engine import params, sim
-    p_ = scenario(tmp_path_factory.mktemp("engines"),
+    p_ = write_scenario(tmp_path_factory.mktemp("engines"),
                   BASE.replace("duration_s = 16.0", "duration_s = 1.5").replace("hold_start_s = 8.0", "hold_start_s = 1.0")
                   + '[[disturbance.pulses]]\nstart_s = 1.0\nduration_s = 0.01\nforce_n = [0.0, 0.0, 0.0]\n'
                   + '[estimator]\nvariant = "paper"\n')
-    sc, _ = config.load(p_, ["rollouts=3"])
+    sc = scenario.load(p_, ["rollouts=3"]).spec
     st = params.static_of(sc)
     assert st.frame_u8
     bank, _ = params.texture_bank([sc])
@@ -471,7 +475,7 @@ def test_camera_on_counts_the_flow_chains_gate(tmp_path, variant):
     import jax
     import jax.numpy as jnp
     from harness.engine import params, sim
-    sc, _ = config.load(scenario(tmp_path, BASE + f'[estimator]\nvariant = "{variant}"\n'), ["rollouts=1"])
+    sc = scenario.load(write_scenario(tmp_path, BASE + f'[estimator]\nvariant = "{variant}"\n'), ["rollouts=1"]).spec
     eng = sim.Engine(params.static_of(sc))
     p = jax.tree_util.tree_map(lambda x: x[0], params.batch_params([(0, sc, 0, 1)], 1, sc.seed, eng.geo))
     s0 = eng.init(p)

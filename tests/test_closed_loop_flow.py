@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import runner
 from reports import summary
 
-GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+GAINS = str(scenario.SCENARIO_DIR / "gains" / "default.toml")
 
 BODY = f'''include = ["{GAINS}"]
 name = "flow_loop_test"
@@ -39,8 +39,8 @@ set = {{ "floor.texture" = "gravel", "estimator.variant" = "paper" }}
 def fly(path, body):
     """Run a scenario text; (summary per case, rows per case, the RunResult)."""
     path.write_text(body)
-    sc, raw = config.load(path)
-    res = runner.run(sc, raw, str(path))
+    scn = scenario.load(path)
+    res = runner.run(scn)
     per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
     rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
     return per, rows, res

@@ -3,7 +3,8 @@ ends in one clear line and exit code 2 (never a traceback)."""
 
 import pytest
 
-from harness.scenario import config
+from harness import paths, scenario
+from harness.scenario import reference, schema
 
 
 from scenario_cli import HARNESS, harness, write  # noqa: F401
@@ -59,7 +60,7 @@ def test_missing_include_and_bad_toml(tmp_path, root):
 
 def test_include_override_and_set(tmp_path):
     p = write(tmp_path, "[gains.rate_loop]\nkp = [1.0, 2.0, 3.0]\n")
-    sc, _ = config.load(p, ["gains.altitude_kf.gate_sigma=7", "wind.mean_speed_mps=2"])
+    sc = scenario.load(p, ["gains.altitude_kf.gate_sigma=7", "wind.mean_speed_mps=2"]).spec
     assert sc.gains.rate_loop.kp == [1.0, 2.0, 3.0]            # file over its include
     assert sc.gains.altitude_kf.gate_sigma == 7.0               # --set over both
     assert sc.gains.attitude_filter.kp == 1.0                   # untouched include value
@@ -77,8 +78,8 @@ set = { "sonar.temperature_c" = 30.0 }
 name = "cold"
 set = { "sonar.temperature_c" = -10.0 }
 """)
-    sc, raw = config.load(p)
-    conds = config.conditions(sc, raw, str(p))
+    scn = scenario.load(p)
+    conds = scn.conditions
     assert len(conds) == 6
     vals = [(c["case"], c["wind.mean_speed_mps"]) for c, _ in conds]
     assert vals[0] == ("warm", 0.0) and vals[-1] == ("cold", 4.0)
@@ -87,9 +88,9 @@ set = { "sonar.temperature_c" = -10.0 }
 
 def test_design_value_out_of_range_is_reported(tmp_path):
     p = write(tmp_path, '[design]\ngrid = { "wind.mean_speed_mps" = [1.0, -2.0] }\n')
-    sc, raw = config.load(p)
-    with pytest.raises(config.ScenarioError, match=r"wind.mean_speed_mps.*allowed \[0, 30\]"):
-        config.conditions(sc, raw, str(p))
+    scn = scenario.load(p)
+    with pytest.raises(scenario.ScenarioError, match=r"wind.mean_speed_mps.*allowed \[0, 30\]"):
+        scn.conditions
 
 
 def test_shipped_scenarios_validate(root):
@@ -127,8 +128,8 @@ n = 16
 seed = 3
 ranges = {{ "wind.mean_speed_mps" = [0.0, 6.0], "flight.altitude_setpoint_m" = [0.3, 3.0] }}
 """)
-    sc, raw = config.load(p)
-    conds = config.conditions(sc, raw)
+    scn = scenario.load(p)
+    conds = scn.conditions
     assert len(conds) == 32 and [v["case"] for v, _ in conds] == ["a"] * 16 + ["b"] * 16
     w = [c.wind.mean_speed_mps for _, c in conds[:16]]
     h = [c.flight.altitude_setpoint_m for _, c in conds[:16]]
@@ -137,16 +138,16 @@ ranges = {{ "wind.mean_speed_mps" = [0.0, 6.0], "flight.altitude_setpoint_m" = [
     for x, lo, hi in ((w, 0.0, 6.0), (h, 0.3, 3.0)):
         assert sorted(int((v - lo) / (hi - lo) * 16) for v in x) == list(range(16))
     assert [c.wind.mean_speed_mps for _, c in conds[16:]] == w          # the same points for every case
-    again = config.conditions(*config.load(p))
+    again = scenario.load(p).conditions
     assert [v for v, _ in again] == [v for v, _ in conds]             # seeded
-    other = config.conditions(*config.load(p, ["design.random.seed=4"]))
+    other = scenario.load(p, ["design.random.seed=4"]).conditions
     assert [v for v, _ in other] != [v for v, _ in conds]
 
 
 def test_reference_page_is_current(root):
     """docs/scenario-reference.md is generated from the schema (`make docs`)."""
     page = (root / "docs" / "scenario-reference.md").read_text()
-    assert page == config.reference_markdown() + "\n", "run `make docs` and commit docs/scenario-reference.md"
+    assert page == reference.reference_markdown() + "\n", "run `make docs` and commit docs/scenario-reference.md"
     for key in ("`sonar.spike_prob`", "`camera.people[].radius_m`", "`design.random.method`", "`gains.flow.q_px`"):
         assert key in page
 
@@ -159,13 +160,13 @@ def test_duplicated_facts_have_one_home():
     from harness.engine import params, sim
     from harness.world import textures, vehicle
     for kind in textures.KINDS:
-        assert config.Floor(texture=kind).texture == kind and kind in config.Floor.model_fields["texture"].description
-    assert config.MJCF_PATH == vehicle.MJCF_PATH
+        assert schema.Floor(texture=kind).texture == kind and kind in schema.Floor.model_fields["texture"].description
+    assert paths.MJCF_PATH == vehicle.MJCF_PATH
     geo = vehicle.geometry(vehicle.load_mjmodel(500))
     sonar = np.asarray(geo.sonar_pos_b)
     assert sonar[0] == 0.0 and sonar[1] == 0.0                        # the schema's offset is along body -z only
-    assert np.float32(config.Sonar().mount_offset_m) == np.float32(-sonar[2])
-    assert config.Sonar().mount_offset_m == 0.04                     # unchanged by the move
+    assert np.float32(schema.Sonar().mount_offset_m) == np.float32(-sonar[2])
+    assert schema.Sonar().mount_offset_m == 0.04                     # unchanged by the move
     m = 1.4
     z64 = params.rest_height_m(geo, m)
     z32 = sim.rest_height_m(geo.gear_pos_b[0, 2], jnp.float32(m))

@@ -13,12 +13,12 @@ import pytest
 
 from estimators import frames
 from estimators.pipeline import Estimate
-from harness.scenario import config
+from harness import scenario
 from harness.world import control, vehicle
 from harness.engine import params
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
-SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")
+SC = scenario.load(scenario.SCENARIO_DIR / "hover.toml").spec
 CP = params.condition_params(SC, GEO).ctrl
 G = float(CP.gravity_mps2)
 M_NOM = float(CP.mass_kg)

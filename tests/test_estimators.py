@@ -154,10 +154,10 @@ def test_joint_ekf_is_consistent_on_its_own_model():
     1.00, flow 2.00; each bound is the measured value +- 4 sd of its mean
     over runs (NEES sd of the mean 0.07, NIS 0.02 / 0.02)."""
     from estimators import ekf
-    from harness.scenario import config
+    from harness import scenario
     from harness.engine import params
     from harness.world import vehicle
-    sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=ekf"])
+    sc = scenario.load(scenario.SCENARIO_DIR / "hover.toml", ["estimator.variant=ekf"]).spec
     P = params.condition_params(sc, vehicle.geometry(vehicle.load_mjmodel(500)))
     q = 0.05
     kp = P.est.ekf.replace(accel_psd=jnp.float32(q), gate_sigma=jnp.float32(1e4), gate_chi2_flow=jnp.float32(1e8))
@@ -229,10 +229,10 @@ def test_joint_ekf_follows_a_step_in_the_ground(reset_count):
     off (1000), the fault this guards against, the estimate stays on the old floor until its
     variance has grown past the gate: 0.26 s here, with the flow scaled by a height 43% high."""
     from estimators import ekf
-    from harness.scenario import config
+    from harness import scenario
     from harness.engine import params
     from harness.world import vehicle
-    sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=ekf"])
+    sc = scenario.load(scenario.SCENARIO_DIR / "hover.toml", ["estimator.variant=ekf"]).spec
     P = params.condition_params(sc, vehicle.geometry(vehicle.load_mjmodel(500)))
     kp = P.est.ekf.replace(reset_count=jnp.float32(reset_count))
     assert float(P.est.ekf.reset_count) == 5 and float(P.est.ekf.reset_tol_m) == pytest.approx(0.05)

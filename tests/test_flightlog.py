@@ -136,8 +136,8 @@ def test_sensor_rates(recorded):
     log = flightlog.read(recorded[0], tuple(flightlog.TOPICS))
     t = log.times
     assert len(t["/imu"]) == N_TICKS + 1 and np.all(np.diff(t["/imu"]) == 2_000_000)
-    from harness.scenario import config
-    sc, _ = config.load("scenarios/smoke.toml")
+    from harness import scenario
+    sc = scenario.load("scenarios/smoke.toml").spec
     son = sc.sonar.rate_hz
     every = 500 // son
     assert len(t["/range"]) == 1 + -(-N_TICKS // every) and np.all(np.diff(t["/range"][1:]) == 1_000_000_000 // son)

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from estimators import flow, horizontal
-from harness.scenario import config
+from harness import scenario
 from harness.engine import params
 from harness.world import textures, vehicle
 from test_camera import CAM_B, F, H, W, qpos, render
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
-SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")
+SC = scenario.load(scenario.SCENARIO_DIR / "hover.toml").spec
 P = params.condition_params(SC, GEO)
 DT = 1.0 / SC.camera.rate_hz
 _frame_flow = jax.jit(flow.frame_flow)

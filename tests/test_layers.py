@@ -61,7 +61,9 @@ def _imports(path: Path, name: str, known: set[str]) -> set[str]:
             if node.level:
                 up = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
                 base = ".".join(up + ([base] if base else []))
-            targets = [f"{base}.{a.name}" for a in node.names] + [base]
+            targets = [f"{base}.{a.name}" for a in node.names]
+            if not any(x in known for x in targets):     # "from pkg import name": the package; "from pkg import mod": the module
+                targets.append(base)
         else:
             continue
         for t in targets:
@@ -147,7 +149,7 @@ def test_the_up_check_sees_an_upward_import(tmp_path):
     f.write_text("def f():\n    from harness.apps import tune\n    from . import rundir\n")
     known = set(_modules())
     got = _imports(f, "harness.experiment.m", known)
-    assert got == {"harness.apps.tune", "harness.experiment.rundir", "harness.apps", "harness.experiment"}
+    assert got == {"harness.apps.tune", "harness.experiment.rundir"}
     assert layer_of("harness.apps.tune") > layer_of("harness.experiment.m")
 
 

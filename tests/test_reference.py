@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from harness.scenario import config
+from harness import scenario
 from harness.engine import reference
 from harness.experiment import runner
 
@@ -18,9 +18,9 @@ SETS = [f"rollouts={N}", "sim.duration_s=7", "flight.hold_start_s=3.5", "output.
 
 @pytest.fixture(scope="module")
 def both():
-    src = config.SCENARIO_DIR / "paper_table.toml"
-    sc, raw = config.load(src, SETS)
-    return {e: runner.run(sc, raw, str(src), engine=e) for e in runner.ENGINES}
+    src = scenario.SCENARIO_DIR / "paper_table.toml"
+    scn = scenario.load(src, SETS)
+    return {e: runner.run(scn, engine=e) for e in runner.ENGINES}
 
 
 def test_reference_agrees_with_mjx_within_the_monte_carlo_interval(both):
@@ -80,7 +80,8 @@ def test_opencv_frame_matches_the_jax_frame():
     import jax
     import jax.numpy as jnp
     from harness.engine import params
-    sc, raw = config.load(config.SCENARIO_DIR / "hover.toml", ["estimator.variant=paper"])
+    scn = scenario.load(scenario.SCENARIO_DIR / "hover.toml", ["estimator.variant=paper"])
+    sc = scn.spec
     st = params.static_of(sc)
     ref = reference.ReferenceEngine(st)
     bank, _ = params.texture_bank([sc])
@@ -120,7 +121,7 @@ def _quat(roll, pitch, yaw):
 
 
 def test_unsupported_scenarios_are_refused_in_one_line(tmp_path):
-    src = config.SCENARIO_DIR / "texture.toml"
-    sc, raw = config.load(src)
-    with pytest.raises(config.ScenarioError, match="camera.people"):
-        runner.plan(sc, raw, str(src), engine="reference")
+    src = scenario.SCENARIO_DIR / "texture.toml"
+    scn = scenario.load(src)
+    with pytest.raises(scenario.ScenarioError, match="camera.people"):
+        runner.plan(scn, engine="reference")

@@ -281,13 +281,14 @@ def test_the_committed_baseline_records_commit_reason_tolerance_and_matches_the_
     """tests/baselines/regression.json: made by `make regress-update`, for the
     shipped regression scenario, with every one of its conditions and the
     paired tolerance with its provenance (what was measured, where)."""
-    from harness.scenario import config
+    from harness import scenario
     doc = json.loads((root / "tests" / "baselines" / "regression.json").read_text())
     assert doc["format"] == regression.FORMAT
     assert len(doc["commit"]) >= 40 and doc["reason"].strip()
-    sc, raw = config.load(regress.SCENARIO)
+    scn = scenario.load(regress.SCENARIO)
+    sc = scn.spec
     assert doc["scenario"]["resolved_sha256"] == regress.scenario_info(sc, [])["resolved_sha256"]
-    cs = config.conditions(sc, raw, "regression")
+    cs = scn.conditions
     assert {c["id"] for c in doc["conditions"]} == {regression.condition_id(v) for v, _ in cs}
     for c in doc["conditions"]:
         assert len(c["rollouts"]) == sc.rollouts

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.scenario import config
+from harness import scenario
 from harness.apps import outputs
 from harness.experiment import rundir
 from reports import html, stats
@@ -28,8 +28,8 @@ def runs(tmp_path_factory):
     out = []
     for name, extra in (("paper_table", [f"description={json.dumps(EVIL)}"]),
                         ("variance_law", ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
-        sc, raw = config.load(config.SCENARIO_DIR / f"{name}.toml", TINY + extra)
-        res, *_ = outputs.sweep_and_report(sc, raw, name, base / name, display=False)
+        scn = scenario.load(scenario.SCENARIO_DIR / f"{name}.toml", TINY + extra)
+        res, *_ = outputs.sweep_and_report(scn, base / name, display=False)
         out.append(res.out)
     return out
 

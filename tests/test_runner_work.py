@@ -5,34 +5,34 @@ import pickle
 
 import numpy as np
 
-from harness.scenario import config
+from harness import scenario
 from harness.engine import params
 from harness.experiment import runner
 
-SMOKE = config.SCENARIO_DIR / "smoke.toml"
+SMOKE = scenario.SCENARIO_DIR / "smoke.toml"
 SHORT = ["rollouts=70", "sim.duration_s=1.5", "flight.hold_start_s=1.0", "flight.takeoff_at_s=0.2"]
 
 
 def test_a_batch_that_fits_compiles_once_and_one_that_does_not_is_cut(monkeypatch):
-    sc, raw = config.load(SMOKE, SHORT)
+    scn = scenario.load(SMOKE, SHORT)
     monkeypatch.setattr(runner, "_COMPILED", {})
     monkeypatch.setattr(runner, "_memory_budget", lambda: 1e15)        # everything fits
-    pl = runner.plan(sc, raw, "smoke")
+    pl = runner.plan(scn)
     assert [b.size for b in pl.batches] == [70] and len(runner._COMPILED) == 1   # compiled at plan time
     res = runner.run_batch(pl, pl.batches[0])
     assert len(runner._COMPILED) == 1 and len(res.rows) == 70             # ... and that executable ran
     monkeypatch.setattr(runner, "_memory_budget", lambda: 1.0)         # nothing fits: cut to the floor
-    pl = runner.plan(sc, raw, "smoke")
+    pl = runner.plan(scn)
     assert [b.size for b in pl.batches] == [runner.MIN_FITTED_ROLLOUTS] * 2
     assert [b.n_rollouts for b in pl.batches] == [64, 6]
     monkeypatch.setattr(runner, "_memory_budget", lambda: None)        # CPU: no fitting, no compile
     monkeypatch.setattr(runner, "_COMPILED", {})
-    pl = runner.plan(sc, raw, "smoke")
+    pl = runner.plan(scn)
     assert [b.size for b in pl.batches] == [70] and not runner._COMPILED
 
 
 def test_the_texture_bank_is_made_once_per_group(monkeypatch):
-    sc, raw = config.load(config.SCENARIO_DIR / "paper_table.toml", ["rollouts=2"])
+    scn = scenario.load(scenario.SCENARIO_DIR / "paper_table.toml", ["rollouts=2"])
     made = []
     real = params.texture_bank
 
@@ -40,7 +40,7 @@ def test_the_texture_bank_is_made_once_per_group(monkeypatch):
         made.append(len(scs))
         return real(scs)
     monkeypatch.setattr(params, "texture_bank", counted)
-    pl = runner.plan(sc, raw, "paper_table", batch_rollouts=2)
+    pl = runner.plan(scn, batch_rollouts=2)
     groups = {b.group for b in pl.batches}
     assert len(pl.batches) == 3 and len(groups) == 1
     banks = [runner._batch_inputs(pl, b, True)[1] for b in pl.batches]
@@ -70,8 +70,8 @@ def test_a_cut_batch_is_measured_again_so_a_fixed_memory_part_still_fits(monkeyp
 
     monkeypatch.setattr(runner, "_executable", executable)
     monkeypatch.setattr(runner, "_memory_budget", lambda: budget)
-    sc, raw = config.load(SMOKE, ["rollouts=1200", "sim.duration_s=1.5", "flight.hold_start_s=1.0"])
-    pl = runner.plan(sc, raw, "smoke", batch_rollouts=4096)
+    scn = scenario.load(SMOKE, ["rollouts=1200", "sim.duration_s=1.5", "flight.hold_start_s=1.0"])
+    pl = runner.plan(scn, batch_rollouts=4096)
     size = pl.batches[0].size
     assert compiled == [1200, 293, 275] and {b.size for b in pl.batches} == {275}
     assert fixed + per * size <= budget < fixed + per * (size + 1)

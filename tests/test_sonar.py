@@ -136,17 +136,18 @@ def test_transducer_ranges_from_its_mount(offset_m):
 def test_mount_offset_key_moves_the_sensor_and_the_estimators_together():
     # `--set sonar.mount_offset_m=0.1` once moved only the estimators' offset and left the simulated
     # sonar at the MJCF's site: a silent 6 cm height bias.  Both now come from the one key.
-    from harness.scenario import config
+    from harness import scenario
+    from harness.scenario import schema
     from harness.engine import params as hp
     geo = vehicle.geometry(vehicle.load_mjmodel(500))
-    for off in (config.Sonar().mount_offset_m, 0.1):
-        sc, _ = config.load(config.SCENARIO_DIR / "hover.toml", [f"sonar.mount_offset_m={off}"])
+    for off in (schema.Sonar().mount_offset_m, 0.1):
+        sc = scenario.load(scenario.SCENARIO_DIR / "hover.toml", [f"sonar.mount_offset_m={off}"]).spec
         t = hp.condition_params(sc, geo)
         assert float(t.sonar.pos_b_m[2]) == pytest.approx(-off, abs=1e-7)
         assert float(t.est.altitude.offset_m) == pytest.approx(off, abs=1e-7)
         assert float(t.est.ekf.range_offset_m) == pytest.approx(off, abs=1e-7)
     # the default is the MJCF's site, x and y included
-    t = hp.condition_params(config.load(config.SCENARIO_DIR / "hover.toml")[0], geo)
+    t = hp.condition_params(scenario.load(scenario.SCENARIO_DIR / "hover.toml").spec, geo)
     np.testing.assert_array_equal(np.asarray(t.sonar.pos_b_m), np.asarray(geo.sonar_pos_b))
 
 

@@ -13,10 +13,10 @@ import time
 
 import pytest
 
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import rundir, sweep
 
-GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
+GAINS = str(scenario.SCENARIO_DIR / "gains" / "default.toml")
 # Oracle hover (no camera): four batches of one 30 s rollout, ~2 s each on a CPU.
 BODY = """
 name = "sweep_test"
@@ -62,19 +62,19 @@ def scen(tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference(scen, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "run"
-    sc, raw = config.load(scen)
-    res = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
+    scn = scenario.load(scen)
+    res = sweep.sweep(scn, out, BATCH, display=False)
     assert res.computed == [0, 1, 2, 3] and not res.reused
     return out, res
 
 
 def test_rerun_reuses_every_batch(scen, reference):
     out, ref = reference
-    sc, raw = config.load(scen)
-    again = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
+    scn = scenario.load(scen)
+    again = sweep.sweep(scn, out, BATCH, display=False)
     assert again.computed == [] and again.reused == [0, 1, 2, 3]
-    same_rows(again.result.rows, ref.result.rows)
-    assert set(ref.result.traces) == {(0, 1)}
+    same_rows(again.run.rows, ref.run.rows)
+    assert set(ref.run.traces) == {(0, 1)}
 
 
 def test_kill_9_mid_sweep_then_resume_gives_identical_rows(scen, reference, tmp_path):
@@ -94,8 +94,8 @@ def test_kill_9_mid_sweep_then_resume_gives_identical_rows(scen, reference, tmp_
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"batches: {4 - len(finished)} flown, {len(finished)} reused" in r.stdout
     assert f"results: {out / 'results'}" in r.stdout
-    sc, raw = config.load(scen)
-    same_rows(sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), BATCH)).rows, reference[1].result.rows)
+    scn = scenario.load(scen)
+    same_rows(sweep.gather(out, sweep.runner.plan(scn, BATCH))[0], reference[1].run.rows)
 
 
 def test_damaged_batch_files_are_recomputed_never_read(scen, reference, tmp_path):
@@ -105,10 +105,10 @@ def test_damaged_batch_files_are_recomputed_never_read(scen, reference, tmp_path
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])          # half-written
     (out / "results" / "batch-00003.parquet.tmp").write_bytes(b"x")  # a write that never got renamed
     rundir.trace_path(out, 1).write_bytes(b"not an npz")               # batch 1 holds rollout 1's trace
-    sc, raw = config.load(scen)
-    res = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
+    scn = scenario.load(scen)
+    res = sweep.sweep(scn, out, BATCH, display=False)
     assert res.computed == [1, 2] and res.reused == [0, 3]
-    same_rows(res.result.rows, reference[1].result.rows)
+    same_rows(res.run.rows, reference[1].run.rows)
 
 
 def test_a_run_dir_of_another_sweep_is_refused(scen, reference, tmp_path):
@@ -139,7 +139,7 @@ def test_an_unwritable_output_folder_is_one_line(scen, tmp_path):
 
 def test_a_full_disk_keeps_the_finished_batches(scen, reference, tmp_path, monkeypatch):
     out = tmp_path / "run"
-    sc, raw = config.load(scen)
+    scn = scenario.load(scen)
     real = rundir.write_rows
 
     def full_after_first(path, rows, meta=None):
@@ -149,12 +149,12 @@ def test_a_full_disk_keeps_the_finished_batches(scen, reference, tmp_path, monke
 
     monkeypatch.setattr(rundir, "write_rows", full_after_first)
     with pytest.raises(sweep.RunDirError, match="No space left on device; 1 finished batch"):
-        sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
+        sweep.sweep(scn, out, BATCH, display=False)
     assert rundir.batch_path(out, 0).exists() and not rundir.batch_path(out, 1).exists()
     monkeypatch.setattr(rundir, "write_rows", real)
-    res = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
+    res = sweep.sweep(scn, out, BATCH, display=False)
     assert res.computed == [1, 2, 3] and res.reused == [0]
-    same_rows(res.result.rows, reference[1].result.rows)
+    same_rows(res.run.rows, reference[1].run.rows)
 
 
 def test_progress_reports_flight_seconds_per_second(reference):
@@ -187,15 +187,15 @@ def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, refe
         os_._exit(1)
 
     monkeypatch.setattr(ray_backend, "_task", kills_its_first_worker)
-    sc, raw = config.load(scen)
+    scn = scenario.load(scen)
     try:
-        res = sweep.sweep(sc, raw, str(scen), tmp_path / "run", BATCH, backend=ray_backend.backend("local"),
+        res = sweep.sweep(scn, tmp_path / "run", BATCH, backend=ray_backend.backend("local"),
                           display=False)
     finally:
         ray.shutdown()
     assert os.path.exists(marker), "no worker was killed"
     assert sorted(res.computed) == [0, 1, 2, 3] and not res.reused
-    same_rows(res.result.rows, reference[1].result.rows)
+    same_rows(res.run.rows, reference[1].run.rows)
 
 
 def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
@@ -216,10 +216,10 @@ def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
                     env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((out / "provenance.json").read_text())["devices"] == ["cpu:0", "cpu:1"]
-    sc, raw = config.load(scen)
-    rows = sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), 4)).rows
-    two = sweep.sweep(sc, raw, str(scen), tmp_path / "two", 2, display=False)
-    same_rows(rows, two.result.rows, rel=1e-2)
+    scn = scenario.load(scen)
+    rows = sweep.gather(out, sweep.runner.plan(scn, 4))[0]
+    two = sweep.sweep(scn, tmp_path / "two", 2, display=False)
+    same_rows(rows, two.run.rows, rel=1e-2)
 
 
 def _main(capsys, *argv):
@@ -244,7 +244,7 @@ def test_a_sweep_without_plotly_prints_no_report_line_and_keeps_every_row(scen, 
     assert "report:" not in o and not (out / "report.html").exists()
     assert "report.html not written" in e and f"harness report {out}" in e and e.count("\n") == 1, e
     assert "batches: 0 flown, 4 reused" in o and f"results: {out / 'results'}" in o
-    same_rows(rundir.read_run(out).rows, reference[1].result.rows)
+    same_rows(rundir.read_run(out).rows, reference[1].run.rows)
     assert json.loads((out / "summary.json").read_text())["n_rollouts"] == 4 and (out / "report.md").exists()
     rc, o, e = _main(capsys, "sweep", scen, "--out", out, "--batch-rollouts", BATCH)
     assert rc == 0 and f"report:  {out / 'report.html'}" in o and (out / "report.html").exists()

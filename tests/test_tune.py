@@ -10,7 +10,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from harness.scenario import config
+from harness import scenario
+from harness.scenario import schema
 from harness.world import control
 from harness.experiment import runner
 from harness.apps import tune
@@ -38,12 +39,12 @@ duration_s = 8.0
 
 def test_excitation_signal_is_the_chirp_and_zero_amplitude_changes_nothing(tmp_path):
     base = write(tmp_path, ORACLE + "\n[output]\ntrace_rollouts = [0]\ntrace_hz = 50\n")
-    sc0, raw0 = config.load(base)
+    s0 = scenario.load(base)
     on = ["flight.excitation.signal=chirp", "flight.excitation.start_s=3.0", "flight.excitation.duration_s=2.5",
           "flight.excitation.f0_hz=0.5", "flight.excitation.f1_hz=2.0"]
-    sc1, raw1 = config.load(base, on)                                   # amplitudes 0
-    sc2, raw2 = config.load(base, on + ["flight.excitation.altitude_mps2=1.5", "flight.excitation.horizontal_mps2=0.4"])
-    r0, r1, r2 = (runner.run(s, r) for s, r in ((sc0, raw0), (sc1, raw1), (sc2, raw2)))
+    s1 = scenario.load(base, on)                                   # amplitudes 0
+    s2 = scenario.load(base, on + ["flight.excitation.altitude_mps2=1.5", "flight.excitation.horizontal_mps2=0.4"])
+    r0, r1, r2 = (runner.run(s) for s in (s0, s1, s2))
     for a, b in zip(r0.rows, r1.rows):
         assert a["avg_pos_err_m"] == b["avg_pos_err_m"] and a["alt_std_m"] == b["alt_std_m"]
     assert r2.rows[0]["alt_std_m"] > 3 * r0.rows[0]["alt_std_m"]
@@ -95,13 +96,13 @@ def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
     text = out.read_text()
     assert text.startswith("# Written by `harness tune") and "| altitude |" in text and "Ms" in text
     g = tomllib.loads(text)["gains"]
-    config.Gains.model_validate(g)
+    schema.Gains.model_validate(g)
     assert g["label"] == "tuned"
     assert g["altitude_loop"]["ki_vel"] == pytest.approx(info["designs"]["altitude"]["tuned"]["ki_vel"], rel=1e-3)
     # a scenario includes it
     s2 = d / "uses_tuned.toml"
     s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 10.0\n')
-    sc, _ = config.load(s2)
+    sc = scenario.load(s2).spec
     assert sc.gains.label == "tuned"
 
 
@@ -115,15 +116,15 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned, tmp_path
     from harness.experiment import rundir, sweep
     from reports import html
     src = d / "work" / "compare.toml"
-    sc, raw = config.load(src, ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])
-    conds = config.conditions(sc, raw)
+    scn = scenario.load(src, ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])
+    conds = scn.conditions
     assert [c[0]["gains.label"] for c in conds] == ["default", "tuned"]
     assert len(set(params.noise_groups([c[0] for c in conds]))) == 1
-    res = sweep.sweep(sc, raw, str(src), tmp_path / "run", display=False)
-    fs = stats.gains_factors(res.result.rows, res.result.conditions)
+    res = sweep.sweep(scn, tmp_path / "run", display=False)
+    fs = stats.gains_factors(res.run.rows, res.run.conditions)
     assert len(fs) == 1 and fs[0]["paired"] and fs[0]["variant"] == "tuned"
-    x = np.array([rw["avg_pos_err_m"] for rw in res.result.rows if rw["condition"] == 1])
-    y = np.array([rw["avg_pos_err_m"] for rw in res.result.rows if rw["condition"] == 0])
+    x = np.array([rw["avg_pos_err_m"] for rw in res.run.rows if rw["condition"] == 1])
+    y = np.array([rw["avg_pos_err_m"] for rw in res.run.rows if rw["condition"] == 0])
     assert fs[0]["factor"] == pytest.approx(x.mean() / y.mean(), rel=1e-12)
     (tmp_path / "run" / rundir.TUNE_FILE).write_text((d / "work" / "tune.json").read_text())
     page = html.build([rundir.read_run(tmp_path / "run")])
@@ -141,10 +142,11 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned, tmp_path
 def id_flights(tmp_path_factory):
     """The identification flights of ORACLE, in this process: (scenario, id scenario, records, conditions)."""
     d = tmp_path_factory.mktemp("idf")
-    sc, raw = config.load(write(d, ORACLE))
-    isc, iraw = tune.id_scenario(sc, raw, "oracle")
-    conds = config.conditions(isc, iraw)
-    recs, failed = tune.records(runner.run(isc, iraw), conds)
+    scn = scenario.load(write(d, ORACLE))
+    sc = scn.spec
+    ids = tune.id_scenario(scn)
+    isc, conds = ids.spec, ids.conditions
+    recs, failed = tune.records(runner.run(ids), conds)
     assert not failed
     return sc, isc, recs, conds
 

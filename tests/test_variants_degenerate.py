@@ -8,12 +8,12 @@ import pytest
 
 from estimators import pipeline
 from estimators.variants import VARIANTS
-from harness.scenario import config
+from harness import scenario
 from harness.engine import params
 from harness.world import vehicle
 
 GEO = vehicle.geometry(vehicle.load_mjmodel(500))
-SC, _ = config.load(config.SCENARIO_DIR / "hover.toml")
+SC = scenario.load(scenario.SCENARIO_DIR / "hover.toml").spec
 P = params.condition_params(SC, GEO)
 N = 3000  # 6 s at 500 Hz
 

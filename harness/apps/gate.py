@@ -15,21 +15,18 @@ import json
 import sys
 from pathlib import Path
 
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import rundir, sweep
 from reports import regression
 from harness import paths
+from harness.errors import BaselineError
 
 ROOT = paths.ROOT
 SCENARIO = ROOT / "scenarios" / "regression.toml"
 BASELINE = ROOT / "tests" / "baselines" / "regression.json"
 
 
-class BaselineError(Exception):
-    """A missing or unreadable baseline file (one line, for the CLI)."""
-
-
-def scenario_info(sc: config.Scenario, sets: list[str]) -> dict:
+def scenario_info(sc: scenario.Spec, sets: list[str]) -> dict:
     return {"name": sc.name, "seed": sc.seed, "rollouts": sc.rollouts, "sets": list(sets),
             "resolved_sha256": hashlib.sha256(rundir.resolved_toml(sc).encode()).hexdigest()[:16]}
 
@@ -50,12 +47,12 @@ def layout(out: Path) -> str:
     applies)."""
     import jax
     try:
-        batches = json.loads((Path(out) / "manifest.json").read_text())["batches"]
+        batches = (rundir.read_manifest(out) or {})["batches"]
         sizes = {}
         for b in batches:
             sizes.setdefault(b["group"], b["size"])
         cut = "batches " + ",".join(str(sizes[g]) for g in sorted(sizes))
-    except (OSError, ValueError, KeyError):
+    except (rundir.RunDirError, KeyError):
         cut = "batches ?"
     n = jax.local_device_count()
     return f"{n} device{'s' if n > 1 else ''}, {cut}"
@@ -70,19 +67,20 @@ def _previous_paired(path: Path) -> dict | None:
     return old.get("paired") if old.get("format") == regression.FORMAT else None
 
 
-def gate(scenario: Path = SCENARIO, sets: list[str] = (), baseline: Path = BASELINE, out: Path | None = None,
+def gate(path: Path = SCENARIO, sets: list[str] = (), baseline: Path = BASELINE, out: Path | None = None,
          update_reason: str | None = None, verbose: bool = False, batch_rollouts: int | None = None) -> int:
     """Fly the scenario and compare (0 pass, 1 fail) or, with update_reason,
     rewrite the baseline (0).  Prints the table, one line per check and the
     verdict, which names the checks that failed."""
-    sc, raw = config.load(scenario, list(sets))
+    scn = scenario.load(path, list(sets))
+    sc = scn.spec
     if update_reason is not None and not update_reason.strip():
-        raise config.ScenarioError("regress --update: a reason is required (make regress-update MSG=\"why\")")
+        raise scenario.ScenarioError("regress --update: a reason is required (make regress-update MSG=\"why\")")
     if sc.rollouts < 3:
-        raise config.ScenarioError(f"{scenario}: rollouts: the gate needs >= 3 per condition (got {sc.rollouts})")
+        raise scenario.ScenarioError(f"{path}: rollouts: the gate needs >= 3 per condition (got {sc.rollouts})")
     base = None if update_reason is not None else read_baseline(baseline)
-    res = sweep.sweep(sc, raw, str(scenario), out, batch_rollouts, display=sys.stderr.isatty())   # rows only
-    rows, conds = res.result.rows, res.result.conditions
+    res = sweep.sweep(scn, out, batch_rollouts, display=sys.stderr.isatty())   # rows only
+    rows, conds = res.run.rows, res.run.conditions
     info, plat = scenario_info(sc, list(sets)), dict(rundir.fingerprint(), layout=layout(res.out))
     if update_reason is not None:
         try:
@@ -100,7 +98,7 @@ def gate(scenario: Path = SCENARIO, sets: list[str] = (), baseline: Path = BASEL
                                       "none (learn one: python -m harness.apps.gate learn LABEL=RUN_DIR ...)"))
         return 0
     cmp = regression.compare(base, rows, conds, platform=plat, scenario=info)
-    rundir.write_json(res.out / "regression.json",
+    rundir.write_json(res.out / rundir.REGRESSION,
                       {"ok": cmp.ok, "failed": cmp.failed_checks, "exact": cmp.exact, "exact_detail": cmp.exact_detail,
                        "paired": cmp.paired, "paired_detail": cmp.paired_detail, "problems": cmp.problems,
                        "baseline": str(baseline), "baseline_commit": base.get("commit"),
@@ -146,17 +144,7 @@ def run_rows(path: Path) -> tuple[list[dict], str]:
     run directory's provenance.json, or the JSON's "platform")."""
     path = Path(path)
     if path.is_dir():
-        import pyarrow.parquet as pq
-        rows = []
-        for f in sorted((path / "results").glob("batch-*.parquet")):
-            rows += pq.read_table(f).to_pylist()
-        try:
-            prov = json.loads((path / "provenance.json").read_text())
-            words = (f"{','.join(prov.get('devices', []))} jax={prov.get('packages', {}).get('jax')} "
-                     f"commit={prov.get('git_commit', '?')[:12]}")
-        except (OSError, ValueError):
-            words = "?"
-        return rows, words
+        return rundir.rows_and_platform(path)
     doc = json.loads(path.read_text())
     rows = doc if isinstance(doc, list) else doc["rows"]
     return rows, (doc.get("platform", "?") if isinstance(doc, dict) else "?")
@@ -177,8 +165,7 @@ def learn_main(argv: list[str]) -> int:
     ap.add_argument("--dry-run", action="store_true", help="print, do not write the baseline")
     a = ap.parse_args(argv)
     base = read_baseline(a.baseline)
-    sc, raw = config.load(a.scenario)
-    conds = [v for v, _ in config.conditions(sc, raw, str(a.scenario))]
+    conds = [c.values for c in scenario.load(a.scenario).conditions]
     runs = []
     for spec in a.runs:
         label, _, path = spec.partition("=")

@@ -33,13 +33,13 @@ import numpy as np
 from estimators import flow as est_flow
 from estimators import frames as est_frames
 from estimators import pipeline
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import flightlog
 from harness.engine import params
 from estimators.variants import VARIANTS
 from harness.experiment.flightlog import LogError
 
-DEFAULT_SCENARIO = config.SCENARIO_DIR / "hover.toml"
+DEFAULT_SCENARIO = scenario.SCENARIO_DIR / "hover.toml"
 DEFAULT_VARIANT = "paper"       # for a log that embeds no scenario (hover.toml's own is the oracle)
 FLOW_SOURCES = ("auto", "flow", "image")
 STATS = ("rmse", "mean", "median", "std", "min", "max")
@@ -49,7 +49,7 @@ STATS = ("rmse", "mean", "median", "std", "min", "max")
 class Prepared:
     """A log made ready for the estimator.  Times are log times, ns."""
     log: flightlog.Log
-    scenario: config.Scenario
+    scenario: scenario.Spec
     scenario_source: str
     flow_source: str                         # "flow" (the /flow topic) or "image" (flow computed from /camera/image)
     p: pipeline.EstimatorParams
@@ -87,26 +87,23 @@ def _required(log: flightlog.Log, variant: str) -> str:
 
 
 def load_scenario(log: flightlog.Log, overrides: list[str], estimator: str | None,
-                  scenario: Path | None = None) -> tuple[config.Scenario, str]:
-    """The scenario behind the estimator's parameters: `scenario` if given, else
+                  scenario_path: Path | None = None) -> tuple[scenario.Spec, str]:
+    """The scenario behind the estimator's parameters: `scenario_path` if given, else
     the recording's embedded one, else the default; `estimator` and `overrides` on top."""
     emb = log.metadata.get("scenario", {}).get("toml")
-    if estimator is None and emb is None and scenario is None:
+    if estimator is None and emb is None and scenario_path is None:
         estimator = DEFAULT_VARIANT
     sets = list(overrides) + ([f"estimator.variant={json.dumps(estimator)}"] if estimator else [])
-    if scenario is not None:
-        sc, _ = config.load(scenario, sets)
-        return sc, str(scenario)
+    if scenario_path is not None:
+        return scenario.load(scenario_path, sets).spec, str(scenario_path)
     if emb is not None:
         try:
             raw = tomllib.loads(emb)
         except tomllib.TOMLDecodeError as e:
             raise LogError(f"{log.path}: metadata 'scenario': not TOML ({e})") from None
         src = f"{log.path} (embedded scenario)"
-        sc, _ = config.load_raw(raw, src, sets)
-        return sc, src
-    sc, _ = config.load(DEFAULT_SCENARIO, sets)
-    return sc, str(DEFAULT_SCENARIO.relative_to(config.SCENARIO_DIR.parent))
+        return scenario.load_tree(raw, src, sets).spec, src
+    return scenario.load(DEFAULT_SCENARIO, sets).spec, str(DEFAULT_SCENARIO.relative_to(scenario.SCENARIO_DIR.parent))
 
 
 @functools.lru_cache(maxsize=1)
@@ -155,9 +152,9 @@ def image_flow(log: flightlog.Log, fp: est_flow.FlowParams) -> tuple[np.ndarray,
 
 
 def prepare(log: flightlog.Log, overrides: list[str] = (), estimator: str | None = None,
-            scenario: Path | None = None, flow_source: str = "auto") -> Prepared:
+            scenario_path: Path | None = None, flow_source: str = "auto") -> Prepared:
     """The estimator's parameters and its merged, multi-rate measurement stream."""
-    sc, src = load_scenario(log, overrides, estimator, scenario)
+    sc, src = load_scenario(log, overrides, estimator, scenario_path)
     have = _required(log, sc.estimator.variant)
     if flow_source == "auto":
         flow_source = have
@@ -170,7 +167,7 @@ def prepare(log: flightlog.Log, overrides: list[str] = (), estimator: str | None
     notes: list[str] = []
     emb = log.metadata.get("scenario", {}).get("toml")
     if flow_source == "flow" and emb is not None:
-        rec_sc, _ = config.load_raw(tomllib.loads(emb), f"{log.path} (embedded scenario)")
+        rec_sc = scenario.load_tree(tomllib.loads(emb), f"{log.path} (embedded scenario)").spec
         if (params.lb_mode(rec_sc), rec_sc.flow.model_dump()) != (params.lb_mode(sc), sc.flow.model_dump()):
             raise LogError(f"{log.path}: estimator {sc.estimator.variant!r} with these settings changes the flow "
                            "sensor (flow.* or the Liang-Barsky ablation), which /flow already holds: replay it with "
@@ -389,14 +386,14 @@ def logs_in(paths: list[Path]) -> list[Path]:
     return out
 
 
-def replay_log(path: Path, overrides: list[str] = (), estimator: str | None = None, scenario: Path | None = None,
+def replay_log(path: Path, overrides: list[str] = (), estimator: str | None = None, scenario_path: Path | None = None,
                flow_source: str = "auto", from_s: float | None = None, csv_path: Path | None = None,
                out_path: Path | None = None) -> dict[str, Any]:
     """One log, read, replayed, scored and written (CSV and MCAP where asked):
     `harness replay`'s row for it (the keys its --json lists).  LogError or
-    config.ScenarioError when it cannot be replayed; nothing is written then."""
+    scenario.ScenarioError when it cannot be replayed; nothing is written then."""
     log = flightlog.read(path, READ_TOPICS)
-    rp = prepare(log, overrides, estimator, scenario, flow_source)
+    rp = prepare(log, overrides, estimator, scenario_path, flow_source)
     est = run(rp)
     res = {"log": str(path), "estimator": rp.scenario.estimator.variant, "scenario": rp.scenario_source,
            "flow": rp.flow_source, "steps": len(rp.t_ns), "messages": rp.counts, "skipped": log.skipped,

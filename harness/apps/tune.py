@@ -39,14 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from harness.scenario import config
+from harness import scenario
+from harness.scenario import schema, wording
 from harness.experiment import rundir, runner
+from harness.errors import TuneError
 
 GRAVITY = 9.81
-
-
-class TuneError(Exception):
-    """A tune that cannot give trusted gains (one line, for the CLI: exit 2)."""
 
 
 @dataclasses.dataclass
@@ -74,10 +72,11 @@ class Record:
 
 # ---------------------------------------------------------------- flights
 
-def id_scenario(sc: config.Scenario, raw: dict, source: str) -> tuple[config.Scenario, dict]:
+def id_scenario(scn: scenario.Scenario) -> scenario.Scenario:
     """The identification flights: the scenario's (tune.cases) conditions,
     tune.rollouts each, the quiet window then the excitation, every rollout
     traced at the camera rate."""
+    sc, raw, source = scn.spec, scn.tree, scn.source
     t = sc.tune
     quiet0 = sc.flight.hold_start_s
     ex0 = quiet0 + t.quiet_s
@@ -87,7 +86,7 @@ def id_scenario(sc: config.Scenario, raw: dict, source: str) -> tuple[config.Sce
     r.setdefault("flight", {})["excitation"] = {**t.excitation.model_dump(), "start_s": ex0}
     cam = sc.camera.rate_hz
     r.setdefault("output", {})["trace_rollouts"] = list(range(t.rollouts))
-    camera = any(_camera(c) for _, c in config.conditions(sc, raw, source))
+    camera = any(_camera(c.spec) for c in scn.conditions)
     r["output"]["trace_hz"] = max(cam, sc.control.position_hz) if camera else sc.control.position_hz
     if t.cases:
         names = [c.name for c in sc.design.cases]
@@ -97,20 +96,20 @@ def id_scenario(sc: config.Scenario, raw: dict, source: str) -> tuple[config.Sce
         r["design"] = dict(r.get("design", {}))
         r["design"]["cases"] = [c for c in r["design"].get("cases", []) if c.get("name") in t.cases]
     try:
-        return config.Scenario.model_validate(r), r
+        return scenario.Scenario(source=source, tree=r, spec=scenario.Spec.model_validate(r))
     except Exception as e:  # a tune section that makes an invalid flight (e.g. too long)
         from pydantic import ValidationError
         if isinstance(e, ValidationError):
-            raise TuneError(config._one_line(f"{source} (identification flights)", e)) from None
+            raise TuneError(wording._one_line(f"{source} (identification flights)", e)) from None
         raise
 
 
-def _camera(sc: config.Scenario) -> bool:
+def _camera(sc: scenario.Spec) -> bool:
     from estimators.variants import VARIANTS
     return VARIANTS[sc.estimator.variant].horizontal != "oracle"
 
 
-def records(res: runner.RunResult, conds: list[tuple[dict, config.Scenario]]) -> tuple[list[Record], list[dict]]:
+def records(res: rundir.Run, conds: list[scenario.Condition]) -> tuple[list[Record], list[dict]]:
     """Identification records of the rollouts that flew to the end, and the
     failed ones (classified: condition, rollout, cause, time)."""
     out, failed = [], []
@@ -126,7 +125,7 @@ def records(res: runner.RunResult, conds: list[tuple[dict, config.Scenario]]) ->
     return out, failed
 
 
-def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: config.Scenario) -> Record:
+def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: scenario.Spec) -> Record:
     trace_hz = sc.output.trace_hz
     pos_hz = sc.control.position_hz
     dec = trace_hz // pos_hz
@@ -222,7 +221,7 @@ def _persistence_nrmse(ys: list[np.ndarray], n: int) -> float:
     return float(np.linalg.norm(np.concatenate(err)) / np.linalg.norm(np.concatenate(dev)))
 
 
-def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> dict[str, Any]:
+def identify(recs: list[Record], sc: scenario.Spec, holdout: int, conds) -> dict[str, Any]:
     """Per condition: the attitude, vertical and horizontal fits (tuning.sysid),
     fitted on all but the last `holdout` surviving rollouts.  The vertical and
     horizontal fits use the two-stage method (the input projected on the
@@ -309,7 +308,7 @@ def identify(recs: list[Record], sc: config.Scenario, holdout: int, conds) -> di
     return out
 
 
-def design_plants(fits: dict[str, Any], sc: config.Scenario) -> dict[str, list]:
+def design_plants(fits: dict[str, Any], sc: scenario.Spec) -> dict[str, list]:
     """The velocity plants the cascades are designed on, one per condition:
     command (m/s^2) -> estimated velocity (m/s), with the controller's
     half-sample hold delay added (a continuous design of a sampled loop)."""
@@ -333,7 +332,7 @@ LOOP_KEYS = {"altitude": "altitude_loop", "horizontal": "horizontal_loop"}
 GRID_SPARES = ((1e-3, 200), (4e-3, 400), (1.6e-2, 800))
 
 
-def design(plants: dict[str, list], sc: config.Scenario) -> dict[str, Any]:
+def design(plants: dict[str, list], sc: scenario.Spec) -> dict[str, Any]:
     from tuning import pid
     d = sc.tune.design
     out = {}
@@ -460,7 +459,7 @@ def _curves(plants, start: dict, tuned: dict, w: np.ndarray) -> dict:
 
 # ---------------------------------------------------------------- noise fit
 
-def fit_noises(recs: list[Record], sc: config.Scenario) -> dict[str, Any]:
+def fit_noises(recs: list[Record], sc: scenario.Spec) -> dict[str, Any]:
     """ALS on the quiet window: the sonar altitude filter (accel_psd, r_m) and
     the flow filter (q_px, r_px).  Records are cut at dropouts and spikes."""
     from tuning import als
@@ -500,7 +499,7 @@ def usable(fit: dict, start: dict) -> str | None:
     return None
 
 
-def gains_tree(sc: config.Scenario, designs: dict, noises: dict) -> dict:
+def gains_tree(sc: scenario.Spec, designs: dict, noises: dict) -> dict:
     """The scenario's gains with the designed loops and fitted noises in, label 'tuned'."""
     g = sc.gains.model_dump(mode="json")
     g["label"] = "tuned"
@@ -526,7 +525,7 @@ def gains_toml(tree: dict, header: list[str]) -> str:
     return "\n".join("# " + ln if ln else "#" for ln in header) + "\n\n" + body
 
 
-def header_lines(sc: config.Scenario, source: str, info: dict) -> list[str]:
+def header_lines(sc: scenario.Spec, source: str, info: dict) -> list[str]:
     """The gains file's header: what it was fitted on, the models, margins, solver."""
     lines = [f"Written by `harness tune {source}` at commit {info['commit']} on {info['date']}.",
              f"Scenario {sc.name!r}: {info['n_records']} identification rollouts flew to the end, "
@@ -576,7 +575,7 @@ def _dotted(tree: dict, prefix: str = "") -> dict:
     return out
 
 
-def compare_raw(source: str, sc: config.Scenario, raw: dict, gains: dict, where: Path) -> dict:
+def compare_raw(source: str, sc: scenario.Spec, raw: dict, gains: dict, where: Path) -> dict:
     """A scenario flying the default and the tuned gains on the same rollouts:
     every design case (or the plain condition) twice, as cases differing only
     in gains.* (one noise group: common random numbers)."""
@@ -589,26 +588,27 @@ def compare_raw(source: str, sc: config.Scenario, raw: dict, gains: dict, where:
         cases.append({"name": f"{c['name']}/{base['label']}", "set": {**c["set"], "gains.label": base["label"]}})
         cases.append({"name": f"{c['name']}/tuned", "set": {**c["set"], **changed}})
     import os
-    src = Path(source) if Path(source).exists() else config.SCENARIO_DIR / source
+    src = Path(source) if Path(source).exists() else scenario.SCENARIO_DIR / source
     inc = os.path.relpath(src.resolve(), where.resolve().parent)   # relative: the tree can move
     return {"include": [inc], "name": f"{sc.name}_tuned_vs_{base['label']}",
             "description": f"{sc.name}: the {base['label']} gains against harness tune's, paired (same rollouts)",
             "design": {**{k: v for k, v in raw.get("design", {}).items() if k != "cases"}, "cases": cases}}
 
 
-def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path,
+def run(scn: scenario.Scenario, out_gains: Path, work: Path,
         progress=print, compare_path: Path | None = None) -> dict[str, Any]:
     """The whole tune (flights, fits, design, noise fit) into out_gains and
     work/ (tune.json; the comparison scenario at compare_path, default
     work/compare.toml).  Returns the info written to tune.json."""
     compare_path = compare_path or work / "compare.toml"
     t0 = time.perf_counter()
-    isc, iraw = id_scenario(sc, raw, source)
-    conds = config.conditions(isc, iraw, source)
+    sc, raw, source = scn.spec, scn.tree, scn.source
+    ids = id_scenario(scn)
+    isc, conds = ids.spec, ids.conditions
     progress(f"tune: flying {len(conds)} condition(s) x {isc.rollouts} identification rollouts x "
              f"{isc.sim.duration_s:g} s (quiet {sc.tune.quiet_s:g} s, then {isc.flight.excitation.signal} "
              f"{isc.flight.excitation.duration_s:g} s)")
-    res = runner.run(isc, iraw, source)
+    res = runner.run(ids)
     t1 = time.perf_counter()
     recs, failed = records(res, conds)
     if not recs:
@@ -640,7 +640,7 @@ def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path
     text = gains_toml(tree, header_lines(sc, source, info))
     # tune validates its own output: the scenario with this gains table must load
     try:
-        config.Scenario.model_validate({**raw, "gains": tree})
+        scenario.Spec.model_validate({**raw, "gains": tree})
     except Exception as e:
         raise RuntimeError(f"harness tune wrote gains that fail the schema (a bug): {e}") from e
     work.mkdir(parents=True, exist_ok=True)
@@ -655,7 +655,7 @@ def run(sc: config.Scenario, raw: dict, source: str, out_gains: Path, work: Path
     info["compare_scenario"] = str(compare_path)
     out_gains.parent.mkdir(parents=True, exist_ok=True)
     rundir.write_text(out_gains, text)
-    config.load(compare_path)              # and the comparison that includes it
+    scenario.load(compare_path)              # and the comparison that includes it
     _check_loads(out_gains)
     info["timing_s"]["total"] = time.perf_counter() - t0
     rundir.write_json(work / rundir.TUNE_FILE, _jsonable(info))
@@ -667,7 +667,7 @@ def _check_loads(path: Path) -> None:
     import tomllib
     with open(path, "rb") as f:
         tree = tomllib.load(f)
-    config.Gains.model_validate(tree["gains"])
+    schema.Gains.model_validate(tree["gains"])
 
 
 def _jsonable(x):

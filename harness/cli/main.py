@@ -1,4 +1,4 @@
-"""``harness``: the command line.  It parses arguments and calls the library."""
+"""``harness``: the command line.  It parses arguments, calls the Python API (harness/api.py) and\nprints what reports/summary.py makes of the results."""
 from __future__ import annotations
 
 import argparse
@@ -6,7 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from harness.scenario import config
+from harness import scenario
+from harness.errors import HarnessError, ScenarioError
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -90,22 +91,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_run(a) -> int:
-    from harness.experiment import runner
-    from reports import stats, summary
-    sc, raw = config.load(a.scenario, a.set)
-    result = runner.run(sc, raw, a.scenario, engine=a.engine)
-    rs = stats.run_stats(result.rows, result.conditions)
+    from harness import api
+    from reports import summary
+    scn = api.load(a.scenario, a.set)
+    run = api.run(scn, engine=a.engine)
     if a.json:
-        json.dump(summary.json_view(rs, sc.name), sys.stdout, default=float)
+        json.dump(summary.json_view(run.summary, scn.name), sys.stdout, default=float)
         sys.stdout.write("\n")
     else:
-        print(f"{sc.name}: {rs.overall['n']} rollouts x {sc.sim.duration_s:g} s "
-              f"(hold from {sc.flight.hold_start_s:g} s), estimator {sc.estimator.variant}")
-        print(summary.text_table(rs))
-        if rs.overall["n_failed"]:
-            print(f"failures: {summary.failure_text(rs.overall)}, excluded from the values")
-        for line in summary.all_factor_lines(rs):
-            print(line)
+        print(summary.run_text(run.summary, scn.spec))
     return 0
 
 
@@ -114,165 +108,109 @@ def _record_set(a) -> list[str]:
     if getattr(a, "record", None) is None:
         return list(a.set)
     if a.record < 0:
-        raise config.ScenarioError(f"--record: must be >= 0 (got {a.record})")
+        raise ScenarioError(f"--record: must be >= 0 (got {a.record})")
     return list(a.set) + [f"output.record_rollouts={list(range(a.record))}"]
 
 
-def cmd_sweep(a) -> int:
-    from harness.experiment import sweep
-    from harness.apps import outputs
-    from reports import summary
-    sc, raw = config.load(a.scenario, _record_set(a))
+def _check_batch(a) -> None:
     if a.batch_rollouts is not None and a.batch_rollouts < 1:
-        raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
-    backend = sweep.local_backend
-    if a.ray:
-        from harness.experiment import ray_backend
-        backend = ray_backend.backend(a.ray)
-    res, written, rs = outputs.sweep_and_report(sc, raw, a.scenario, a.out, batch_rollouts=a.batch_rollouts,
-                                                backend=backend, engine=a.engine)
-    print(summary.text_table(rs))
-    for line in summary.all_factor_lines(rs):
-        print(line)
-    print(f"batches: {len(res.computed)} flown, {len(res.reused)} reused")
-    print(f"results: {res.out / 'results'}")
-    if sc.output.record_rollouts:
-        logs = sorted((res.out / "mcap").glob("*.mcap"))
-        print(f"flight logs: {res.out / 'mcap'} ({len(logs)} MCAP files; `harness replay` reads them)")
-    if res.out / "report.html" in written:      # only what was written (no plotly: no report)
-        print(f"report:  {res.out / 'report.html'}")
+        raise ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
+
+
+def cmd_sweep(a) -> int:
+    from harness import api
+    from reports import summary
+    scn = api.load(a.scenario, _record_set(a))
+    _check_batch(a)
+    run = api.sweep(scn, a.out, batch_rollouts=a.batch_rollouts, engine=a.engine, ray=a.ray, display=True)
+    print(summary.sweep_text(run, run.summary, run.written, recorded=bool(scn.spec.output.record_rollouts)))
     return 0
 
 
 def cmd_validate(a) -> int:
-    sc, raw = config.load(a.scenario, a.set)
-    conds = config.conditions(sc, raw, a.scenario)
-    print(f"{a.scenario}: ok ({len(conds)} condition(s) x {sc.rollouts} rollouts)")
+    scn = scenario.load(a.scenario, a.set)
+    print(f"{a.scenario}: ok ({len(scn.conditions)} condition(s) x {scn.rollouts} rollouts)")
     return 0
 
 
 def cmd_list(a) -> int:
-    for p in sorted(config.SCENARIO_DIR.glob("*.toml")):
+    for p in sorted(scenario.SCENARIO_DIR.glob("*.toml")):
         try:
-            sc, _ = config.load(p)
-            print(f"{p.stem:<16} {sc.description}")
-        except config.ScenarioError as e:
+            print(f"{p.stem:<16} {scenario.load(p).description}")
+        except ScenarioError as e:
             print(f"{p.stem:<16} (invalid: {e})")
     return 0
 
 
 def cmd_report(a) -> int:
-    from harness.experiment import rundir
-    from reports import html
+    from harness import api
     if a.out is None and len(a.run_dirs) > 1:
-        raise config.ScenarioError("report: --out is needed for more than one RUN_DIR")
-    runs = [rundir.read_run(d) for d in a.run_dirs]
-    out = a.out or a.run_dirs[0] / "report.html"
-    html.write(runs, out)
+        raise ScenarioError("report: --out is needed for more than one RUN_DIR")
+    out = api.report([api.read(d) for d in a.run_dirs], a.out or a.run_dirs[0] / "report.html")
     print(f"report: {out}")
     return 0
 
 
 def cmd_rundir(a) -> int:
     from harness.experiment import runner, sweep
-    sc, raw = config.load(a.scenario, _record_set(a))
-    if a.batch_rollouts is not None and a.batch_rollouts < 1:
-        raise config.ScenarioError(f"--batch-rollouts: must be >= 1 (got {a.batch_rollouts})")
+    scn = scenario.load(a.scenario, _record_set(a))
+    _check_batch(a)
     # What `sweep` with these options refuses, this refuses too (before naming a directory).
-    runner.check_engine(config.conditions(sc, raw, a.scenario), a.engine)
-    print(a.out or sweep.default_dir(sc, sweep.run_key(sc, a.engine)))
+    runner.check_engine(scn.conditions, a.engine)
+    print(a.out or sweep.default_dir(scn.spec, sweep.run_key(scn.spec, a.engine)))
     return 0
 
 
 def cmd_regress(a) -> int:
     from harness.apps import gate
     if a.update and a.reason is None:
-        raise config.ScenarioError("regress --update: --reason is required (make regress-update MSG=\"why\")")
+        raise ScenarioError("regress --update: --reason is required (make regress-update MSG=\"why\")")
     return gate.gate(a.scenario or gate.SCENARIO, a.set, a.baseline or gate.BASELINE, a.out,
-                        a.reason if a.update else None, a.all)
+                     a.reason if a.update else None, a.all)
 
 
 def cmd_tune(a) -> int:
-    from harness.experiment import rundir
-    from harness.apps import tune
-    from harness.apps import outputs
-    sets = list(a.set)
-    if a.loops is not None:
-        loops = [x.strip() for x in a.loops.split(",") if x.strip()]
-        bad = [x for x in loops if x not in tune.LOOP_KEYS]
-        if bad or not loops:
-            raise config.ScenarioError(f"--loops: {bad[0] if bad else a.loops!r} is not a loop "
-                                       f"(allowed: {', '.join(tune.LOOP_KEYS)}, comma-separated)")
-        sets.append("tune.loops=[" + ", ".join(f'"{x}"' for x in loops) + "]")
-    sc, raw = config.load(a.scenario, sets)
-    work = a.work or Path("runs") / f"{sc.name}-tune"
-    out = a.out or work / "tuned.toml"
-    try:
-        info = tune.run(sc, raw, a.scenario, out, work, progress=lambda m: print(m, file=sys.stderr),
-                        compare_path=a.compare_scenario)
-    except tune.TuneError as e:
-        print(f"harness: error: {e} (no gains file written)", file=sys.stderr)
-        return 2
-    tm = info["timing_s"]
-    for loop, d in info["designs"].items():
-        worst = max(m["ms"] for m in d["margins_tuned"])
-        print(f"{loop}: " + ", ".join(f"{k} {d['start'][k]:.3g} -> {d['tuned'][k]:.3g}" for k in d["tuned"])
-              + f"; max Ms over {len(d['plants'])} plants {worst:.3f} ({d['status']}, {d['iterations']} iterations)")
-    for k, v in info["noises"].items():
-        print(f"{k}: " + (", ".join(f"{n} {x:.4g}" for n, x in v["values"].items()) if "values" in v
-                          else f"not fitted ({v['error']})")
-              + (f"; not written ({v['not_written']})" if v.get("not_written") and "values" in v else ""))
-    print(f"time: flights {tm['flights']:.1f} s, identification {tm['identification']:.1f} s, design {tm['design']:.1f} s, "
-          f"noise fit {tm['noise_fit']:.1f} s, total {tm['total']:.1f} s")
-    print(f"gains:   {out}")
-    print(f"details: {work / rundir.TUNE_FILE}")
-    cmp_path = Path(info["compare_scenario"])
-    print(f"compare: {cmp_path}")
+    import time
+    from harness import api
+    from reports import summary
+    loops = None if a.loops is None else [x.strip() for x in a.loops.split(",") if x.strip()]
+    res = api.tune(a.scenario, sets=a.set, out=a.out, work=a.work, loops=loops, compare_scenario=a.compare_scenario,
+                   progress=lambda m: print(m, file=sys.stderr))
+    print(summary.tune_text(res))
     if not a.compare:
         return 0
-    import time
-    from reports import summary
     t0 = time.perf_counter()
-    res, written, rs = outputs.fly_comparison(cmp_path, a.compare_set, work / rundir.TUNE_FILE)
-    print(summary.text_table(rs))
-    for line in summary.all_factor_lines(rs):
+    run = api.tune_compare(res, a.compare_set)
+    print(summary.text_table(run.summary))
+    for line in summary.all_factor_lines(run.summary):
         print(line)
-    print(f"comparison: {time.perf_counter() - t0:.1f} s; results: {res.out / 'results'}")
-    if res.out / "report.html" in written:
-        print(f"report:  {res.out / 'report.html'}")
+    print(f"comparison: {time.perf_counter() - t0:.1f} s; results: {run.path / 'results'}")
+    if run.path / "report.html" in (run.written or []):
+        print(f"report:  {run.path / 'report.html'}")
     return 0
 
 
 def cmd_replay(a) -> int:
-    from harness.experiment import flightlog
-    from harness.apps import replay
+    from harness import api
     from reports import summary
-    logs = replay.logs_in(a.logs)
-    many = len(logs) > 1
-    for dest in (a.out, a.csv):
-        if dest is not None and many:
-            dest.mkdir(parents=True, exist_ok=True)
-    results, failed = [], 0
-    for path in logs:
-        try:
-            results.append(replay.replay_log(
-                path, a.set, a.estimator, a.scenario, a.flow, a.from_s,
-                csv_path=None if a.csv is None else (a.csv / f"{path.stem}.csv" if many else a.csv),
-                out_path=None if a.out is None else (a.out / f"{path.stem}.replay.mcap" if many else a.out)))
-        except (flightlog.LogError, config.ScenarioError) as e:
-            failed += 1
-            results.append({"log": str(path), "estimator": a.estimator, "error": str(e)})
-            print(f"harness: error: {e}", file=sys.stderr)
+    results = api.replay(a.logs, estimator=a.estimator, sets=a.set, scenario=a.scenario, flow=a.flow,
+                         from_s=a.from_s, csv=a.csv, out=a.out, strict=False)
+    rows = [r.scores if r.error is None else {"log": r.log, "estimator": a.estimator, "error": r.error}
+            for r in results]
+    for r in results:
+        if r.error is not None:
+            print(f"harness: error: {r.error}", file=sys.stderr)
     if a.json:
-        json.dump({"logs": results}, sys.stdout, default=float)
+        json.dump({"logs": rows}, sys.stdout, default=float)
         sys.stdout.write("\n")
     else:
-        print(summary.replay_text(results))
-    return 2 if failed else 0
+        print(summary.replay_text(rows))
+    return 2 if any(r.error is not None for r in results) else 0
 
 
 def cmd_reference(a) -> int:
-    text = config.reference_markdown() + "\n"
+    from harness.scenario import reference
+    text = reference.reference_markdown() + "\n"
     if a.out:
         a.out.write_text(text)
     else:
@@ -280,30 +218,20 @@ def cmd_reference(a) -> int:
     return 0
 
 
+COMMANDS = {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
+            "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
+            "regress": cmd_regress, "tune": cmd_tune, "replay": cmd_replay}
+
+
 def main(argv: list[str] | None = None) -> int:
     a = _parser().parse_args(argv)
     try:
-        return {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
-                "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
-                "regress": cmd_regress, "tune": cmd_tune, "replay": cmd_replay}[a.cmd](a)
-    except config.ScenarioError as e:
-        print(f"harness: error: {e}", file=sys.stderr)
-        return 2
+        return COMMANDS[a.cmd](a)
+    except HarnessError as e:           # every error a user can cause: one line, its exit code
+        print(f"harness: error: {e.line()}", file=sys.stderr)
+        return e.exit_code
     except OSError as e:  # an unwritable or full output folder outside a sweep's own handling
         print(f"harness: error: {getattr(e, 'filename', '') or ''}: {e.strerror or e}", file=sys.stderr)
-        return 2
-    except Exception as e:  # a texture file that exists but is not an image
-        from harness.experiment.flightlog import LogError
-        from harness.experiment.rundir import RunDirError
-        from harness.world.textures import TextureError
-        from harness.apps.gate import BaselineError
-        from harness.apps.outputs import ReportError
-        if isinstance(e, (RunDirError, BaselineError, ReportError, LogError)):
-            print(f"harness: error: {e}", file=sys.stderr)
-            return 2
-        if not isinstance(e, TextureError):
-            raise
-        print(f"harness: error: floor.texture: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("harness: interrupted", file=sys.stderr)

@@ -19,12 +19,12 @@ from estimators import pipeline as est_pipeline
 from estimators.variants import VARIANTS
 from harness.world import camera, control, metrics, sensors, textures, vehicle, wind
 from harness.engine import sim
-from harness.scenario.config import Scenario
+from harness.scenario import Spec
 
 GRAVITY = sim.GRAVITY_MPS2
 
 
-def static_of(sc: Scenario) -> sim.Static:
+def static_of(sc: Spec) -> sim.Static:
     hz = sc.sim.physics_hz
     return sim.Static(
         physics_hz=hz, n_steps=int(round(sc.sim.duration_s * hz)),
@@ -40,30 +40,30 @@ def rest_height_m(geo: vehicle.Geometry, mass_kg: float) -> float:
     return sim.rest_height_m(float(geo.gear_pos_b[0, 2]), mass_kg)
 
 
-def image_shape(sc: Scenario) -> tuple[int, int]:
+def image_shape(sc: Spec) -> tuple[int, int]:
     """(H, W) of the binned image."""
     c = sc.camera
     return c.sensor_height_px // c.binning, c.sensor_width_px // c.binning
 
 
-def focal_px(sc: Scenario) -> float:
+def focal_px(sc: Spec) -> float:
     c = sc.camera
     return c.focal_mm / (c.pixel_um * 1e-3 * c.binning)
 
 
-def shape_key(sc: Scenario) -> tuple:
+def shape_key(sc: Spec) -> tuple:
     """Conditions with equal keys share a compiled batch (and one Params treedef)."""
     f = sc.flow
     return (static_of(sc), len(sc.world.boxes), len(sc.disturbance.pulses), len(sc.camera.people),
             (f.method, f.region_px, f.iters, f.levels, f.search_px))
 
 
-def lb_mode(sc: Scenario) -> str:
+def lb_mode(sc: Spec) -> str:
     """The flow sensor's Liang-Barsky mode: the scenario's, or off for the ablation."""
     return sc.flow.lb_mode if VARIANTS[sc.estimator.variant].lb_filter else "off"
 
 
-def texture_key(sc: Scenario) -> tuple:
+def texture_key(sc: Spec) -> tuple:
     fl = sc.floor
     return (fl.texture, fl.tile_m, fl.contrast, fl.checker_m, fl.feature_m, fl.texture_seed)
 
@@ -96,7 +96,7 @@ def _atlas_cached(k: tuple) -> np.ndarray:
     return a
 
 
-def texture_bank(scs: list[Scenario]) -> tuple[jnp.ndarray, list[int]]:
+def texture_bank(scs: list[Spec]) -> tuple[jnp.ndarray, list[int]]:
     """The flat atlas bank of the distinct floor textures, and each scenario's index."""
     keys: dict[tuple, int] = {}
     ids = []
@@ -140,7 +140,7 @@ def flow_nav_camera(f_px: float, width: int, height: int, cam_pos_b_m, frame_dt_
             "frame_dt_s": f32(frame_dt_s)}
 
 
-def condition_params(sc: Scenario, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Params:
+def condition_params(sc: Spec, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Params:
     """Numpy leaves of :class:`sim.Params` for one condition (no key, no batch axis)."""
     st = static_of(sc)
     dt = st.dt_s
@@ -262,7 +262,7 @@ def noise_groups(conditions: list[dict]) -> list[int]:
     return out
 
 
-def batch_params(slices: list[tuple[int, Scenario, int, int]], rollouts: int, seed: int, geo: vehicle.Geometry,
+def batch_params(slices: list[tuple[int, Spec, int, int]], rollouts: int, seed: int, geo: vehicle.Geometry,
                  tex_ids: list[int] | None = None) -> sim.Params:
     """Stack rollout slices into one Params with a leading batch axis.
 

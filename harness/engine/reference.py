@@ -36,11 +36,11 @@ import numpy as np
 from estimators import flow as est_flow
 from estimators.struct import pytree
 from harness.world import camera, textures, vehicle
-from harness.scenario import config
+from harness import scenario
 from harness.engine import sim
 
 
-class ReferenceError(config.ScenarioError):
+class ReferenceError(scenario.ScenarioError):
     """A scenario the reference engine does not model (one line, exit 2)."""
 
 
@@ -59,7 +59,7 @@ def camera_seed(p: sim.Params) -> int:
     return int(np.asarray(jax.random.key_data(p.keys[sim.STREAMS.index("camera")])).ravel()[-1])
 
 
-def check_supported(sc: config.Scenario) -> None:
+def check_supported(sc: scenario.Spec) -> None:
     where = f"scenario {sc.name}"
     if sc.world.boxes:
         raise ReferenceError(f"{where}: world.boxes: the reference engine flies over a flat floor only")

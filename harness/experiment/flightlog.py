@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from estimators import flow as est_flow
+from harness.errors import LogError
 
 PROFILE = ""                # MCAP header profile: none of the ROS ones (JSON messages)
 LIBRARY = "gnss-denied-hover-harness"
@@ -40,10 +41,6 @@ WORLD, BODY, CAMERA, BODY_EST = "world", "base_link", "camera", "base_link_est"
 # The optical frame of the camera in body FLU: x along image u (body +x), y along image v (body -y), z along the
 # view (body -z): a half turn about body x.  Foxglove's camera frame convention (+x right, +y down, +z forward).
 CAMERA_IN_BODY_QUAT_WXYZ = (0.0, 1.0, 0.0, 0.0)
-
-
-class LogError(Exception):
-    """A flight log that cannot be read or does not meet the contract (one line)."""
 
 
 # ----------------------------------------------------------------- schemas

@@ -24,9 +24,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import tomli_w
 from harness import paths
+from harness.errors import RunDirError
+from harness.experiment import row
 
 if TYPE_CHECKING:      # file formats only: reading a run directory needs no scenario schema (nor textures)
-    from harness.scenario import config
+    from harness import scenario
 
 # The numeric packages whose versions decide a rollout's numbers (in the run key and the platform fingerprint).
 CODE_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "opencv-python-headless", "scikit-image")
@@ -70,7 +72,7 @@ def _drop_none(x):
     return x
 
 
-def resolved_toml(sc: config.Scenario) -> str:
+def resolved_toml(sc: scenario.Spec) -> str:
     return tomli_w.dumps(_drop_none(sc.model_dump(mode="json")))
 
 
@@ -88,7 +90,7 @@ def git_commit(ignore: tuple[str, ...] = ()) -> str:
         return "unknown"
 
 
-def provenance(sc: config.Scenario, started: dt.datetime, ended: dt.datetime, devices: list[str]) -> dict[str, Any]:
+def provenance(sc: scenario.Spec, started: dt.datetime, ended: dt.datetime, devices: list[str]) -> dict[str, Any]:
     versions = {}
     for p in PACKAGES:
         try:
@@ -142,7 +144,7 @@ def write_rows(path: Path, rows: list[dict[str, Any]], meta: dict[str, str] | No
     for r in rows:
         for k in cols:
             v = r.get(k)
-            cols[k].append(json.dumps(v) if isinstance(v, (list, dict)) else v)
+            cols[k].append(row.encode(v))
     table = pa.table(cols)
     if meta:
         table = table.replace_schema_metadata({k.encode(): v.encode() for k, v in meta.items()})
@@ -182,13 +184,71 @@ def write_json(path: Path, obj: Any) -> None:
 
 # ---- the run directory's layout, and reading it back -----------------------
 
-class RunDirError(Exception):
-    """A run directory that cannot be used, read or written (one line, for the CLI)."""
+
+
+MANIFEST = "manifest.json"              # the run key, the batch plan and the condition values
+PROVENANCE = "provenance.json"          # machine, packages, commit, each invocation's timing
+RESOLVED = "scenario.resolved.toml"     # the scenario as flown (includes merged, --set applied)
+SUMMARY = "summary.json"                # the statistics (reports.summary.json_view)
+REPORT_MD = "report.md"
+REPORT_HTML = "report.html"
+REGRESSION = "regression.json"        # the gate's verdict (harness regress)
+
+
+def results_dir(out: Path) -> Path:
+    return Path(out) / "results"
+
+
+def read_manifest(out: Path) -> dict[str, Any] | None:
+    """The manifest of a run directory, None when it has none; RunDirError when damaged."""
+    f = Path(out) / MANIFEST
+    if not f.exists():
+        return None
+    try:
+        return json.loads(f.read_text())
+    except json.JSONDecodeError as e:
+        raise RunDirError(f"{f}: damaged manifest ({e.msg}); remove the run directory or pass another --out") from None
+    except OSError as e:
+        raise RunDirError(f"{f}: cannot be read: {e.strerror or e}") from None
+
+
+def start(out: Path, manifest: dict[str, Any], resolved_toml_text: str) -> None:
+    """A new run directory: its results folder, the resolved scenario and the manifest."""
+    try:
+        results_dir(out).mkdir(parents=True, exist_ok=True)
+        write_text(Path(out) / RESOLVED, resolved_toml_text)
+        write_json(Path(out) / MANIFEST, manifest)
+    except OSError as e:
+        raise RunDirError(f"{out}: cannot write: {e.strerror or e}") from None
+
+
+def read_provenance(out: Path) -> dict[str, Any] | None:
+    """provenance.json, None when missing or unreadable (a sweep then starts its invocation list anew)."""
+    try:
+        return json.loads((Path(out) / PROVENANCE).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_provenance(out: Path, prov: dict[str, Any]) -> None:
+    write_json(Path(out) / PROVENANCE, prov)
+
+
+def rows_and_platform(path: Path) -> tuple[list[dict[str, Any]], str]:
+    """Every finished batch's rows of a run directory (finished or not), and
+    its platform in words from provenance.json ("?" when it has none)."""
+    rows: list[dict[str, Any]] = []
+    for f in sorted(results_dir(path).glob("batch-*.parquet")):
+        rows += read_rows(f)
+    prov = read_provenance(path)
+    words = "?" if prov is None else (f"{','.join(prov.get('devices', []))} jax={prov.get('packages', {}).get('jax')} "
+                                      f"commit={prov.get('git_commit', '?')[:12]}")
+    return rows, words
 
 
 def batch_path(out: Path, i: int) -> Path:
     """Batch i's rows (its commit marker)."""
-    return Path(out) / "results" / f"batch-{i:05d}.parquet"
+    return results_dir(out) / f"batch-{i:05d}.parquet"
 
 
 def trace_path(out: Path, i: int) -> Path:
@@ -221,7 +281,7 @@ def read_batches(out: Path, indices) -> tuple[list[dict[str, Any]], dict[tuple[i
 @dataclasses.dataclass
 class Run:
     """A finished run directory, read back."""
-    path: Path
+    path: Path | None                          # the run directory (None: flown in memory, harness.run)
     name: str                                   # the scenario's name
     description: str
     key: str | None                             # the run key (manifest.json)
@@ -230,6 +290,15 @@ class Run:
     traces: dict[tuple[int, int], dict[str, np.ndarray]]
     provenance: dict[str, Any]
     tune: dict[str, Any] | None = None          # TUNE_FILE, where harness tune --compare flew the run
+    summary: Any = None                         # reports.stats.RunStats, once the apps layer has computed it
+    batches_flown: list[int] | None = None      # a sweep's batches flown by this call (harness.sweep)
+    batches_reused: list[int] | None = None     # ... and found finished
+    written: list[Path] | None = None           # summary and report files this call wrote beside the rows
+
+    @property
+    def table(self):
+        """The rows as a typed ``pyarrow.Table`` (columns: harness/experiment/row.py)."""
+        return row.table(self.rows)
 
 
 # What harness tune leaves (harness/apps/tune.py): its fits, designs and noise fit;
@@ -237,21 +306,29 @@ class Run:
 TUNE_FILE = "tune.json"
 
 
+def attach_tune(out: Path, tune_json: Path) -> dict[str, Any]:
+    """Put harness tune's tune.json beside a comparison's rows (the report's
+    gain-fitting section draws it); returns its contents."""
+    import shutil
+    shutil.copy(tune_json, Path(out) / TUNE_FILE)
+    return json.loads((Path(out) / TUNE_FILE).read_text())
+
+
 def read_run(path: str | Path) -> Run:
     """Read a finished run directory (what `harness sweep` wrote); RunDirError
     when it is not one."""
     path = Path(path)
     try:
-        manifest = json.loads((path / "manifest.json").read_text())
-        scen = tomllib.loads((path / "scenario.resolved.toml").read_text())
-        prov = json.loads((path / "provenance.json").read_text())
+        manifest = json.loads((path / MANIFEST).read_text())
+        scen = tomllib.loads((path / RESOLVED).read_text())
+        prov = json.loads((path / PROVENANCE).read_text())
     except (OSError, ValueError) as e:
         raise RunDirError(f"{path}: not a finished run directory ({type(e).__name__}: {e})") from None
     rows, traces = read_batches(path, [b["index"] for b in manifest["batches"]])
     conds = manifest.get("conditions")
     if conds is None:  # run directories written before the manifest listed them
         try:
-            conds = [c["values"] for c in json.loads((path / "summary.json").read_text())["conditions"]]
+            conds = [c["values"] for c in json.loads((path / SUMMARY).read_text())["conditions"]]
         except (OSError, ValueError, KeyError) as e:
             raise RunDirError(f"{path}: no condition list ({type(e).__name__})") from None
     tune = None

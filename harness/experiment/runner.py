@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -15,10 +14,10 @@ import numpy as np
 
 from harness import paths
 from estimators import flow as est_flow
-from harness.scenario import config
+from harness import scenario
 from harness.world import metrics
 from harness.engine import params, sim
-from harness.experiment import rundir
+from harness.experiment import row, rundir
 
 ENGINES = ("mjx", "reference")   # the vectorised MJX engine; the per-rollout CPU reference (harness/engine/reference.py)
 _ENGINES: dict[sim.Static, sim.Engine] = {}
@@ -69,7 +68,7 @@ class Batch:
 
 @dataclasses.dataclass
 class Plan:
-    conditions: list[tuple[dict, config.Scenario]]   # (condition values, scenario), by condition index
+    conditions: list[scenario.Condition]   # (values, spec), by condition index
     noise: list[int]                                 # noise group of each condition
     batches: list[Batch]
     rollouts: int                                    # per condition
@@ -97,23 +96,22 @@ def default_batch_rollouts() -> int:
     return CPU_BATCH_ROLLOUTS if jax.default_backend() == "cpu" else MAX_BATCH_ROLLOUTS
 
 
-def check_engine(conds: list[tuple[dict, config.Scenario]], engine: str) -> None:
+def check_engine(conds: list[scenario.Condition], engine: str) -> None:
     """ScenarioError (one line) for an unknown engine, or for a condition the
     reference engine does not model: what `run`, `sweep` and `rundir` refuse."""
     if engine not in ENGINES:
-        raise config.ScenarioError(f"--engine: {engine!r} is not one of {', '.join(ENGINES)}")
+        raise scenario.ScenarioError(f"--engine: {engine!r} is not one of {', '.join(ENGINES)}")
     if engine == "reference":
         from harness.engine import reference
         for _, csc in conds:
             reference.check_supported(csc)
 
 
-def plan(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
-         engine: str = "mjx") -> Plan:
+def plan(scn: scenario.Scenario, batch_rollouts: int | None = None, engine: str = "mjx") -> Plan:
     """Group conditions by compiled shape (first-appearance order) and cut each
     group's (condition, rollout) list into batches of at most batch_rollouts
     (on an accelerator, of what fits its memory: :func:`_fit_batches`)."""
-    conds = config.conditions(sc, raw, source)
+    sc, conds = scn.spec, scn.conditions
     check_engine(conds, engine)
     cap = batch_rollouts or default_batch_rollouts()
     keys: dict[tuple, list[int]] = {}
@@ -201,7 +199,7 @@ def _fit_batches(pl: Plan, units: list[list[tuple[int, int]]], sizes: list[int])
             pl.batches = _cut(units, sizes)
 
 
-def _bank_for(scs: list[config.Scenario], camera_on: bool):
+def _bank_for(scs: list[scenario.Spec], camera_on: bool):
     if camera_on:
         return params.texture_bank(scs)
     return jnp.zeros(1, jnp.float32), [0] * len(scs)
@@ -285,7 +283,7 @@ def run_batch(pl: Plan, b: Batch) -> BatchResult:
     state, tr, rec = exe(p, bank, idx, ridx)
     state = jax.block_until_ready(jax.device_get(state))
     t2 = time.perf_counter()
-    rows = _rows(pl, where, _columns(state, p, eng.static))
+    rows = _rows(pl, where, _columns(state, p, eng.static), eng.static.camera)
     traces = {}
     if tr is not None:
         tr = jax.device_get(tr)
@@ -320,16 +318,17 @@ def _batch_inputs(pl: Plan, b: Batch, camera_on: bool):
     return p, bank
 
 
-def _rows(pl: Plan, where: list[tuple[int, int]], cols: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+def _rows(pl: Plan, where: list[tuple[int, int]], cols: dict[str, np.ndarray], camera: bool) -> list[dict[str, Any]]:
+    """The batch's rollout rows (harness/experiment/row.py declares their columns)."""
     conds = pl.conditions
+    row.check_columns([*row.IDENTITY, *cols], camera)
     rows = []
     for i, (ci, r) in enumerate(where):
-        row = {"condition": ci, "noise_group": pl.noise[ci], "rollout": r, "seed": pl.seed,
-               "estimator": conds[ci][1].estimator.variant}
-        row.update({f"cond.{k}": v for k, v in conds[ci][0].items()})
-        row.update({k: (v[i].tolist() if np.ndim(v[i]) else v[i].item() if hasattr(v[i], "item") else v[i])
-                    for k, v in cols.items()})
-        rows.append(row)
+        ident = {"condition": ci, "noise_group": pl.noise[ci], "rollout": r, "seed": pl.seed,
+                 "estimator": conds[ci].spec.estimator.variant}
+        rows.append(row.make(ident, conds[ci].values, {
+            k: (v[i].tolist() if np.ndim(v[i]) else v[i].item() if hasattr(v[i], "item") else v[i])
+            for k, v in cols.items()}))
     return rows
 
 
@@ -355,7 +354,7 @@ def _run_batch_reference(pl: Plan, b: Batch) -> BatchResult:
         finals.append(ref.fly(pi, levels, reference.camera_seed(pi)).state)
     state = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *finals)
     t2 = time.perf_counter()
-    return BatchResult(rows=_rows(pl, where, _columns(state, p, static)), traces={}, compile_s=compile_s, run_s=t2 - t1)
+    return BatchResult(rows=_rows(pl, where, _columns(state, p, static), static.camera), traces={}, compile_s=compile_s, run_s=t2 - t1)
 
 
 def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[str, np.ndarray]:
@@ -439,21 +438,17 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     return cols
 
 
-@dataclasses.dataclass
-class RunResult:
-    rows: list[dict[str, Any]]           # one per rollout, by (condition, rollout)
-    conditions: list[dict[str, Any]]     # condition values, by condition index
-    traces: dict[tuple[int, int], dict[str, np.ndarray]]  # (condition, rollout) -> time series
-
-
-def run(sc: config.Scenario, raw: dict, source: str = "scenario", batch_rollouts: int | None = None,
-        engine: str = "mjx") -> RunResult:
-    """Fly every batch of the scenario's plan in this process."""
-    pl = plan(sc, raw, source, batch_rollouts, engine)
+def run(scn: scenario.Scenario, batch_rollouts: int | None = None, engine: str = "mjx") -> rundir.Run:
+    """Fly every batch of the scenario's plan in this process, in memory (no run directory: ``path`` is None)."""
+    import datetime as dt
+    started = dt.datetime.now(dt.timezone.utc)
+    pl = plan(scn, batch_rollouts, engine)
     rows, traces = [], {}
     for b in pl.batches:
         res = run_batch(pl, b)
         rows += res.rows
         traces.update(res.traces)
     rows.sort(key=lambda r: (r["condition"], r["rollout"]))
-    return RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)
+    prov = rundir.provenance(scn.spec, started, dt.datetime.now(dt.timezone.utc), [str(d) for d in jax.devices()])
+    return rundir.Run(path=None, name=scn.name, description=scn.description, key=None, rows=rows,
+                      conditions=[c.values for c in pl.conditions], traces=traces, provenance=prov)

@@ -24,7 +24,7 @@ from typing import Callable, Iterator
 import jax
 import numpy as np
 
-from harness.scenario import config
+from harness import scenario
 from harness.experiment import rundir, runner
 from harness.experiment.rundir import RunDirError, batch_path, trace_path  # the run directory's format lives in rundir
 from harness import paths
@@ -49,13 +49,13 @@ def code_version() -> str:
     return h.hexdigest()[:16]
 
 
-def run_key(sc: config.Scenario, engine: str = "mjx") -> str:
+def run_key(sc: scenario.Spec, engine: str = "mjx") -> str:
     h = hashlib.sha256(rundir.resolved_toml(sc).encode() + b"\0" + code_version().encode()
                        + (b"" if engine == "mjx" else b"\0engine=" + engine.encode()))
     return h.hexdigest()[:16]
 
 
-def default_dir(sc: config.Scenario, key: str, base: Path = Path("runs")) -> Path:
+def default_dir(sc: scenario.Spec, key: str, base: Path = Path("runs")) -> Path:
     """Keyed by the run, so running the same sweep again resumes it."""
     return base / f"{sc.name}-{key[:10]}"
 
@@ -141,42 +141,38 @@ def local_backend(pl: runner.Plan, todo: list[runner.Batch]):
 @dataclasses.dataclass
 class SweepResult:
     out: Path
-    result: runner.RunResult
+    run: rundir.Run             # the run as written (rows read back through rundir, the one reader)
     computed: list[int]         # batch indices flown by this invocation
     reused: list[int]           # batch indices found finished
     progress: Progress
 
 
-def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, batch_rollouts: int | None = None,
+def sweep(scn: scenario.Scenario, out: Path | None = None, batch_rollouts: int | None = None,
           backend: BatchRunner = local_backend, display: bool = True, engine: str = "mjx") -> SweepResult:
     """Fly the scenario's batches that `out` lacks, then gather every batch's rows.
     Scenario errors surface before anything is written."""
-    pl = runner.plan(sc, raw, source, batch_rollouts, engine)   # expands and validates every condition first
+    sc = scn.spec
+    pl = runner.plan(scn, batch_rollouts, engine)   # expands and validates every condition first
     key, version = run_key(sc, engine), code_version()
     out = Path(out) if out is not None else default_dir(sc, key)
-    manifest = out / "manifest.json"
     started = dt.datetime.now(dt.timezone.utc)
+    m = rundir.read_manifest(out)
+    if m is not None:
+        if m.get("run_key") != key:
+            raise RunDirError(f"{out}: holds another sweep (run key {m.get('run_key')}, this one {key}); "
+                              "pass another --out")
+        pl.batches = [_batch_from_json(d) for d in m["batches"]]   # the plan it was started with
+        started = dt.datetime.fromisoformat(m["started"])
+    else:
+        rundir.start(out, {"run_key": key, "code_version": version, "scenario": sc.name, "engine": engine,
+                           "batch_rollouts": batch_rollouts or runner.default_batch_rollouts(),
+                           "started": started.isoformat(timespec="seconds"),
+                           "batches": [_batch_to_json(b) for b in pl.batches],
+                           "conditions": [c[0] for c in pl.conditions]}, rundir.resolved_toml(sc))
     try:
-        if manifest.exists():
-            m = json.loads(manifest.read_text())
-            if m.get("run_key") != key:
-                raise RunDirError(f"{out}: holds another sweep (run key {m.get('run_key')}, this one {key}); "
-                                  "pass another --out")
-            pl.batches = [_batch_from_json(d) for d in m["batches"]]   # the plan it was started with
-            started = dt.datetime.fromisoformat(m["started"])
-        else:
-            (out / "results").mkdir(parents=True, exist_ok=True)
-            rundir.write_text(out / "scenario.resolved.toml", rundir.resolved_toml(sc))
-            rundir.write_json(manifest, {"run_key": key, "code_version": version, "scenario": sc.name, "engine": engine,
-                                         "batch_rollouts": batch_rollouts or runner.default_batch_rollouts(),
-                                         "started": started.isoformat(timespec="seconds"),
-                                         "batches": [_batch_to_json(b) for b in pl.batches],
-                                         "conditions": [c[0] for c in pl.conditions]})
-    except json.JSONDecodeError as e:
-        raise RunDirError(f"{manifest}: damaged manifest ({e.msg}); remove the run directory or pass another --out") from None
+        rundir.results_dir(out).mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise RunDirError(f"{out}: cannot write: {e.strerror or e}") from None
-    (out / "results").mkdir(parents=True, exist_ok=True)
     reused, todo = [], []
     for b in pl.batches:
         why = check_batch(out, key, b)
@@ -221,16 +217,18 @@ def sweep(sc: config.Scenario, raw: dict, source: str, out: Path | None = None, 
     finally:
         if disp:
             disp.close()
-    result = gather(out, pl)
+    rows, traces = gather(out, pl)
     ended = dt.datetime.now(dt.timezone.utc)
     try:
-        _write_provenance(out, sc, pl, started, ended, pr, computed, key, version)
+        prov = _write_provenance(out, sc, pl, started, ended, pr, computed, key, version)
     except OSError as e:
         raise RunDirError(f"{out}: cannot write the provenance: {e.strerror or e}; every batch is kept") from None
-    return SweepResult(out=out, result=result, computed=computed, reused=reused, progress=pr)
+    run = rundir.Run(path=out, name=sc.name, description=sc.description, key=key, rows=rows,
+                     conditions=[c.values for c in pl.conditions], traces=traces, provenance=prov)
+    return SweepResult(out=out, run=run, computed=computed, reused=reused, progress=pr)
 
 
-def write_logs(out: Path, pl: runner.Plan, records: dict, sc: config.Scenario, key: str) -> list[Path]:
+def write_logs(out: Path, pl: runner.Plan, records: dict, sc: scenario.Spec, key: str) -> list[Path]:
     """A batch's recorded rollouts as MCAP flight logs, RUN_DIR/mcap/CCC-RRRR.mcap."""
     from harness.experiment import flightlog
     from harness.world import metrics
@@ -265,25 +263,23 @@ def write_logs(out: Path, pl: runner.Plan, records: dict, sc: config.Scenario, k
     return paths
 
 
-def gather(out: Path, pl: runner.Plan) -> runner.RunResult:
-    """Every batch's rows (from their files, through the run directory's one
-    reader, so a resumed run reads what an uninterrupted one does and what
-    the reports read), sorted by (condition, rollout)."""
-    rows, traces = rundir.read_batches(out, [b.index for b in pl.batches])
-    return runner.RunResult(rows=rows, conditions=[c[0] for c in pl.conditions], traces=traces)
+def gather(out: Path, pl: runner.Plan) -> tuple[list[dict], dict]:
+    """Every batch's rows and traces (from their files, through the run
+    directory's one reader, so a resumed run reads what an uninterrupted one
+    does and what the reports read), rows sorted by (condition, rollout)."""
+    return rundir.read_batches(out, [b.index for b in pl.batches])
 
 
 def _write_provenance(out: Path, sc, pl: runner.Plan, started, ended, pr: Progress, computed: list[int],
-                      key: str, version: str) -> None:
+                      key: str, version: str) -> dict:
     import jax
     prov = rundir.provenance(sc, started, ended, [str(d) for d in jax.devices()])
-    try:
-        before = json.loads((out / "provenance.json").read_text()).get("invocations", [])
-    except (OSError, ValueError):
-        before = []
+    prev = rundir.read_provenance(out)
+    before = prev.get("invocations", []) if isinstance(prev, dict) else []
     this = {"ended": ended.isoformat(timespec="seconds"), "batches_flown": computed,
             "flight_s": pr.flight_s, "run_s": pr.run_s, "compile_s": pr.compile_s,
             "flight_s_per_s": pr.flight_s_per_s if computed else None}
     prov.update(run_key=key, code_version=version, n_batches=len(pl.batches),
                 invocations=before + [this])
-    rundir.write_json(out / "provenance.json", prov)
+    rundir.write_provenance(out, prov)
+    return prov

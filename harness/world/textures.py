@@ -28,15 +28,14 @@ import math
 from pathlib import Path
 
 import numpy as np
+from harness.errors import TextureError
 
 TILE_PX = 512
 N_LEVELS = 10  # 512 .. 1 texel
 PHOTOS = ("grass", "gravel", "brick")  # scikit-image's photographs (skimage.data)
-KINDS = ("checker", "noise", "white") + PHOTOS  # the schema (harness.scenario.config) reads them from here
+KINDS = ("checker", "noise", "white") + PHOTOS  # the schema (harness.scenario) reads them from here
 
 
-class TextureError(Exception):
-    """A texture that cannot be made (unreadable file); str(e) is one line."""
 
 
 def _perlin_tileable(n: int, period: int, rng: np.random.Generator) -> np.ndarray:

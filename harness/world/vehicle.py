@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-from pathlib import Path
 
 import jax.numpy as jnp
 import mujoco
