@@ -112,11 +112,7 @@ def _mag_ref(incl_deg: float) -> np.ndarray:
 
 def _altitude_params(kf, offset_m: float) -> altitude.AltitudeParams:
     """The [h, h_dot] filter's parameters from a gains section (sonar or baro)."""
-    f32 = lambda x: np.asarray(x, np.float32)
-    return altitude.AltitudeParams(
-        accel_psd=f32(kf.accel_psd), r_m=f32(kf.r_m), gate_sigma=f32(kf.gate_sigma),
-        reset_count=f32(kf.reset_count), reset_tol_m=f32(kf.reset_tol_m),
-        accel_input=f32(1.0 if kf.accel_input else 0.0), offset_m=f32(offset_m))
+    return kf.params(altitude.AltitudeParams, offset_m=np.asarray(offset_m, np.float32))
 
 
 def _excitation(e) -> control.ExcitationParams:
@@ -164,30 +160,19 @@ def condition_params(sc: Spec, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Pa
                     sc.flight.altitude_setpoint_m, dt)
     tree = sim.Params(
         keys=None,
-        flight=sim.FlightParams(
-            h_set_m=f32(sc.flight.altitude_setpoint_m), takeoff_at_s=f32(sc.flight.takeoff_at_s),
-            climb_rate_mps=f32(sc.flight.climb_rate_mps), hold_start_s=f32(sc.flight.hold_start_s),
+        flight=sc.flight.params(
+            sim.FlightParams, h_set_m=f32(sc.flight.altitude_setpoint_m),
             yaw0_rad=f32(math.radians(sc.flight.initial_yaw_deg)), pos_xy_sp_m=f32([0.0, 0.0]),
             excitation=_excitation(sc.flight.excitation),
             failsafe_mode=np.int32(metrics.FAILSAFE_MODES.index(sc.flight.failsafe.mode)),
             failsafe_loss_s=f32(sc.flight.failsafe.flow_loss_s), land_rate_mps=f32(sc.flight.failsafe.land_rate_mps)),
-        vehicle=vehicle.VehicleParams(
-            mass_kg=f32(mass), inertia_kgm2=f32(inertia), motor_tau_s=f32(tau),
-            thrust_max_n=f32(t_max), thrust_coeff=f32(v.thrust_coeff),
-            body_drag_coeff=f32(v.body_drag_coeff), rotor_drag_coeff=f32(v.rotor_drag_coeff),
-            ground_effect=f32(1.0 if v.ground_effect else 0.0), rotor_radius_m=f32(v.rotor_radius_m)),
+        vehicle=v.params(vehicle.VehicleParams, mass_kg=f32(mass), inertia_kgm2=f32(inertia), motor_tau_s=f32(tau),
+                         thrust_max_n=f32(t_max)),
         wind=wind.WindParams(**{k: f32(x) for k, x in w.items()}),
-        imu=sensors.ImuParams(
-            gyro_noise_density=f32(sc.imu.gyro_noise_density), accel_noise_density=f32(sc.imu.accel_noise_density),
-            gyro_bias_rw=f32(sc.imu.gyro_bias_rw), accel_bias_rw=f32(sc.imu.accel_bias_rw),
-            gyro_bias_sigma=f32(sc.imu.gyro_bias_sigma), accel_bias_sigma=f32(sc.imu.accel_bias_sigma),
-            noise_scale=f32(sc.imu.noise_scale), mag_noise=f32(sc.imu.mag_noise), mag_ref_world=f32(mag_ref)),
-        sonar=sensors.SonarParams(
-            temperature_c=f32(sc.sonar.temperature_c), assumed_temperature_c=f32(sc.sonar.assumed_temperature_c),
-            half_angle_rad=f32(math.radians(sc.sonar.beam_half_angle_deg)), min_range_m=f32(sc.sonar.min_range_m),
-            max_range_m=f32(sc.sonar.max_range_m), time_resolution_s=f32(sc.sonar.time_resolution_s),
-            timing_jitter_s=f32(sc.sonar.timing_jitter_s), spike_prob=f32(sc.sonar.spike_prob),
-            dropout_prob=f32(sc.sonar.dropout_prob), floor_absorption=f32(sc.world.floor_absorption),
+        imu=sc.imu.params(sensors.ImuParams, mag_ref_world=f32(mag_ref)),
+        sonar=sc.sonar.params(
+            sensors.SonarParams, half_angle_rad=f32(math.radians(sc.sonar.beam_half_angle_deg)),
+            floor_absorption=f32(sc.world.floor_absorption),
             outage=f32([sc.sonar.outage_start_s, sc.sonar.outage_duration_s]),
             # sonar.mount_offset_m moves the simulated transducer and the estimators' offset together
             # (as camera.mount_offset_m does); the MJCF's site gives its x and y.
@@ -198,34 +183,20 @@ def condition_params(sc: Spec, geo: vehicle.Geometry, tex_id: int = 0) -> sim.Pa
             top_z_m=f32([b.height_m for b in boxes]), absorption=f32([b.absorption for b in boxes])),
         pulses=f32(np.reshape([[p.start_s, p.duration_s, *p.force_n, *p.torque_nm] for p in sc.disturbance.pulses], (-1, 8))),
         oracle_noise_mps=f32(sc.oracle.velocity_noise_mps),
-        baro=sensors.BaroParams(noise_m=f32(sc.baro.noise_m), drift_sigma_m=f32(sc.baro.drift_sigma_m),
-                                drift_a=f32(math.exp(-1.0 / (sc.baro.rate_hz * sc.baro.drift_tau_s)))),
-        camera=camera.CameraParams(
-            f_px=f32(f_px), texel_m=f32(sc.floor.tile_m / textures.TILE_PX), tex_id=np.asarray(tex_id, np.int32),
-            pos_b_m=f32(cam_pos),
-            exposure=f32(cam.exposure), full_well_e=f32(cam.full_well_e), read_noise_e=f32(cam.read_noise_e),
-            adc_levels=f32(2 ** cam.adc_bits - 1 if cam.adc_bits else 0), flicker_amp=f32(cam.flicker_amp),
-            flicker_hz=f32(cam.flicker_hz), blackout=f32(1.0 if cam.blackout else 0.0),
+        baro=sc.baro.params(sensors.BaroParams, drift_a=f32(math.exp(-1.0 / (sc.baro.rate_hz * sc.baro.drift_tau_s)))),
+        camera=cam.params(
+            camera.CameraParams, f_px=f32(f_px), texel_m=f32(sc.floor.tile_m / textures.TILE_PX),
+            tex_id=np.asarray(tex_id, np.int32), pos_b_m=f32(cam_pos),
+            adc_levels=f32(2 ** cam.adc_bits - 1 if cam.adc_bits else 0),
             blobs=f32(np.reshape([[*b.start_m, *b.velocity_mps, b.radius_m, b.darkness] for b in cam.people], (-1, 6)))),
-        flow=est_flow.FlowParams(
-            min_eig=f32(fl.min_eig), max_flow_px=f32(fl.max_flow_px), lb_k=f32(fl.lb_k),
-            lb_min_halfwidth_px=f32(fl.lb_min_halfwidth_px), lb_fixed=f32(fl.lb_fixed_px), region_px=fl.region_px,
-            method=fl.method, iters=fl.iters, levels=fl.levels, search_px=fl.search_px,
-            **est_flow.lb_codes(lb_mode(sc), fl.lb_bounds, fl.lb_origin)),
+        flow=fl.params(est_flow.FlowParams, lb_fixed=f32(fl.lb_fixed_px),
+                       **est_flow.lb_codes(lb_mode(sc), fl.lb_bounds, fl.lb_origin)),
         est=est_pipeline.EstimatorParams(
-            attitude=attitude.AttitudeParams(
-                kp=f32(g.attitude_filter.kp), ki=f32(g.attitude_filter.ki), k_mag=f32(g.attitude_filter.k_mag),
-                accel_gate=f32(g.attitude_filter.accel_gate), mag_ref_world=f32(mag_ref), gravity_mps2=f32(GRAVITY)),
+            attitude=g.attitude_filter.params(attitude.AttitudeParams, mag_ref_world=f32(mag_ref),
+                                              gravity_mps2=f32(GRAVITY)),
             altitude=_altitude_params(g.altitude_kf, sc.sonar.mount_offset_m),
-            flow=horizontal.FlowNavParams(
-                q_px=f32(g.flow.q_px), r_px=f32(g.flow.r_px), quality_min=f32(g.flow.quality_min),
-                gate_h_min_m=f32(g.flow.gate_h_min_m), gate_h_max_m=f32(g.flow.gate_h_max_m),
-                **flow_nav_camera(f_px, W_img, H_img, cam_pos, 1.0 / cam.rate_hz)),
-            ekf=ekf.EkfParams(
-                accel_psd=f32(g.ekf.accel_psd), r_range_m=f32(g.ekf.r_range_m), flow_noise_px=f32(g.ekf.flow_noise_px),
-                gate_sigma=f32(g.ekf.gate_sigma), gate_chi2_flow=f32(g.ekf.gate_chi2_flow),
-                range_offset_m=f32(sc.sonar.mount_offset_m), reset_count=f32(g.ekf.reset_count),
-                reset_tol_m=f32(g.ekf.reset_tol_m)),
+            flow=g.flow.params(horizontal.FlowNavParams, **flow_nav_camera(f_px, W_img, H_img, cam_pos, 1.0 / cam.rate_hz)),
+            ekf=g.ekf.params(ekf.EkfParams, range_offset_m=f32(sc.sonar.mount_offset_m)),
             baro=_altitude_params(g.baro_kf, z_rest),
             dt_s=f32(dt), variant=est_pipeline.variant_code(sc.estimator.variant)),
         ctrl=control.ControlParams(

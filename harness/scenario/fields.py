@@ -5,6 +5,7 @@ Every field carries its unit in its name (``_m``, ``_s``, ``_deg`` ...) and an
 allowed range.  Angles are degrees in files and radians everywhere inside."""
 from __future__ import annotations
 
+import math
 import re
 import types
 import typing
@@ -86,6 +87,42 @@ def _whole(v):
 
 class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, frozen=True)
+
+    def params(self, cls, **given):
+        """The engine's parameter record ``cls`` (a pytree dataclass) from this
+        section: each of ``cls``'s fields is ``given[name]`` when the caller
+        computes it, else this section's field of the same name, else (a
+        ``NAME_rad`` field) this section's ``NAME_deg`` in radians, else the
+        record's own default.  Taken from the section, a leaf becomes a float32
+        array (a bool 1.0 or 0.0) and a static field keeps its value; ``given``
+        values pass as they are.  So a scalar that the schema and the record
+        both name travels with no line of mapping code."""
+        import dataclasses
+        import numpy as np
+        fields = type(self).model_fields
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name in given:
+                kw[f.name] = given.pop(f.name)
+                continue
+            if f.name in fields:
+                v = getattr(self, f.name)
+            elif f.name.endswith("_rad") and f.name[:-4] + "_deg" in fields:
+                d = getattr(self, f.name[:-4] + "_deg")
+                v = [math.radians(x) for x in d] if isinstance(d, list) else math.radians(d)
+            elif f.default is not dataclasses.MISSING:
+                continue
+            else:
+                raise TypeError(f"{cls.__name__}.{f.name}: no value (not in {type(self).__name__}, none given)")
+            if v is None:
+                raise TypeError(f"{cls.__name__}.{f.name}: {type(self).__name__}.{f.name} is None; give its value")
+            if f.metadata.get("static", False):
+                kw[f.name] = v
+            else:
+                kw[f.name] = np.asarray(float(v) if isinstance(v, bool) else v, np.float32)
+        if given:
+            raise TypeError(f"{cls.__name__}: no fields {sorted(given)}")
+        return cls(**kw)
 
     @model_validator(mode="before")
     @classmethod
