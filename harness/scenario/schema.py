@@ -132,6 +132,8 @@ class Imu(Section):
     # (20 mg, the uncalibrated ADIS16448's); README "Findings" flies both.
     accel_bias_sigma: float = F(0.049, 0, 5, unit="m/s^2", doc="accel bias after calibration, 1 sigma per axis")
     noise_scale: float = F(1.0, 0, 1000, doc="attitude-noise knob: multiplies all IMU white noise")
+    # MPU-6000 datasheet: gyro sensitivity scale factor tolerance +-3% at 25 C (0: calibrated).
+    gyro_scale_error: float = F(0.0, -0.1, 0.1, doc="gyro scale factor error: the gyro reads (1 + this) x the rate")
     # Magnetometer: HMC5883L datasheet, 2 mGauss noise floor in ~0.5 Gauss.
     mag_rate_hz: int = Field(100, ge=1, le=1000, description="magnetometer rate [Hz]")
     mag_noise: float = F(4.0e-3, 0, 1, doc="mag white noise per axis, fraction of the field")

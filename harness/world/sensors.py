@@ -29,6 +29,7 @@ class ImuParams:
     gyro_bias_sigma: jnp.ndarray      # ()
     accel_bias_sigma: jnp.ndarray     # ()
     noise_scale: jnp.ndarray          # ()
+    gyro_scale_error: jnp.ndarray     # () the gyro reads (1 + this) x the body rate
     mag_noise: jnp.ndarray            # () fraction of the field
     mag_ref_world: jnp.ndarray        # (3,) unit field, ENU
 
@@ -81,7 +82,7 @@ def imu_sample(s: ImuState, key, omega_b, accel_w, quat_wxyz, dt_s, p: ImuParams
     k1, k2, k3, k4 = jax.random.split(key, 4)
     f_b = frames.rotate_world_to_body(quat_wxyz, accel_w - jnp.asarray(GRAVITY_W, accel_w.dtype))
     rt = jnp.sqrt(1.0 / dt_s)
-    gyro = omega_b + s.gyro_bias_rps + p.noise_scale * p.gyro_noise_density * rt * jax.random.normal(k1, (3,))
+    gyro = (1.0 + p.gyro_scale_error) * omega_b + s.gyro_bias_rps + p.noise_scale * p.gyro_noise_density * rt * jax.random.normal(k1, (3,))
     acc = f_b + s.accel_bias_mps2 + p.noise_scale * p.accel_noise_density * rt * jax.random.normal(k2, (3,))
     sq = jnp.sqrt(dt_s)
     s = ImuState(gyro_bias_rps=s.gyro_bias_rps + p.gyro_bias_rw * sq * jax.random.normal(k3, (3,)),
