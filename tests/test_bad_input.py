@@ -182,3 +182,13 @@ def test_flow_region_count_matches_the_flow_sensor():
     for H, W in ((120, 188), (30, 47), (1, 1), (10, 10), (11, 40)):
         for r in (8, 9, 30, 200):
             assert scenario.flow_regions(H, W, r) == len(flow.region_centres(H, W, r)), (H, W, r)
+
+
+def test_the_moved_cli_package_says_where_it_went():
+    """`python -m harness_cli.gate learn` (the old spelling) exits 2 with one line naming the new one."""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "harness_cli.gate", "learn", "a=b"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "python -m harness.apps.gate learn" in r.stderr

@@ -1,0 +1,1 @@
+"""Moved to harness/cli/ (``python -m harness``)."""

@@ -1,0 +1,1 @@
+"""Moved to harness/apps/gate.py (``python -m harness.apps.gate learn``)."""
