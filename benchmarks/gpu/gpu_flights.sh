@@ -1,11 +1,11 @@
 #!/bin/bash
 # Issue 17's GPU-size flights in device calls, from the repository root of a copy of the tree that
-# carries .whl/ (the device's missing wheels, as benchmarks/gpu_run.sh says).  FLIGHTS lists
+# carries .whl/ (the device's missing wheels, as benchmarks/gpu/gpu_run.sh says).  FLIGHTS lists
 # "scenario:rollouts[:extra --set ...]" items, flown in order by `python -m harness sweep` into
-# $OUT/runs/<label>/ (a run cut short by the deadline keeps its finished batches; carry runs_gpu/
-# back as RESUME=runs_gpu to go on where it stopped).  DEADLINE_S bounds the whole call.
+# $OUT/runs.tgz (unpacked: <label>/ per run; a run cut short by the deadline keeps its finished batches;
+# unpack it into runs_gpu/ and carry that back as RESUME=runs_gpu to go on where it stopped).  DEADLINE_S bounds the whole call.
 # The reports are made afterwards on the CPU machine (`harness report`): the device has no plotly.
-#   FLIGHTS="paper_table:1024 wind:256" DEADLINE_S=560 bash benchmarks/gpu_flights.sh
+#   FLIGHTS="paper_table:1024 wind:256" DEADLINE_S=560 bash benchmarks/gpu/gpu_flights.sh
 # Issue 17's set, in three calls of about 560 s (carry .whl, then runs_gpu/ to resume):
 #   paper_table:1024 failsafe_modes:256 wind:256 altitude:256 texture:256 attitude_noise:256
 #     variance_law:256 sonar_faults:256 texture_contrast:256
@@ -18,8 +18,9 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=$PWD:/tmp/site JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 OUT=${OUT:-/tmp/out}
-mkdir -p "$OUT/runs"
-[ -n "${RESUME:-}" ] && [ -d "$RESUME" ] && cp -r "$RESUME"/. "$OUT/runs/"
+RUNS=/tmp/gpu_runs          # packed into $OUT/runs.tgz at the end (a device call returns at most 8 files)
+mkdir -p "$OUT" "$RUNS"
+[ -n "${RESUME:-}" ] && [ -d "$RESUME" ] && cp -r "$RESUME"/. "$RUNS/"
 for item in ${FLIGHTS}; do
   IFS=: read -r scen n label extra <<< "$item"
   label=${label:-$scen}
@@ -28,8 +29,9 @@ for item in ${FLIGHTS}; do
   echo "== $label ($scen, $n rollouts) $(date +%T), ${left}s left"
   sets=(--set "rollouts=$n")
   [ -n "$extra" ] && IFS=';' read -ra more <<< "$extra" && for s in "${more[@]}"; do sets+=(--set "$s"); done
-  timeout "$left" python -m harness sweep "scenarios/$scen.toml" --out "$OUT/runs/$label" "${sets[@]}" \
-    > "$OUT/runs/$label.log" 2>&1
-  echo "   rc=$? $(grep -c . "$OUT/runs/$label.log") lines; $(grep -E '^\[' "$OUT/runs/$label.log" | tail -1)"
+  timeout "$left" python -m harness sweep "scenarios/$scen.toml" --out "$RUNS/$label" "${sets[@]}" \
+    > "$RUNS/$label.log" 2>&1
+  echo "   rc=$? $(grep -c . "$RUNS/$label.log") lines; $(grep -E '^\[' "$RUNS/$label.log" | tail -1)"
 done
-du -sh "$OUT/runs"
+tar -czf "$OUT/runs.tgz" -C "$RUNS" .
+du -sh "$RUNS" "$OUT/runs.tgz"
