@@ -172,3 +172,51 @@ def test_duplicated_facts_have_one_home():
     z32 = sim.rest_height_m(geo.gear_pos_b[0, 2], jnp.float32(m))
     assert z64 == -float(geo.gear_pos_b[0, 2]) - m * 9.81 / (4 * vehicle.GEAR_K_N_PER_M)
     assert float(z32) == pytest.approx(z64, abs=1e-6)
+
+
+def test_a_section_makes_its_engine_record():
+    """Section.params: same-named fields copied as float32 (bools 1.0/0.0), NAME_deg filling NAME_rad in
+    radians, statics kept, given values as they are, the record's defaults used; a field with no
+    source, a None, or a given name the record lacks is refused."""
+    import math
+
+    import numpy as np
+    import pytest as _pytest
+
+    from estimators.struct import pytree, static
+    from harness.scenario import fields
+
+    class Sec(fields.Section):
+        gain: float = 2.5
+        on: bool = True
+        angle_deg: float = 30.0
+        size_px: int = 7
+        maybe_m: float | None = None
+
+    @pytree
+    class Rec:
+        gain: np.ndarray
+        on: np.ndarray
+        angle_rad: np.ndarray
+        size_px: int = static(1)
+        extra: np.ndarray = np.float32(4.0)
+
+    r = Sec().params(Rec)
+    assert r.gain.dtype == np.float32 and float(r.gain) == 2.5 and float(r.on) == 1.0
+    assert float(r.angle_rad) == np.float32(math.radians(30.0)) and r.size_px == 7 and float(r.extra) == 4.0
+    assert float(Sec().params(Rec, gain=np.float32(9.0)).gain) == 9.0
+
+    @pytree
+    class Needs:
+        missing_x: np.ndarray
+
+    @pytree
+    class NeedsMaybe:
+        maybe_m: np.ndarray
+
+    with _pytest.raises(TypeError, match="Needs.missing_x: no value"):
+        Sec().params(Needs)
+    with _pytest.raises(TypeError, match="is None"):
+        Sec().params(NeedsMaybe)
+    with _pytest.raises(TypeError, match="no fields \\['nope'\\]"):
+        Sec().params(Rec, nope=1)
