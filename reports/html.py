@@ -49,16 +49,77 @@ class Page:
         th = "".join(f"<th>{esc(h)}</th>" for h in head)
         trs = "".join("<tr>" + "".join(f"<td>{c if raw else esc(c)}</td>" for c in r) + "</tr>" for r in body)
         a = f' id="{esc(tid)}"' if tid else ""
-        self.parts.append(f'<table{a}><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>')
+        # In its own box, which scrolls sideways where the window is too narrow for the table
+        # (the page itself never does).
+        self.parts.append(f'<div class="wide"><table{a}><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table></div>')
 
     def plot(self, fig: dict) -> None:
         pid = f"plot{len(self.plots)}"
+        fig = {**fig, "layout": plot_layout(fig.get("layout", {}))}
         self.plots.append((pid, fig))
-        self.parts.append(f'<div class="plot" id="{pid}"></div>')
+        # The div is the figure's height: plotly's responsive resize fills the div, so a div
+        # shorter than the figure would let its lower part (the x axis) hang over what follows.
+        self.parts.append(f'<div class="plot" id="{pid}" style="height:{int(fig["layout"]["height"])}px"></div>')
 
     def img(self, png: bytes, alt: str) -> None:
         b64 = base64.b64encode(png).decode()
         self.parts.append(f'<figure><img src="data:image/png;base64,{b64}" alt="{esc(alt)}"><figcaption>{esc(alt)}</figcaption></figure>')
+
+
+def _title(t: Any) -> dict:
+    """A plotly title as the embedded plotly.js (v3 and later) reads it: a dict (a bare string is ignored)."""
+    return dict(t) if isinstance(t, dict) else {"text": str(t)}
+
+
+def plot_layout(layout: dict) -> dict:
+    """A figure's layout as the report draws it: titles as dicts, and margins that grow to hold
+    the axis titles and tick labels (automargin) instead of cutting them off at the figure's edge."""
+    out = dict(layout)
+    out.setdefault("height", 450)
+    if "title" in out:
+        t = _title(out["title"])
+        # Above the plot area (yref paper), the top margin grown to hold it; long titles in lines.
+        out["title"] = {**t, "text": _lines(t.get("text", ""), 80), "yref": "paper", "automargin": True,
+                        "pad": {"b": 10}}
+    for ax in sorted({"xaxis", "yaxis"} | {k for k in out if k.startswith(("xaxis", "yaxis"))}):
+        a = dict(out.get(ax) or {})
+        if "title" in a:
+            # a standoff set (with automargin) puts the title clear of tick labels of several lines
+            a["title"] = {"standoff": 12, **_title(a["title"])}
+        a.setdefault("automargin", True)
+        out[ax] = a
+    out.setdefault("margin", {"t": 60, "b": 40, "l": 60, "r": 20})
+    return out
+
+
+def _lines(text: str, width: int) -> str:
+    """Text broken into lines of about `width` characters at its spaces (plotly draws <br>)."""
+    lines: list[str] = []
+    for word in text.split(" "):
+        if lines and len(lines[-1]) + 1 + len(word) <= width:
+            lines[-1] += " " + word
+        else:
+            lines.append(word)
+    return "<br>".join(lines)
+
+
+def wrap_label(text: str, width: int = 28) -> str:
+    """A long category label (a condition's name) in lines of about `width` characters, broken
+    after its commas, for an axis's tick labels (plotly draws <br> as a line break)."""
+    lines: list[str] = []
+    for part in text.split(", "):
+        if lines and len(lines[-1]) + 2 + len(part) <= width:
+            lines[-1] += ", " + part
+        else:
+            if lines:
+                lines[-1] += ","
+            lines.append(part)
+    return "<br>".join(esc(x) for x in lines)
+
+
+def _short(text: str, n: int = 80) -> str:
+    """Text cut to n characters, the cut shown."""
+    return text if len(text) <= n else text[:n - 3].rstrip(", ") + "..."
 
 
 def _plotly_js() -> str:
@@ -190,7 +251,7 @@ def _paper_table(pg: Page, ents: list[Entry]) -> None:
             cells = []
             for c in row["cells"]:
                 cls = {"holds": "ok", "fails": "bad", "inconclusive": "warn"}.get(c["verdict"], "")
-                cells.append(f'<span class="{cls}">{_cell(c)}</span><br><span class="bound">paper '
+                cells.append(f'<span class="value {cls}">{_cell(c)}</span><br><span class="bound">paper '
                              f'{esc(c["bound"])}: {esc(c["verdict"])}</span>')
                 if c["verdict"] != "holds":
                     notes.append(cell_findings(row, c))
@@ -265,6 +326,11 @@ def _condition_sections(pg: Page, ents: list[Entry]) -> None:
                                     "error_y": {"type": "data", "symmetric": False,
                                                 "array": [h - y for h, y in zip(hi, ys)],
                                                 "arrayminus": [y - l for l, y in zip(lo, ys)]}})
+        if fig["data"] and not x_key:
+            cats = list(dict.fromkeys(x for tr in fig["data"] for x in tr["x"]))
+            ticks = [wrap_label(str(c)) for c in cats]
+            fig["layout"]["xaxis"].update(tickmode="array", tickvals=cats, ticktext=ticks, tickangle=0)
+            fig["layout"]["height"] += 14 * max(t.count("<br>") for t in ticks)
         if fig["data"]:
             pg.plot(fig)
     if not shown:
@@ -425,7 +491,7 @@ def _trajectories(pg: Page, ents: list[Entry]) -> None:
         for (c, r) in keys:
             tr = run.traces[(c, r)]
             step = max(1, len(tr["pos_m"]) // TRAJ_POINTS)
-            name = f"c{c} r{r}: {_cond_name(run.conditions[c])}"[:80]
+            name = _short(f"c{c} r{r}: {_cond_name(run.conditions[c])}")
             pos, est = tr["pos_m"][::step], tr["est_pos_xy_m"][::step]
             fig["data"].append({"type": "scatter", "mode": "lines", "x": _finite(pos[:, 0].tolist()),
                                 "y": _finite(pos[:, 1].tolist()), "name": name})
@@ -506,22 +572,30 @@ def _estimators(pg: Page, ents: list[Entry]) -> None:
 
 def _provenance(pg: Page, ents: list[Entry]) -> None:
     pg.h(2, "Provenance", "provenance")
-    body = []
-    for e in ents:
-        run, p = e.run, e.run.provenance
-        pk = p.get("packages", {})
-        body.append([esc(e.label), esc(run.path), esc(p.get("git_commit")), esc(p.get("code_version")),
-                     esc(", ".join(p.get("devices", []))), esc(p.get("seed")), esc(p.get("started")), esc(p.get("ended")),
-                     esc(", ".join(f"{k} {v}" for k, v in pk.items() if v))])
-    pg.table(["run", "directory", "git commit", "code version", "devices", "seed", "started", "ended", "packages"], body)
+    # One row per field and one column per run: hashes, paths and the package list each get a
+    # column's width instead of one narrow cell each in a row as wide as the page.
+    provs = [e.run.provenance for e in ents]
+    fields = [("directory", [e.run.path for e in ents]),
+              ("git commit", [p.get("git_commit") for p in provs]),
+              ("code version", [p.get("code_version") for p in provs]),
+              ("devices", [", ".join(p.get("devices", [])) for p in provs]),
+              ("seed", [p.get("seed") for p in provs]),
+              ("started", [p.get("started") for p in provs]),
+              ("ended", [p.get("ended") for p in provs])]
+    names = list(dict.fromkeys(k for p in provs for k, v in p.get("packages", {}).items() if v))
+    fields += [(f"package {k}", [p.get("packages", {}).get(k) or "-" for p in provs]) for k in names]
+    body = [[esc(f)] + [f'<span class="id">{esc(v)}</span>' for v in vals] for f, vals in fields]
+    pg.table(["run"] + [e.label for e in ents], body, tid="provenance-table")
 
 
 CSS = """
-body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;margin:1em 0;font-size:0.9em}th,td{border:1px solid #ccc;padding:4px 8px;vertical-align:top}
+body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222;overflow-wrap:break-word}
+.wide{overflow-x:auto;margin:1em 0}table{border-collapse:collapse;font-size:0.9em}
+th,td{border:1px solid #ccc;padding:4px 8px;vertical-align:top}.id{overflow-wrap:anywhere}
 th{background:#f3f3f3}.ci{color:#777;font-size:0.85em}.bound{color:#555;font-size:0.8em}
-.ok{color:#176b1a;font-weight:600}.bad{color:#b00020;font-weight:600}.warn{color:#a06000;font-weight:600}
-.plot{width:100%;min-height:360px}figure{display:inline-block;margin:0.5em}img{border:1px solid #ccc}
+.value{white-space:nowrap}.ok{color:#176b1a;font-weight:600}.bad{color:#b00020;font-weight:600}.warn{color:#a06000;font-weight:600}
+.plot{width:100%;min-height:360px}img{border:1px solid #ccc;display:block}
+figure{display:inline-table;vertical-align:top;margin:0.5em}figcaption{display:table-caption;caption-side:bottom;font-size:0.9em}
 nav a{margin-right:1em}
 """
 

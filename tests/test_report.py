@@ -1,6 +1,8 @@
 """The HTML report of real (tiny) sweeps: every section, escaped scenario
 text, tables exported, and the page opened in headless Chromium (Debian's
-chromium, driven by Playwright) with no console error and data in every plot."""
+chromium, driven by Playwright) with no console error, data in every plot, and
+a layout a reader can read (no table past the page's width or with rows taller
+than MAX_ROW_PX, no plot label cut off by its figure) at a desktop and a narrow width."""
 import csv
 import json
 import re
@@ -18,6 +20,8 @@ from reports import html, stats
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 EVIL = '<script>window.__pwned = 1</script> & "quotes"'
+MAX_ROW_PX = 120          # the tallest table row at the desktop width (taller: a column too narrow)
+WIDTHS = (1280, 800)      # browser windows the layout is checked at: a desktop, half a laptop's screen
 TINY = ["rollouts=2", "sim.duration_s=5.0", "flight.hold_start_s=3.0", "flight.takeoff_at_s=0.3",
         "flight.climb_rate_mps=0.8", "output.trace_rollouts=[0]"]
 
@@ -90,13 +94,82 @@ def test_report_in_headless_chromium(runs, tmp_path):
             drawn: d.querySelectorAll('.barlayer path, .scatterlayer path, .scatterlayer .point').length}))""")
         pwned = page.evaluate("() => window.__pwned === undefined")
         page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
+        layout = {}
+        for w in WIDTHS:
+            page.set_viewport_size({"width": w, "height": 900})
+            page.wait_for_function(PLOTS_AT_WIDTH, timeout=10000)   # plotly's responsive relayout has run
+            # at the desktop width every table fits the text column with rows of a few lines; narrower,
+            # a table may scroll sideways in its own box and its rows grow
+            desk = w == WIDTHS[0]
+            layout[w] = page.evaluate(LAYOUT, {"maxRow": MAX_ROW_PX if desk else None, "scroll": not desk})
+        page.screenshot(path=str(tmp_path / "narrow.png"), full_page=True)
         browser.close()
     assert not errors, errors
     assert pwned
     assert len(plots) >= 3
     for pl in plots:
         assert pl["traces"] > 0 and pl["points"] > 0 and pl["drawn"] > 0, pl
-    assert (tmp_path / "report.png").stat().st_size > 10_000
+    broken = [f"at {w} px, {p}" for w, problems in layout.items() for p in problems]
+    assert not broken, f"{len(broken)} layout problems: " + "; ".join(broken[:20])
+    # A full-page screenshot is as wide as the page: the window's width, where nothing runs past it.
+    for png, w in (("report.png", 1280), ("narrow.png", WIDTHS[-1])):
+        shot = (tmp_path / png).read_bytes()
+        assert len(shot) > 10_000 and int.from_bytes(shot[16:20], "big") == w, (png, int.from_bytes(shot[16:20], "big"))
+
+
+# Every plot laid out at the window's width (plotly's responsive resize is debounced).
+PLOTS_AT_WIDTH = """() => [...document.querySelectorAll('.plot')].every(d =>
+    d._fullLayout && Math.abs(d._fullLayout.width - d.getBoundingClientRect().width) < 2)"""
+
+# What a reader would call broken, as text: the page wider than the window; a table wider than
+# its container (past the text column), unless `scroll` and the container scrolls sideways; a
+# table row taller than maxRow px (where given); a plot without its title; a plot's title, axis
+# title or tick label outside its figure (cut off), or an axis title drawn over its tick labels.
+LAYOUT = """({maxRow, scroll}) => {
+  const out = [], root = document.documentElement;
+  if (root.scrollWidth > root.clientWidth + 1) out.push(`page ${root.scrollWidth} px wide in a ${root.clientWidth} px window`);
+  document.querySelectorAll('table').forEach((t, i) => {
+    const name = t.id || `table ${i} (${t.rows[0].cells[0].textContent})`;
+    const w = t.getBoundingClientRect().width, box = t.parentElement, cs = getComputedStyle(box);
+    const room = box.clientWidth - parseFloat(cs.paddingLeft) - parseFloat(cs.paddingRight);
+    const scrolls = scroll && ['auto', 'scroll'].includes(cs.overflowX);
+    if (w > room + 1 && !scrolls) out.push(`${name}: ${Math.round(w)} px wide in ${room} px`);
+    [...t.rows].forEach((r, j) => { const h = r.getBoundingClientRect().height;
+      if (maxRow && h > maxRow) out.push(`${name}: row ${j} is ${Math.round(h)} px tall`); });
+  });
+  const box = e => e.getBoundingClientRect();
+  document.querySelectorAll('.plot').forEach(d => {
+    const f = box(d);
+    if (!d.querySelector('.gtitle')) out.push(`${d.id}: no title drawn`);
+    d.querySelectorAll('.gtitle, .xtitle, .ytitle, .xtick text, .ytick text').forEach(e => {
+      const q = box(e);
+      if (!q.width && !q.height) return;
+      if (q.left < f.left - 1 || q.right > f.right + 1 || q.top < f.top - 1 || q.bottom > f.bottom + 1)
+        out.push(`${d.id}: '${e.textContent}' (${e.getAttribute('class') || 'tick'}) cut off by the figure`);
+    });
+    const xt = d.querySelector('.xtitle'), yt = d.querySelector('.ytitle');
+    const ticks = s => [...d.querySelectorAll(s)].map(box).filter(q => q.width || q.height);
+    if (xt && ticks('.xtick text').some(q => q.bottom > box(xt).top + 1 && q.top < box(xt).bottom - 1
+                                          && q.right > box(xt).left && q.left < box(xt).right))
+      out.push(`${d.id}: x title '${xt.textContent}' drawn over the tick labels`);
+    if (yt && ticks('.ytick text').some(q => q.left < box(yt).right - 1 && q.right > box(yt).left + 1
+                                          && q.bottom > box(yt).top && q.top < box(yt).bottom))
+      out.push(`${d.id}: y title '${yt.textContent}' drawn over the tick labels`);
+  });
+  return out;
+}"""
+
+
+def test_plot_layouts_are_what_the_embedded_plotly_draws():
+    """plotly.js 3 and later ignore a bare-string title (gains.py writes them): the report's
+    layouts carry dict titles, automargin on every axis, and a div as tall as the figure."""
+    lay = html.plot_layout({"title": "t", "xaxis": {"type": "log", "title": "w rad/s"}, "yaxis2": {"title": "dB"}})
+    assert lay["title"]["text"] == "t" and lay["xaxis"]["title"]["text"] == "w rad/s" and lay["xaxis"]["type"] == "log"
+    assert lay["yaxis2"]["title"]["text"] == "dB" and all(lay[a]["automargin"] for a in ("xaxis", "yaxis", "yaxis2"))
+    pg = html.Page()
+    pg.plot({"data": [], "layout": {"height": 380}})
+    assert 'style="height:380px"' in pg.parts[-1]
+    assert html.wrap_label("case=outdoor_calm, floor.texture=grass, wind.mean_speed_mps=1.5").count("<br>") == 2
 
 
 def _table(page: str, tid: str) -> list[list[str]]:
