@@ -212,7 +212,8 @@ def sweep_text(run, rs: stats.RunStats, written: list[Path] | None = None, recor
              f"batches: {len(run.batches_flown or [])} flown, {len(run.batches_reused or [])} reused",
              f"results: {out / 'results'}"]
     if recorded:
-        logs = sorted((out / "mcap").glob("*.mcap"))
+        from harness.experiment import rundir
+        logs = rundir.flight_logs(out)
         lines.append(f"flight logs: {out / 'mcap'} ({len(logs)} MCAP files; `harness replay` reads them)")
     if written is not None and out / "report.html" in written:      # only what was written (no plotly: no report)
         lines.append(f"report:  {out / 'report.html'}")

@@ -258,7 +258,12 @@ def trace_path(out: Path, i: int) -> Path:
 
 def mcap_path(out: Path, cond: int, rollout: int) -> Path:
     """The flight log of a recorded rollout (output.record_rollouts; harness/experiment/flightlog.py)."""
-    return Path(out) / "mcap" / f"{cond:03d}-{rollout:04d}.mcap"
+    return Path(out) / "mcap" / f"{cond:03d}-{rollout:04d}.mcap"   # flight_logs() lists them
+
+
+def flight_logs(out: Path) -> list[Path]:
+    """The run's recorded flight logs (RUN_DIR/mcap/CCC-RRRR.mcap), sorted."""
+    return sorted((Path(out) / "mcap").glob("*.mcap"))
 
 
 def read_batches(out: Path, indices) -> tuple[list[dict[str, Any]], dict[tuple[int, int], dict[str, np.ndarray]]]:
