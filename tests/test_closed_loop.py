@@ -73,15 +73,50 @@ set = { "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "vehicle.rotor_
 """
 
 
+# The failure cases (test_failures_are_flagged_and_not_averaged): a push at 9 s that no loop can
+# ride out.  They fly in the `cases` batch, so the base carries a zero pulse (one pulse in every
+# condition, the one compiled shape; a zero force moves nothing).
+ZERO_PULSE = """
+[[disturbance.pulses]]
+start_s = 9.0
+duration_s = 0.002
+force_n = [0.0, 0.0, 0.0]
+"""
+FAILURES = """
+[[design.cases]]
+name = "none"
+[[design.cases]]
+name = "flip"
+set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.4, torque_nm = [3.0, 0.0, 0.0] }] }
+[[design.cases]]
+name = "slam"
+set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 1.0, force_n = [0.0, 0.0, -60.0] }] }
+[[design.cases]]
+name = "blowup"
+set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.01, force_n = [3e38, 0.0, 0.0] }] }
+"""
+FAILURE_CASES = ("none", "flip", "slam", "blowup")
+
+
 @pytest.fixture(scope="module")
-def cases(tmp_path_factory):
-    p = scenario(tmp_path_factory.mktemp("cl"), BASE + CASES)
+def flown(tmp_path_factory):
+    """The CASES and the FAILURES, 8 rollouts each, in one batch (one compile)."""
+    p = scenario(tmp_path_factory.mktemp("cl"), BASE + ZERO_PULSE + CASES + FAILURES)
     sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
+    return sc, raw, p, runner.run(sc, raw, str(p))
+
+
+@pytest.fixture(scope="module")
+def cases(flown):
+    """(scenario, raw, path, the run, {case: (rows, summary)}) of the CASES (not the failure cases)."""
+    sc, raw, p, res = flown
     by_name = {}
     for ci, values in enumerate(res.conditions):
+        if values["case"] in FAILURE_CASES:
+            continue
         rows = [r for r in res.rows if r["condition"] == ci]
         by_name[values["case"]] = (rows, summary.summarize(rows))
+    assert len(by_name) == CASES.count("[[design.cases]]")
     return sc, raw, p, res, by_name
 
 
@@ -137,7 +172,17 @@ def test_no_failures_and_baseline_holds(cases):
     assert s["alt_std_m"] < 0.03 and s["rollpitch_std_deg"] < 1.0
 
 
-SMALL = BASE.replace("rollouts = 8", "rollouts = 3") + """
+# A box far from every flight (neither the sonar's cone nor the gear ever reaches it): `small`
+# carries it so that it has the box step's compiled shape (one box; 9 rollouts, all traced) and
+# the two share one compile.
+FAR_BOX = """
+[[world.boxes]]
+center_m = [40.0, 40.0]
+size_m = [0.2, 0.2]
+height_m = 0.2
+"""
+
+SMALL = BASE.replace("rollouts = 8", "rollouts = 3") + FAR_BOX + """
 [output]
 trace_rollouts = [0, 1, 2]
 [[design.cases]]
@@ -171,7 +216,7 @@ def _canon(rows):
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     """3 rollouts of the baseline (a batch of another size than `cases`) and
-    of two other airframe masses, traced."""
+    of two other airframe masses, traced (and an inert far box: FAR_BOX)."""
     p = scenario(tmp_path_factory.mktemp("small"), SMALL)
     sc, raw = config.load(p)
     return sc, p, runner.run(sc, raw, str(p))
@@ -218,7 +263,7 @@ def test_a_rollout_does_not_depend_on_its_batch(cases, small):
     _, _, res = small
     base = [r for r in res.rows if res.conditions[r["condition"]]["case"] == "baseline"]
     # Keys are per rollout, so the flight is the same; XLA vectorises a batch
-    # of 9 differently from one of 88, so float32 round-off differs (measured
+    # of 9 differently from one of 120, so float32 round-off differs (measured
     # ~1e-4 relative on the hold metrics).  A batch-dependent key would change
     # these by tens of percent.
     for a, b in zip(base, by["baseline"][0][:3]):
@@ -323,19 +368,20 @@ def test_box_step_makes_the_range_jump_and_the_filter_follows(tmp_path):
     past ~0.95 m sensor height, the cone's edge finds the box edge nearer than
     the floor: the range jumps, the filter rejects the first samples, then
     re-initialises on the new level, and the height hold then keeps the slant
-    range to the box edge (not the height above the floor) at the setpoint."""
-    p = scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 4") + """
+    range to the box edge (not the height above the floor) at the setpoint.
+    9 rollouts, all traced: the shape of `small`, whose compile it shares."""
+    p = scenario(tmp_path, BASE.replace("rollouts = 8", "rollouts = 9") + """
 [[world.boxes]]
 center_m = [1.2, 0.0]
 size_m = [2.0, 2.0]
 height_m = 0.2
-""" + '[output]\ntrace_rollouts = [0, 1, 2, 3]\n')
+""" + '[output]\ntrace_rollouts = [0, 1, 2, 3, 4, 5, 6, 7, 8]\n')
     sc, raw = config.load(p)
     res = runner.run(sc, raw, str(p))
     assert summary.summarize(res.rows)["n_failed"] == 0
     off, h_set, reset = sc.sonar.mount_offset_m, sc.flight.altitude_setpoint_m, sc.gains.altitude_kf.reset_count
     saw_box = 0
-    for r in range(4):
+    for r in range(9):
         tr = res.traces[(0, r)]
         rng = tr["sonar_range_m"]
         hold = tr["t_s"] >= sc.flight.hold_start_s
@@ -359,37 +405,23 @@ height_m = 0.2
     assert saw_box >= 2
 
 
-def test_failures_are_flagged_and_not_averaged(tmp_path):
-    body = BASE.replace("duration_s = 16.0", "duration_s = 10.0") + """
-[[disturbance.pulses]]
-start_s = 9.0
-duration_s = 0.002
-force_n = [0.0, 0.0, 0.0]
-[[design.cases]]
-name = "none"
-[[design.cases]]
-name = "flip"
-set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.4, torque_nm = [3.0, 0.0, 0.0] }] }
-[[design.cases]]
-name = "slam"
-set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 1.0, force_n = [0.0, 0.0, -60.0] }] }
-[[design.cases]]
-name = "blowup"
-set = { "disturbance.pulses" = [{ start_s = 9.0, duration_s = 0.01, force_n = [3e38, 0.0, 0.0] }] }
-"""
-    p = scenario(tmp_path, body)
-    sc, raw = config.load(p)
-    res = runner.run(sc, raw, str(p))
+def test_failures_are_flagged_and_not_averaged(flown):
+    """FAILURES (in the `cases` batch, 16 s): a flip, a slam into the floor and an infinite push,
+    each at 9 s, fail every rollout with its cause within the second after the push; the failed
+    rollouts are excluded from the averages."""
+    *_, res = flown
     per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
     assert per["none"]["n_failed"] == 0
     assert per["flip"]["failure_causes"] == {"tilt_over_60deg": 8}
     assert per["slam"]["failure_causes"] == {"hit_floor": 8}
     assert set(per["blowup"]["failure_causes"]) <= {"nan", "flyaway"} and per["blowup"]["n_failed"] == 8
-    overall = summary.summarize(res.rows)
+    rows = [r for r in res.rows if res.conditions[r["condition"]]["case"] in FAILURE_CASES]
+    assert len(rows) == 4 * 8
+    overall = summary.summarize(rows)
     assert overall["n_failed"] == 24
     # the failed rollouts are excluded: the overall average is the healthy one's
     assert overall["avg_pos_err_m"] == pytest.approx(per["none"]["avg_pos_err_m"])
-    for r in res.rows:
+    for r in rows:
         if r["failed"]:
             assert math.isnan(r["avg_pos_err_m"]) and 9.0 <= r["t_fail_s"] <= 10.0
 
@@ -466,20 +498,22 @@ def test_engine_backend_switches_give_the_same_numbers(engine_pair):
 def test_camera_on_counts_the_flow_chains_gate(tmp_path, variant):
     """camera_on_frac counts the frames that the flow chain's altitude gate lets through, and that
     gate is on the height that scales the flow (the variant's scale source), not the held one: for
-    flow_only_sonar_* the two differ.  One take_flow, eagerly, with each height put in and out of
-    the gate."""
+    flow_only_sonar_* the two differ.  One take_flow, with each height put in and out of the gate
+    (init and take_flow jitted: eagerly, init's few hundred small ops cost 13 s of op-by-op
+    compiles on the 2-core machine, jitted 5 s, and the variants share the programs)."""
     import jax
     import jax.numpy as jnp
     from harness.engine import params, sim
     sc, _ = config.load(scenario(tmp_path, BASE + f'[estimator]\nvariant = "{variant}"\n'), ["rollouts=1"])
     eng = sim.Engine(params.static_of(sc))
     p = jax.tree_util.tree_map(lambda x: x[0], params.batch_params([(0, sc, 0, 1)], 1, sc.seed, eng.geo))
-    s0 = eng.init(p)
+    s0 = jax.jit(eng.init)(p)
+    take_flow = jax.jit(eng.take_flow)
     lo, hi = float(p.est.flow.gate_h_min_m), float(p.est.flow.gate_h_max_m)
     inside, outside = 0.5 * (lo + hi), hi + 1.0
     for h_hold, h_scale in ((inside, outside), (outside, inside)):
         s = s0.replace(estimate=s0.estimate.replace(h_m=jnp.float32(h_hold), scale_h_m=jnp.float32(h_scale)))
-        new = eng.take_flow(s, jnp.zeros(2, jnp.float32), jnp.float32(1.0), jnp.int32(0), p)
+        new = take_flow(s, jnp.zeros(2, jnp.float32), jnp.float32(1.0), jnp.int32(0), p)
         assert float(new.n_frames - s.n_frames) == 1.0
         assert float(new.n_camera_on - s.n_camera_on) == (1.0 if h_scale == inside else 0.0)
 

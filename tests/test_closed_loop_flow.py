@@ -28,12 +28,20 @@ name = "gravel"
 set = {{ "floor.texture" = "gravel" }}
 [[design.cases]]
 name = "white"
-# no failsafe: the drift of a vehicle that flies on without flow (the failsafe: FAILSAFE_BODY)
+# no failsafe: the drift of a vehicle that flies on without flow (the failsafe: the cases below)
 set = {{ "floor.texture" = "white", "flight.failsafe.mode" = "none" }}
 [[design.cases]]
 name = "gravel_paper"
 set = {{ "floor.texture" = "gravel", "estimator.variant" = "paper" }}
-'''
+''' + "".join(f'''
+[[design.cases]]
+name = "{mode}"
+set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.gate_h_max_m" = 0.6, "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "flight.failsafe.mode" = "{mode}" }}
+''' for mode in ("none", "level", "land"))
+# The last three cases: the loss-of-position failsafe (test_loss_of_position_failsafe), in the same
+# batch (one compile): paper; the flow gated off above 0.6 m, so had from 0.5 m and lost at 0.6 m on
+# the climb to 1 m; 3 m/s of steady wind.
+FAILSAFE_MODES = ("none", "level", "land")
 
 
 def fly(path, body):
@@ -71,35 +79,28 @@ def test_flow_closes_the_loop_over_texture(flights):
         assert ok.sum() / n.sum() > 0.97, (ok.sum(), n.sum())
 
 
-FAILSAFE_BODY = BODY.split("[[design.cases]]")[0].replace("rollouts = 2", "rollouts = 1").replace(
-    "duration_s = 10.0", "duration_s = 6.0").replace("hold_start_s = 5.0", "hold_start_s = 4.0") + "".join(f'''
-[[design.cases]]
-name = "{mode}"
-# paper; the flow gated off above 0.6 m, so had from 0.5 m and lost at 0.6 m on the climb to 1 m;
-# 3 m/s of steady wind
-set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.gate_h_max_m" = 0.6, "wind.mean_speed_mps" = 3.0, "wind.turbulence" = "none", "flight.failsafe.mode" = "{mode}" }}
-''' for mode in ("none", "level", "land"))
-
-
-def test_loss_of_position_failsafe(tmp_path):
+def test_loss_of_position_failsafe(flights):
     """Paper in 3 m/s of wind with its flow gated off above 0.6 m: it has the flow from 0.5 m on
     the climb and loses it at 0.6 m (about 1.6 s), and 1 s later, in the climb, the failsafe
     triggers.  ``none`` dead-reckons a zero velocity and is blown downwind, no failsafe;
     ``level`` holds its height level and drifts, an outcome of its own (failsafe_level, never
     a flyaway); ``land`` descends at 0.7 m/s and touches down upright (failsafe_land, landed, no
-    crash), short of where ``level`` drifts.  One rollout per mode, 6 s."""
-    per, rows, _ = fly(tmp_path / "f.toml", FAILSAFE_BODY)
-    (none,), (level,), (land,) = rows["none"], rows["level"], rows["land"]
-    assert math.isnan(none["t_failsafe_s"]) and not none["failure_cause"].startswith("failsafe")
-    assert none["final_pos_err_m"] > 2.0
-    for mode, r in (("level", level), ("land", land)):
-        assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
-        assert 2.0 < r["t_failsafe_s"] < 4.0 and r["t_fail_s"] == r["t_failsafe_s"]     # in the climb
-        assert r["failsafe_landed"] == (mode == "land")
-    assert level["t_failsafe_s"] == land["t_failsafe_s"]           # the same flight until then
-    assert level["final_pos_err_m"] > 2.0 and land["final_pos_err_m"] < level["final_pos_err_m"]
-    assert per["land"]["outcomes"] == {"held": 0, "failsafe": 1, "crash": 0, "flyaway": 0}
-    assert per["land"]["failure_causes"] == {"failsafe_land": 1}
+    crash), short of where ``level`` drifts.  Two rollouts per mode, 10 s (BODY's last cases)."""
+    per, rows, _ = flights
+    by_rollout = lambda mode: sorted(rows[mode], key=lambda r: r["rollout"])
+    pairs = list(zip(*(by_rollout(m) for m in FAILSAFE_MODES)))
+    assert len(pairs) == 2
+    for none, level, land in pairs:
+        assert math.isnan(none["t_failsafe_s"]) and not none["failure_cause"].startswith("failsafe")
+        assert none["final_pos_err_m"] > 2.0
+        for mode, r in (("level", level), ("land", land)):
+            assert r["failed"] and r["failure_cause"] == f"failsafe_{mode}" and r["outcome"] == "failsafe", r
+            assert 2.0 < r["t_failsafe_s"] < 4.0 and r["t_fail_s"] == r["t_failsafe_s"]     # in the climb
+            assert r["failsafe_landed"] == (mode == "land")
+        assert level["t_failsafe_s"] == land["t_failsafe_s"]           # the same flight until then
+        assert level["final_pos_err_m"] > 2.0 and land["final_pos_err_m"] < level["final_pos_err_m"]
+    assert per["land"]["outcomes"] == {"held": 0, "failsafe": 2, "crash": 0, "flyaway": 0}
+    assert per["land"]["failure_causes"] == {"failsafe_land": 2}
 
 
 def test_blank_floor_degrades_without_nan_and_reports_it(flights):

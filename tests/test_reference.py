@@ -9,11 +9,15 @@ from scipy import stats
 from harness.scenario import config
 from harness.engine import reference
 from harness.experiment import runner
+from shapes import PAPER_TABLE_SETS
 
 METRICS = ("avg_pos_err_m", "max_pos_err_m", "alt_std_m", "rollpitch_std_deg", "vel_est_rmse_mps",
            "pos_est_rmse_m", "alt_est_rmse_m", "att_est_rmse_deg", "flow_quality_mean", "camera_on_frac")
 N = 3
-SETS = [f"rollouts={N}", "sim.duration_s=7", "flight.hold_start_s=3.5", "output.trace_rollouts=[]"]
+# 3 rollouts x 7 s; rollout 0 traced (the reference engine keeps no traces): the shape that
+# tests/test_report.py's paper_table sweep flies too, so the MJX program compiles once.
+SETS = PAPER_TABLE_SETS
+assert f"rollouts={N}" in SETS
 
 
 @pytest.fixture(scope="module")

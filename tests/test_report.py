@@ -15,6 +15,7 @@ from harness.scenario import config
 from harness.apps import outputs
 from harness.experiment import rundir
 from reports import html, stats
+from shapes import PAPER_TABLE_SETS
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 EVIL = '<script>window.__pwned = 1</script> & "quotes"'
@@ -24,11 +25,13 @@ TINY = ["rollouts=2", "sim.duration_s=5.0", "flight.hold_start_s=3.0", "flight.t
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """A paper_table sweep (at the shape tests/test_reference.py flies, whose compile it shares:
+    3 x 7 s, rollout 0 traced) and a tiny variance_law sweep at two image sizes."""
     base = tmp_path_factory.mktemp("report")
     out = []
-    for name, extra in (("paper_table", [f"description={json.dumps(EVIL)}"]),
-                        ("variance_law", ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
-        sc, raw = config.load(config.SCENARIO_DIR / f"{name}.toml", TINY + extra)
+    for name, sets in (("paper_table", PAPER_TABLE_SETS + [f"description={json.dumps(EVIL)}"]),
+                       ("variance_law", TINY + ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
+        sc, raw = config.load(config.SCENARIO_DIR / f"{name}.toml", sets)
         res, *_ = outputs.sweep_and_report(sc, raw, name, base / name, display=False)
         out.append(res.out)
     return out

@@ -8,27 +8,34 @@ import numpy as np
 from harness.scenario import config
 from harness.engine import params
 from harness.experiment import runner
+from shapes import TUNE_ID_SETS
 
 SMOKE = config.SCENARIO_DIR / "smoke.toml"
-SHORT = ["rollouts=70", "sim.duration_s=1.5", "flight.hold_start_s=1.0", "flight.takeoff_at_s=0.2"]
+# The fitter's test below: 3 rollouts at the shape of tests/test_tune.py's identification flights
+# (shapes.TUNE_ID_SETS), whose compile it shares, with the fitter's floor at 2 rollouts (the
+# shipped 64 needs a batch of more than 64 rollouts, a compile of its own) so that the cut leaves a
+# full batch and a remainder, as 70 rollouts cut to 64 do.
+FIT = TUNE_ID_SETS
+FLOOR = 2
 
 
 def test_a_batch_that_fits_compiles_once_and_one_that_does_not_is_cut(monkeypatch):
-    sc, raw = config.load(SMOKE, SHORT)
+    sc, raw = config.load(SMOKE, FIT)
+    monkeypatch.setattr(runner, "MIN_FITTED_ROLLOUTS", FLOOR)
     monkeypatch.setattr(runner, "_COMPILED", {})
     monkeypatch.setattr(runner, "_memory_budget", lambda: 1e15)        # everything fits
     pl = runner.plan(sc, raw, "smoke")
-    assert [b.size for b in pl.batches] == [70] and len(runner._COMPILED) == 1   # compiled at plan time
+    assert [b.size for b in pl.batches] == [3] and len(runner._COMPILED) == 1   # compiled at plan time
     res = runner.run_batch(pl, pl.batches[0])
-    assert len(runner._COMPILED) == 1 and len(res.rows) == 70             # ... and that executable ran
+    assert len(runner._COMPILED) == 1 and len(res.rows) == 3             # ... and that executable ran
     monkeypatch.setattr(runner, "_memory_budget", lambda: 1.0)         # nothing fits: cut to the floor
     pl = runner.plan(sc, raw, "smoke")
-    assert [b.size for b in pl.batches] == [runner.MIN_FITTED_ROLLOUTS] * 2
-    assert [b.n_rollouts for b in pl.batches] == [64, 6]
+    assert [b.size for b in pl.batches] == [FLOOR] * 2
+    assert [b.n_rollouts for b in pl.batches] == [2, 1]
     monkeypatch.setattr(runner, "_memory_budget", lambda: None)        # CPU: no fitting, no compile
     monkeypatch.setattr(runner, "_COMPILED", {})
     pl = runner.plan(sc, raw, "smoke")
-    assert [b.size for b in pl.batches] == [70] and not runner._COMPILED
+    assert [b.size for b in pl.batches] == [3] and not runner._COMPILED
 
 
 def test_the_texture_bank_is_made_once_per_group(monkeypatch):

@@ -17,11 +17,13 @@ from harness.scenario import config
 from harness.experiment import rundir, sweep
 
 GAINS = str(config.SCENARIO_DIR / "gains" / "default.toml")
-# Oracle hover (no camera): four batches of one 30 s rollout, ~2 s each on a CPU.
+# Oracle hover (no camera): four batches of two 30 s rollouts, a few seconds each on a CPU.  Batches
+# of 2: the program that test_rollout_axis_sharded_over_two_devices compares each device's shard with,
+# so the reference run is that comparison too (one compile fewer).
 BODY = """
 name = "sweep_test"
 seed = 5
-rollouts = 4
+rollouts = 8
 [sim]
 duration_s = 30.0
 [flight]
@@ -31,7 +33,7 @@ hold_start_s = 4.0
 [output]
 trace_rollouts = [1]
 """
-BATCH = 1
+BATCH = 2
 
 
 def same_rows(a, b, rel=0.0):
@@ -104,10 +106,10 @@ def test_damaged_batch_files_are_recomputed_never_read(scen, reference, tmp_path
     p = rundir.batch_path(out, 2)
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])          # half-written
     (out / "results" / "batch-00003.parquet.tmp").write_bytes(b"x")  # a write that never got renamed
-    rundir.trace_path(out, 1).write_bytes(b"not an npz")               # batch 1 holds rollout 1's trace
+    rundir.trace_path(out, 0).write_bytes(b"not an npz")               # batch 0 holds rollout 1's trace
     sc, raw = config.load(scen)
     res = sweep.sweep(sc, raw, str(scen), out, BATCH, display=False)
-    assert res.computed == [1, 2] and res.reused == [0, 3]
+    assert res.computed == [0, 2] and res.reused == [1, 3]
     same_rows(res.result.rows, reference[1].result.rows)
 
 
@@ -159,8 +161,8 @@ def test_a_full_disk_keeps_the_finished_batches(scen, reference, tmp_path, monke
 
 def test_progress_reports_flight_seconds_per_second(reference):
     pr = reference[1].progress
-    assert pr.rollouts_done == pr.rollouts_total == 4 and pr.conditions_done == 1
-    assert pr.flight_s == pytest.approx(4 * 30.0)
+    assert pr.rollouts_done == pr.rollouts_total == 8 and pr.conditions_done == 1
+    assert pr.flight_s == pytest.approx(8 * 30.0)
     assert pr.flight_s_per_s == pytest.approx(pr.flight_s / pr.run_s) and pr.run_s > 0
     prov = json.loads((reference[0] / "provenance.json").read_text())
     first = prov["invocations"][0]
@@ -198,10 +200,10 @@ def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, refe
     same_rows(res.result.rows, reference[1].result.rows)
 
 
-def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
+def test_rollout_axis_sharded_over_two_devices(scen, reference, tmp_path):
     """Two (forced) CPU devices: each batch of 4 is split 2 + 2, and each
     device flies its shard as one device flies a batch of 2: the rows equal an
-    unsharded sweep in batches of 2.  On an AMD EPYC value for value; on an
+    unsharded sweep in batches of 2 (the `reference` run).  On an AMD EPYC value for value; on an
     Intel Xeon with AVX-512 (Sapphire Rapids) the partitioned program rounds
     differently and the closed loop carries the round-off through the 30 s
     until it moves a sonar range across a 3 mm quantum: measured 1.6e-6
@@ -218,8 +220,8 @@ def test_rollout_axis_sharded_over_two_devices(scen, tmp_path):
     assert json.loads((out / "provenance.json").read_text())["devices"] == ["cpu:0", "cpu:1"]
     sc, raw = config.load(scen)
     rows = sweep.gather(out, sweep.runner.plan(sc, raw, str(scen), 4)).rows
-    two = sweep.sweep(sc, raw, str(scen), tmp_path / "two", 2, display=False)
-    same_rows(rows, two.result.rows, rel=1e-2)
+    assert BATCH == 2
+    same_rows(rows, reference[1].result.rows, rel=1e-2)
 
 
 def _main(capsys, *argv):
@@ -245,7 +247,7 @@ def test_a_sweep_without_plotly_prints_no_report_line_and_keeps_every_row(scen, 
     assert "report.html not written" in e and f"harness report {out}" in e and e.count("\n") == 1, e
     assert "batches: 0 flown, 4 reused" in o and f"results: {out / 'results'}" in o
     same_rows(rundir.read_run(out).rows, reference[1].result.rows)
-    assert json.loads((out / "summary.json").read_text())["n_rollouts"] == 4 and (out / "report.md").exists()
+    assert json.loads((out / "summary.json").read_text())["n_rollouts"] == 8 and (out / "report.md").exists()
     rc, o, e = _main(capsys, "sweep", scen, "--out", out, "--batch-rollouts", BATCH)
     assert rc == 0 and f"report:  {out / 'report.html'}" in o and (out / "report.html").exists()
 

@@ -16,6 +16,7 @@ from harness.experiment import runner
 from harness.apps import tune
 from reports import stats
 from tests.scenario_cli import harness, write
+from tests.shapes import TUNE_ID_SETS
 
 # A hover on the oracle velocity (no camera: seconds on a CPU) that tune can identify.
 ORACLE = """
@@ -36,13 +37,25 @@ duration_s = 8.0
 """
 
 
+# The excitation test flies the identification flights' shape (shapes.TUNE_ID_SETS), so it shares
+# their compile with `id_flights` and every `harness tune` here.
+ID_SETS = TUNE_ID_SETS
+
+
 def test_excitation_signal_is_the_chirp_and_zero_amplitude_changes_nothing(tmp_path):
-    base = write(tmp_path, ORACLE + "\n[output]\ntrace_rollouts = [0]\ntrace_hz = 50\n")
-    sc0, raw0 = config.load(base)
-    on = ["flight.excitation.signal=chirp", "flight.excitation.start_s=3.0", "flight.excitation.duration_s=2.5",
-          "flight.excitation.f0_hz=0.5", "flight.excitation.f1_hz=2.0"]
-    sc1, raw1 = config.load(base, on)                                   # amplitudes 0
-    sc2, raw2 = config.load(base, on + ["flight.excitation.altitude_mps2=1.5", "flight.excitation.horizontal_mps2=0.4"])
+    from harness.engine import params
+    base = write(tmp_path, ORACLE)
+    sc0, raw0 = config.load(base, ID_SETS)
+    isc, _ = tune.id_scenario(*config.load(write(tmp_path, ORACLE, name="o.toml")), "oracle")
+    assert params.shape_key(sc0) == params.shape_key(isc)                              # one compile
+    assert (sc0.rollouts, sc0.output.trace_rollouts) == (isc.rollouts, isc.output.trace_rollouts)
+    # the chirp over the hold (3 s to 13 s of the 13.5 s flight): the hold's altitude std is the excited one
+    t0, dur, f0, f1 = 3.0, 10.0, 0.5, 2.0
+    on = ["flight.excitation.signal=chirp", f"flight.excitation.start_s={t0}", f"flight.excitation.duration_s={dur}",
+          f"flight.excitation.f0_hz={f0}", f"flight.excitation.f1_hz={f1}"]
+    sc1, raw1 = config.load(base, ID_SETS + on)                                   # amplitudes 0
+    sc2, raw2 = config.load(base, ID_SETS + on + ["flight.excitation.altitude_mps2=1.5",
+                                                  "flight.excitation.horizontal_mps2=0.4"])
     r0, r1, r2 = (runner.run(s, r) for s, r in ((sc0, raw0), (sc1, raw1), (sc2, raw2)))
     for a, b in zip(r0.rows, r1.rows):
         assert a["avg_pos_err_m"] == b["avg_pos_err_m"] and a["alt_std_m"] == b["alt_std_m"]
@@ -51,9 +64,9 @@ def test_excitation_signal_is_the_chirp_and_zero_amplitude_changes_nothing(tmp_p
     t = tr["t_s"].astype(np.float64)
     # The trace holds the setpoint of the last tick before its sample (1/500 s earlier).
     tk = t - 1.0 / 500
-    tp = tk - 3.0
-    ph = 2 * math.pi * (0.5 * tp + 1.5 * tp * tp / (2 * 2.5))
-    want = np.where((tp >= 0) & (tp < 2.5), np.sin(ph), 0.0)
+    tp = tk - t0
+    ph = 2 * math.pi * (f0 * tp + (f1 - f0) * tp * tp / (2 * dur))
+    want = np.where((tp >= 0) & (tp < dur), np.sin(ph), 0.0)
     np.testing.assert_allclose(tr["excite_mps2"][:, 0], 1.5 * want, atol=2e-4)
     np.testing.assert_allclose(tr["excite_mps2"][:, 1], 0.4 * want, atol=2e-4)
     e = control.ExcitationParams(kind=np.int32(2), start_s=np.float32(1.0), duration_s=np.float32(2.0),
