@@ -17,6 +17,7 @@ from harness import scenario
 from harness.apps import outputs
 from harness.experiment import rundir
 from reports import html, stats
+from shapes import PAPER_TABLE_SETS
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 EVIL = '<script>window.__pwned = 1</script> & "quotes"'
@@ -28,11 +29,13 @@ TINY = ["rollouts=2", "sim.duration_s=5.0", "flight.hold_start_s=3.0", "flight.t
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """A paper_table sweep (at the shape tests/test_reference.py flies, whose compile it shares:
+    3 x 7 s, rollout 0 traced) and a tiny variance_law sweep at two image sizes."""
     base = tmp_path_factory.mktemp("report")
     out = []
-    for name, extra in (("paper_table", [f"description={json.dumps(EVIL)}"]),
-                        ("variance_law", ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
-        scn = scenario.load(scenario.SCENARIO_DIR / f"{name}.toml", TINY + extra)
+    for name, sets in (("paper_table", PAPER_TABLE_SETS + [f"description={json.dumps(EVIL)}"]),
+                       ("variance_law", TINY + ['design.grid={"camera.binning"=[8,4],"imu.noise_scale"=[1.0,10.0]}'])):
+        scn = scenario.load(scenario.SCENARIO_DIR / f"{name}.toml", sets)
         res, *_ = outputs.sweep_and_report(scn, base / name, display=False)
         out.append(res.out)
     return out
