@@ -1,4 +1,4 @@
-"""The README's findings tables from finished run directories (rows only; never flies).
+"""docs/findings.md's tables from finished run directories (rows only; never flies).
 
     python benchmarks/findings.py RUN_DIR [RUN_DIR ...] [--out findings/] [--tag 2026-12-18-h100]
 

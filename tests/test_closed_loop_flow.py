@@ -1,5 +1,5 @@
 """The seed's flow pipeline closing the horizontal loop (short CPU flights;
-the 64 x 30 s done-when figures are in the README, from `harness run`)."""
+the 64 x 30 s done-when figures are in docs/findings.md, from `harness run`)."""
 import math
 
 import numpy as np
@@ -193,7 +193,7 @@ def test_sonar_outage_the_ekf_holds_and_the_seed_filter_does_not(variants):
     propagates height on the accelerometer and keeps flying on every rollout.
     The seed's constant-velocity filter predicts at its last velocity, the
     altitude loop's velocity integrator winds up against an estimate that
-    does not move, and the vehicle leaves its height (README "Findings").
+    does not move, and the vehicle leaves its height (docs/findings.md).
     Paired on the same flights.  Measured after issue 17 (sonar rounded):
     EKF alt std 0.060, 0.061, 0.054 m (no outage: 0.0040 to 0.0041 m; with
     the camera on, flow updates move the unranged height through its 1/h
@@ -214,7 +214,7 @@ def test_sonar_outage_the_ekf_holds_and_the_seed_filter_does_not(variants):
 def test_ekf_estimates_velocity_better_than_the_seed_chain(variants):
     """Paired by rollout (the same flights): the EKF's velocity error is well
     under the seed chain's on every rollout.  Measured ratios 0.36, 0.13, 0.45
-    (README, 64 x 30 s on an H100: 0.0129 / 0.0232 = 0.56); bound 0.7."""
+    (docs/findings.md, 64 x 30 s on an H100: 0.0129 / 0.0232 = 0.56); bound 0.7."""
     per, rows, _ = variants
     assert per["ekf"]["n_failed"] == 0 and per["paper"]["n_failed"] == 0
     ekf, paper = _paired(rows, "ekf", "paper", "vel_est_rmse_mps")
@@ -236,7 +236,7 @@ def test_gyro_compensation_steadies_the_attitude_and_the_velocity(variants):
     """paper_gyro (integrated gyro x focal length, as PX4) against the seed's
     crossed formula on the same flights: roll/pitch std and velocity error
     both fall.  Measured ratios per rollout: roll/pitch std 0.19, 0.17, 0.22;
-    velocity error 0.32, 0.12, 0.40 (README, RotorS bias, 64 x 30 s:
+    velocity error 0.32, 0.12, 0.40 (docs/findings.md, RotorS bias, 64 x 30 s:
     0.14 / 1.60 deg).  Bounds 0.5 and 0.7."""
     per, rows, _ = variants
     g, p = _paired(rows, "paper_gyro", "paper", "rollpitch_std_deg")
@@ -248,7 +248,7 @@ def test_gyro_compensation_steadies_the_attitude_and_the_velocity(variants):
 def test_without_the_flow_kalman_filter_the_attitude_is_steadier(variants):
     """paper_no_flow_kf: the flow Kalman filter's lag works against the
     instantaneous rotation compensation, so removing it lowers roll/pitch
-    std on every flight (README "Findings").  Measured ratios 0.89, 0.91,
+    std on every flight (docs/findings.md).  Measured ratios 0.89, 0.91,
     0.91 on these flights; bound 0.97 (the filter is really switched off:
     the ratio would be 1 otherwise)."""
     per, rows, _ = variants

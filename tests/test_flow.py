@@ -228,7 +228,7 @@ def test_tracking_histogram_counts_what_the_flow_reports():
     12.2 reads 2.7, 16.2 reads 0.3, every region valid, quality 1): the estimator would use it
     (quality above gains.flow.quality_min) though it is wrong, so it is counted as used and not
     tracked.  This is why the flow past its ceiling does not fall silent and the loss-of-position
-    failsafe does not see it (README, "Findings")."""
+    failsafe does not see it (docs/findings.md)."""
     from harness.world import camera, metrics
     from test_camera import CAM_B
     tile = textures.make("gravel", 1.0)

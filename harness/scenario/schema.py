@@ -129,7 +129,7 @@ class Imu(Section):
     # removes the MPU-6000's +-50 mg initial zero-g tolerance): the zero-g
     # drift with temperature, +-35 mg over 0-70 C (X, Y), taken over a 10 C
     # change since calibration: 5 mg = 0.049 m/s^2.  RotorS uses 0.196
-    # (20 mg, the uncalibrated ADIS16448's); README "Findings" flies both.
+    # (20 mg, the uncalibrated ADIS16448's); docs/findings.md flies both.
     accel_bias_sigma: float = F(0.049, 0, 5, unit="m/s^2", doc="accel bias after calibration, 1 sigma per axis")
     noise_scale: float = F(1.0, 0, 1000, doc="attitude-noise knob: multiplies all IMU white noise")
     # MPU-6000 datasheet: gyro sensitivity scale factor tolerance +-3% at 25 C (0: calibrated).
@@ -404,7 +404,7 @@ class TuneDesign(Section):
 
 
 class Tune(Section):
-    """``harness tune``: identification flights, design and noise fit (docs: README "Gain fitting")."""
+    """``harness tune``: identification flights, design and noise fit (docs: docs/usage.md "Gain fitting")."""
     loops: list[Literal["altitude", "horizontal"]] = Field(["altitude", "horizontal"], min_length=1,
                                                           description="loops to design (the attitude model is fitted for the horizontal plant)")
     cases: list[str] = Field(default_factory=list, description="design cases to identify and design on (empty: every condition)")
