@@ -9,8 +9,11 @@ import os
 from harness.experiment import runner
 
 MAX_RETRIES = 3
-# Passed on to the workers, so they share this machine's compilation cache and platform choice.
-WORKER_ENV = ("JAX_COMPILATION_CACHE_DIR", "JAX_PLATFORMS")
+# Passed on to the workers, so they configure JAX as this process does: its compilation cache, platform
+# and every other JAX_* setting (JAX_NUMPY_DTYPE_PROMOTION is part of a program's cache key: a worker
+# without it names the program's helpers differently and compiles again what the cache already holds).
+WORKER_ENV_PREFIX = "JAX_"
+WORKER_ENV = ("XLA_FLAGS",)
 
 
 def _task(pl: runner.Plan, b: runner.Batch) -> runner.BatchResult:
@@ -26,7 +29,7 @@ def backend(address: str):
         if not todo:
             return
         if not ray.is_initialized():
-            env = {k: v for k, v in os.environ.items() if k in WORKER_ENV}
+            env = {k: v for k, v in os.environ.items() if k.startswith(WORKER_ENV_PREFIX) or k in WORKER_ENV}
             env.setdefault("JAX_COMPILATION_CACHE_DIR", str(runner.CACHE_DIR))
             ray.init(address=None if address == "local" else address, include_dashboard=False,
                      log_to_driver=False, runtime_env={"env_vars": env}, logging_level="ERROR")
