@@ -17,7 +17,7 @@ from harness import scenario
 from harness.experiment import rundir, sweep
 
 GAINS = str(scenario.SCENARIO_DIR / "gains" / "default.toml")
-# Oracle hover (no camera): four batches of two 30 s rollouts, a few seconds each on a CPU.  Batches
+# Oracle hover (no camera): four batches of two 10 s rollouts, about a second each on a CPU.  Batches
 # of 2: the program that test_rollout_axis_sharded_over_two_devices compares each device's shard with,
 # so the reference run is that comparison too (one compile fewer).
 BODY = """
@@ -25,7 +25,7 @@ name = "sweep_test"
 seed = 5
 rollouts = 8
 [sim]
-duration_s = 30.0
+duration_s = 10.0
 [flight]
 takeoff_at_s = 0.5
 climb_rate_mps = 0.8
@@ -162,7 +162,7 @@ def test_a_full_disk_keeps_the_finished_batches(scen, reference, tmp_path, monke
 def test_progress_reports_flight_seconds_per_second(reference):
     pr = reference[1].progress
     assert pr.rollouts_done == pr.rollouts_total == 8 and pr.conditions_done == 1
-    assert pr.flight_s == pytest.approx(8 * 30.0)
+    assert pr.flight_s == pytest.approx(8 * 10.0)
     assert pr.flight_s_per_s == pytest.approx(pr.flight_s / pr.run_s) and pr.run_s > 0
     prov = json.loads((reference[0] / "provenance.json").read_text())
     first = prov["invocations"][0]
@@ -205,7 +205,7 @@ def test_rollout_axis_sharded_over_two_devices(scen, reference, tmp_path):
     device flies its shard as one device flies a batch of 2: the rows equal an
     unsharded sweep in batches of 2 (the `reference` run).  On an AMD EPYC value for value; on an
     Intel Xeon with AVX-512 (Sapphire Rapids) the partitioned program rounds
-    differently and the closed loop carries the round-off through the 30 s
+    differently and the closed loop carries the round-off through the flight
     until it moves a sonar range across a 3 mm quantum: measured 1.6e-6
     relative in avg_pos_err_m at ae1913d, and 1.4e-3 in alt_std_m after
     issue 17 rounds the echo time.  So floats are compared to 1e-2 relative

@@ -5,6 +5,7 @@ directory, resume and backends are :mod:`harness.experiment.sweep`."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any
 
@@ -365,17 +366,26 @@ def example_frames(eng: sim.Engine, state, p: sim.Params, bank, i: int) -> dict[
     (n,) textured and in range; flow_kept (n,) also kept by the filter."""
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]), state)
     pi = jax.tree_util.tree_map(lambda x: x[i], p)
+    prev, cur, d, valid, kept = _example_pair(eng, one, pi, bank)
+    h, w = eng.static.cam_shape
+    return {"frame_prev": np.asarray(prev, np.float32), "frame_cur": np.asarray(cur, np.float32), "flow_vec": np.asarray(d),
+            "flow_valid": np.asarray(valid), "flow_kept": np.asarray(kept),
+            "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _example_pair(eng: sim.Engine, one, pi: sim.Params, bank):
+    """example_frames' frames and region flow, one compiled program (run op by op, its few
+    hundred operations each compile on their own: 21 s in a fresh process on the 2-core
+    machine, against about 1 s jitted and then from the persistent cache)."""
     st = eng.static
     kf = jnp.int32(st.n_steps // st.every_cam - 1)
     dt = st.every_cam * st.dt_s
     nxt = one.replace(data=one.data.replace(qpos=one.data.qpos.at[:3].add(one.data.qvel[:3] * dt)))
     prev, cur = eng.frame(one, kf, pi, bank), eng.frame(nxt, kf + 1, pi, bank)
     d, valid = est_flow.region_flow(prev, cur, pi.flow)
-    vec, kept = est_flow.lb_filter(d, valid, pi.flow)
-    h, w = st.cam_shape
-    return {"frame_prev": np.asarray(prev, np.float32), "frame_cur": np.asarray(cur, np.float32), "flow_vec": np.asarray(d),
-            "flow_valid": np.asarray(valid), "flow_kept": np.asarray(kept),
-            "flow_centres": est_flow.region_centres(h, w, pi.flow.region_px)}
+    _, kept = est_flow.lb_filter(d, valid, pi.flow)
+    return prev, cur, d, valid, kept
 
 
 def _trace_slots(pl: Plan, group: int, rollouts: tuple[int, ...]) -> int:
