@@ -232,8 +232,14 @@ def tune_text(res) -> str:
         lines.append(f"{k}: " + (", ".join(f"{n} {x:.4g}" for n, x in v["values"].items()) if "values" in v
                                  else f"not fitted ({v['error']})")
                      + (f"; not written ({v['not_written']})" if v.get("not_written") and "values" in v else ""))
+    j = res.info.get("judge")
+    if j:
+        sel = {c["name"]: c["selection"] for c in j["candidates"] if c["selection"]}
+        lines.append(f"judge: {len(sel)} candidates flown, best {j['best']} (score {sel[j['best']]['score']:.4g}, "
+                     f"start {sel['start']['score']:.4g}); written: {j['chosen']}: {j['verdict']}")
     tm = res.timing_s
     lines.append(f"time: flights {tm['flights']:.1f} s, identification {tm['identification']:.1f} s, design "
-                 f"{tm['design']:.1f} s, noise fit {tm['noise_fit']:.1f} s, total {tm['total']:.1f} s")
+                 f"{tm['design']:.1f} s, noise fit {tm['noise_fit']:.1f} s, judge {tm.get('judge', 0.0):.1f} s, "
+                 f"total {tm['total']:.1f} s")
     lines += [f"gains:   {res.gains_path}", f"details: {res.details_path}", f"compare: {res.compare_scenario}"]
     return "\n".join(lines)

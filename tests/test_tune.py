@@ -35,6 +35,9 @@ rollouts = 3
 quiet_s = 2.0
 [tune.excitation]
 duration_s = 8.0
+[tune.select]
+rollouts = 2
+confirm_rollouts = 4
 """
 
 
@@ -112,7 +115,19 @@ def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
     g = tomllib.loads(text)["gains"]
     schema.Gains.model_validate(g)
     assert g["label"] == "tuned"
-    assert g["altitude_loop"]["ki_vel"] == pytest.approx(info["designs"]["altitude"]["tuned"]["ki_vel"], rel=1e-3)
+    # what is written is the judge's choice: a candidate confirmed on fresh seeds, or the start
+    j = info["judge"]
+    chosen = next(c for c in j["candidates"] if c["name"] == j["chosen"])
+    for loop, vals in chosen["loops"].items():
+        for k, v in vals.items():
+            assert g[tune.LOOP_KEYS[loop]][k] == pytest.approx(v, rel=1e-3), (loop, k)
+    if j["chosen"] != "start":
+        assert j["confirmation"]["accepted"] and j["confirmation"]["ci95"][1] < 1.0
+        assert chosen["meets_floor"]
+    assert "| candidate | Ms bound |" in text and f"Written: {j['chosen']}" in text
+    flown = [c for c in j["candidates"] if c["selection"]]
+    assert flown[0]["name"] == "start" and len(flown) >= 2
+    assert all(c["selection"]["n"] == 2 for c in flown)             # tune.select.rollouts x 1 condition
     # a scenario includes it
     s2 = d / "uses_tuned.toml"
     s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 10.0\n')
@@ -207,3 +222,29 @@ def test_bad_loops_flag_is_one_line(tmp_path):
     p = write(tmp_path, ORACLE)
     r = harness("tune", str(p), "--loops", "altitude,yaw", cwd=tmp_path)
     assert r.returncode == 2 and "--loops: 'yaw' is not a loop" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
+    """A candidate family of one conservative design (|S| <= 1.3: a sluggish
+    hold; measured on ORACLE's selection flights 0.262 m against the start's
+    0.046 m average position error) against the hand-set start (max Ms 2.05):
+    the judge flies both and writes the start's loop gains, saying why."""
+    p = write(tmp_path, ORACLE + "ms_grid = [1.3]\n")
+    out = tmp_path / "g.toml"
+    r = harness("tune", str(p), "--out", str(out), "--work", str(tmp_path / "w"), cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads((tmp_path / "w" / "tune.json").read_text())
+    j = info["judge"]
+    sel = {c["name"]: c["selection"] for c in j["candidates"] if c["selection"]}
+    assert set(sel) == {"start", "ms1.3"}
+    print("selection scores", {k: v["score"] for k, v in sel.items()}, j["verdict"])
+    g = tomllib.loads(out.read_text())["gains"]
+    start = tune.start_loops(scenario.load(p).spec)
+    if j["chosen"] == "start":
+        for loop, vals in start.items():
+            assert all(g[tune.LOOP_KEYS[loop]][k] == pytest.approx(v, rel=1e-4) for k, v in vals.items())
+        assert "the start" in r.stdout
+    else:
+        assert j["confirmation"]["accepted"]
+    assert sel["ms1.3"]["score"] > 2 * sel["start"]["score"]
+    assert j["chosen"] == "start" and j["confirmation"] is None

@@ -332,7 +332,7 @@ LOOP_KEYS = {"altitude": "altitude_loop", "horizontal": "horizontal_loop"}
 GRID_SPARES = ((1e-3, 200), (4e-3, 400), (1.6e-2, 800))
 
 
-def design(plants: dict[str, list], sc: scenario.Spec) -> dict[str, Any]:
+def design(plants: dict[str, list], sc: scenario.Spec, curves: bool = True) -> dict[str, Any]:
     from tuning import pid
     d = sc.tune.design
     out = {}
@@ -363,8 +363,40 @@ def design(plants: dict[str, list], sc: scenario.Spec) -> dict[str, Any]:
                      "history": list(map(float, res.history)), "binding": res.binding,
                      "plants": [p.to_dict() for p in ps], "margins_start": before, "margins_tuned": after,
                      "spec": {"ms_max": d.ms_max, "mt_max": d.mt_max, "mks_max": d.mks_max},
-                     "curves": _curves(ps, start, tuned, spec.w_rps)}
+                     "curves": _curves(ps, start, tuned, spec.w_rps) if curves else None}
     return out
+
+
+def design_family(plants: dict[str, list], sc: scenario.Spec, start: dict[str, dict], noises: dict):
+    """The judge's candidates (harness/apps/judge.py): the start; the design of
+    every loop at each bound of tune.select.ms_grid (one bound for all loops; a
+    bound the design cannot meet from this start is skipped and named); and,
+    where an ALS fit is usable, the start's loops with the fitted noises.
+    Returns (candidates, skipped [(bound, reason)])."""
+    from harness.apps import judge
+    ps_of = {loop: plants[loop] for loop in sc.tune.loops}
+
+    def margins(gset: dict[str, dict]) -> dict[str, list]:
+        return {loop: [{**_margins(p, gset[loop]), "plant": p.name} for p in ps] for loop, ps in ps_of.items()}
+
+    start_loops = {loop: dict(start[loop]) for loop in sc.tune.loops}
+    cands = [judge.Candidate(judge.START, start_loops, {}, margins(start_loops))]
+    skipped = []
+    for ms in sc.tune.select.ms_grid:
+        at = sc.model_copy(update={"tune": sc.tune.model_copy(update={
+            "design": sc.tune.design.model_copy(update={"ms_max": float(ms)})})})
+        try:
+            d = design(plants, at, curves=False)
+        except TuneError as e:
+            skipped.append((float(ms), str(e)))
+            continue
+        loops = {loop: dict(d[loop]["tuned"]) for loop in sc.tune.loops}
+        cands.append(judge.Candidate(f"ms{ms:g}", loops, {}, margins(loops), ms_bound=float(ms)))
+    fitted = {sec: {n: _sig(v) for n, v in fit["values"].items()} for sec, fit in noises.items()
+              if usable(fit, sc.gains.model_dump(mode="json")[sec]) is None}
+    if fitted:
+        cands.append(judge.Candidate("noise_fit", start_loops, fitted, margins(start_loops)))
+    return cands, skipped
 
 
 def _feasible_start(loop: str, plants, start: dict, ms_max: float) -> tuple[dict, dict]:
@@ -511,6 +543,82 @@ def gains_tree(sc: scenario.Spec, designs: dict, noises: dict) -> dict:
     return g
 
 
+def candidate_tree(sc: scenario.Spec, cand) -> dict:
+    """The scenario's gains with a judged candidate's loops and noises in, label 'tuned'."""
+    g = sc.gains.model_dump(mode="json")
+    g["label"] = "tuned"
+    for loop, vals in cand.loops.items():
+        g[LOOP_KEYS[loop]].update({k: round(v, 4) for k, v in vals.items()})
+    for sec, vals in cand.noises.items():
+        g[sec].update(vals)
+    return g
+
+
+def start_loops(sc: scenario.Spec) -> dict[str, dict[str, float]]:
+    """The scenario's own cascade gains per loop (the start every candidate is judged against)."""
+    return {loop: {k: float(getattr(getattr(sc.gains, key), k)) for k in ("kp_pos", "kp_vel", "ki_vel")}
+            for loop, key in LOOP_KEYS.items()}
+
+
+def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, progress) -> dict[str, Any]:
+    """Fly the candidate family (design_family) on the scenario's conditions, choose
+    on the selection flights and confirm the winner against the start on fresh seeds
+    (harness/apps/judge.py).  Returns the judge's record, with the chosen Candidate
+    under "chosen_candidate"."""
+    from harness.apps import judge
+    sc = scn.spec
+    t = sc.tune.select
+    cands, skipped = design_family(plants, sc, start_loops(sc), noises)
+    start = cands[0]
+    others = [c for c in cands if c.name != judge.START]
+    ok = [c for c in others if c.meets(t.floor_ms, t.floor_dm_s)]
+    if not others:
+        raise TuneError(f"tune: no candidate could be designed at any bound of tune.select.ms_grid "
+                        f"({skipped[0][1] if skipped else 'empty grid'})")
+    if not ok:
+        best = min(others, key=lambda c: (c.worst()[0], -c.worst()[1]))
+        ms, dm, where = best.worst()
+        raise TuneError(f"tune: no candidate meets the margin floor (Ms <= {t.floor_ms:g} and delay margin >= "
+                        f"{t.floor_dm_s:g} s on every plant): the best, {best.name}, reaches Ms {ms:.2f} and delay "
+                        f"margin {dm:.3f} s, limited by plant {where}; relax tune.select.floor_ms or floor_dm_s")
+    eligible = [start] + ok
+    sel_scn = judge.flights(scn, eligible, t.rollouts, judge.SELECT_SEED, LOOP_KEYS)
+    n_world = len(sel_scn.conditions) // len(eligible)
+    progress(f"tune: judging {len(eligible)} candidates ({', '.join(c.name for c in eligible)}) on {n_world} "
+             f"condition(s) x {t.rollouts} rollouts, common random numbers, scored by {t.metric} "
+             f"(a failed rollout scores {t.failure_penalty:g})")
+    sel = runner.run(sel_scn)
+    sel_scores = judge.scores(judge.table(sel.rows, sel.conditions, t.metric, t.failure_penalty))
+    best = min(eligible, key=lambda c: (sel_scores[c.name]["score"], c.name != judge.START))
+    conf = None
+    if best.name == judge.START:
+        chosen, verdict = start, "the start scored best on the selection flights: its gains are written"
+    else:
+        progress(f"tune: confirming {best.name} against the start on fresh seeds ({n_world} condition(s) x "
+                 f"{t.confirm_rollouts} rollouts each)")
+        c_run = runner.run(judge.flights(scn, [start, best], t.confirm_rollouts, judge.CONFIRM_SEED, LOOP_KEYS))
+        conf = judge.confirm(judge.table(c_run.rows, c_run.conditions, t.metric, t.failure_penalty), best.name)
+        if conf["accepted"]:
+            chosen = best
+            verdict = (f"{best.name} confirmed: {t.metric} x{conf['factor']:.3f} of the start's "
+                       f"[{conf['ci95'][0]:.3f}, {conf['ci95'][1]:.3f}] on fresh seeds; its gains are written")
+        else:
+            chosen = start
+            verdict = (f"no candidate beats the start on the confirmation: {best.name} x{conf['factor']:.3f} "
+                       f"[{conf['ci95'][0]:.3f}, {conf['ci95'][1]:.3f}] ({conf['why_not']}); the start's gains are written")
+    progress(f"tune: {verdict}")
+    rec = []
+    for c in cands:
+        ms, dm, where = c.worst()
+        rec.append({"name": c.name, "ms_bound": c.ms_bound, "loops": c.loops, "noises": c.noises, "margins": c.margins,
+                    "max_ms": ms, "min_dm_s": dm, "limiting_plant": where,
+                    "meets_floor": c.meets(t.floor_ms, t.floor_dm_s), "selection": sel_scores.get(c.name)})
+    return {"select": t.model_dump(mode="json"), "candidates": rec, "skipped": [{"ms": m, "why": w} for m, w in skipped],
+            "seeds": {"selection": sel_scn.spec.seed, "confirmation": (sc.seed + judge.CONFIRM_SEED) % (2**31 - 1)},
+            "best": best.name, "confirmation": conf, "chosen": chosen.name, "verdict": verdict,
+            "chosen_candidate": chosen}
+
+
 def _g(x) -> str:
     return "-" if x is None else f"{x:.4g}"
 
@@ -563,6 +671,29 @@ def header_lines(sc: scenario.Spec, source: str, info: dict) -> list[str]:
                          + (f"; NOT written: {why}, the scenario's values are kept" if why else "; written"))
         else:
             lines.append(f"  {k}: not fitted ({v['error']}); the scenario's values are kept")
+    j = info.get("judge")
+    if j:
+        t = j["select"]
+        lines += ["", f"Judged in flight (harness/apps/judge.py): the candidates on the scenario's conditions, "
+                      f"{t['rollouts']} rollouts each (seed {j['seeds']['selection']}), common random numbers, "
+                      f"scored by mean {t['metric']} (a failed rollout scores {t['failure_penalty']:g}); margin floor "
+                      f"Ms <= {t['floor_ms']:g}, delay margin >= {t['floor_dm_s']:g} s on every plant:",
+                  "| candidate | Ms bound | max Ms | min delay margin s | floor | score | failed |"]
+        for c in j["candidates"]:
+            s_ = c["selection"]
+            lines.append(f"| {c['name']} | {_g(c['ms_bound'])} | {c['max_ms']:.2f} | {c['min_dm_s']:.3f} | "
+                         f"{'meets' if c['meets_floor'] else 'fails'} | {_g(s_['score']) if s_ else 'not flown'} | "
+                         f"{(str(s_['n_failed']) + '/' + str(s_['n'])) if s_ else '-'} |")
+        for sk in j["skipped"]:
+            lines.append(f"  bound {sk['ms']:g}: not designed ({sk['why']})")
+        cf = j["confirmation"]
+        if cf:
+            lines.append(f"Confirmation (seed {j['seeds']['confirmation']}, {t['confirm_rollouts']} rollouts per condition, "
+                         f"paired): {cf['winner']} / start = {cf['factor']:.3f} [{cf['ci95'][0]:.3f}, {cf['ci95'][1]:.3f}]")
+            for w, v in cf["per_condition"].items():
+                lines.append(f"  {w}: x{v['factor']:.3f} [{v['ci95'][0]:.3f}, {v['ci95'][1]:.3f}], failed "
+                             f"{v['n_failed']} (start {v['n_failed_start']}) of {v['n']}")
+        lines.append(f"Written: {j['chosen']} ({j['verdict']}).")
     lines.append("Not designed here: the rate and attitude loops, the EKF's and the barometer filter's noises.")
     return lines
 
@@ -603,6 +734,9 @@ def run(scn: scenario.Scenario, out_gains: Path, work: Path,
     compare_path = compare_path or work / "compare.toml"
     t0 = time.perf_counter()
     sc, raw, source = scn.spec, scn.tree, scn.source
+    if sc.tune.select.enabled:
+        from harness.apps import judge
+        judge.check_metric(sc.tune.select.metric)
     ids = id_scenario(scn)
     isc, conds = ids.spec, ids.conditions
     progress(f"tune: flying {len(conds)} condition(s) x {isc.rollouts} identification rollouts x "
@@ -624,6 +758,8 @@ def run(scn: scenario.Scenario, out_gains: Path, work: Path,
     for k, v in noises.items():
         v["not_written"] = usable(v, start_g[k])
     t4 = time.perf_counter()
+    select = judge_stage(scn, plants, noises, progress) if sc.tune.select.enabled else None
+    t5 = time.perf_counter()
     info = {
         "scenario": sc.name, "source": source, "commit": rundir.git_commit(),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
@@ -633,10 +769,12 @@ def run(scn: scenario.Scenario, out_gains: Path, work: Path,
                                                               for kk, vv in item["example"].items()}}
                      for item in v] for k, v in fits.items()},
         "designs": designs, "noises": noises,
-        "timing_s": {"flights": t1 - t0, "identification": t2 - t1, "design": t3 - t2, "noise_fit": t4 - t3},
+        "timing_s": {"flights": t1 - t0, "identification": t2 - t1, "design": t3 - t2, "noise_fit": t4 - t3,
+                     "judge": t5 - t4},
+        "judge": None if select is None else {k: v for k, v in select.items() if k != "chosen_candidate"},
         "tune": sc.tune.model_dump(mode="json"), "start_gains": sc.gains.model_dump(mode="json"),
     }
-    tree = gains_tree(sc, designs, noises)
+    tree = candidate_tree(sc, select["chosen_candidate"]) if select else gains_tree(sc, designs, noises)
     text = gains_toml(tree, header_lines(sc, source, info))
     # tune validates its own output: the scenario with this gains table must load
     try:

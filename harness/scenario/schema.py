@@ -403,6 +403,23 @@ class TuneDesign(Section):
     max_iter: int = Field(60, ge=1, le=1000, description="convex-concave iterations per design step")
 
 
+class TuneSelect(Section):
+    """The judge (harness/apps/judge.py): the design family flown with common random numbers, chosen on one
+    set of seeds and confirmed against the start on another; tune never writes gains worse than its start."""
+    enabled: bool = Field(True, description="fly the candidates and confirm the winner (off: write the design at tune.design.ms_max, unjudged)")
+    ms_grid: list[Annotated[float, at.Gt(1.0), at.Le(5.0)]] = Field(
+        [1.3, 1.6, 1.9, 2.2, 2.5], min_length=1, max_length=12,
+        description="sensitivity bounds |S| the candidate family is designed at (one bound for every loop)")
+    floor_ms: float = F(2.5, gt=1.0, hi=10, doc="margin floor: a candidate's Ms on every identified plant at most this")
+    floor_dm_s: float = F(0.05, 0, 5, unit="s", doc="margin floor: a candidate's delay margin on every identified plant at least this")
+    metric: str = Field("avg_pos_err_m", min_length=1, description="the rollout row column the candidates are scored by (lower is better)")
+    failure_penalty: float = F(1.0, 0, 1e6, doc="a failed or failsafe rollout's score, in the metric's unit "
+                                                 "(1 m of average position error: ten times the seed's indoor bound)")
+    rollouts: int = Field(8, ge=2, le=100_000, description="selection flights: rollouts per candidate and condition")
+    confirm_rollouts: int = Field(16, ge=4, le=100_000, description="confirmation flights (fresh seeds): rollouts of the winner "
+                                                                  "and of the start per condition")
+
+
 class Tune(Section):
     """``harness tune``: identification flights, design and noise fit (docs: docs/usage.md "Gain fitting")."""
     loops: list[Literal["altitude", "horizontal"]] = Field(["altitude", "horizontal"], min_length=1,
@@ -418,6 +435,7 @@ class Tune(Section):
     saturation_max: float = F(0.05, 0, 1, doc="fraction of excitation samples at a rotor or tilt limit above which it is refused")
     noise_fit: bool = Field(True, description="fit the sonar and flow filters' noises by ALS")
     design: TuneDesign = TuneDesign()
+    select: TuneSelect = TuneSelect()
 
 
 class Output(Section):
