@@ -37,8 +37,10 @@ quiet_s = 2.0
 duration_s = 8.0
 [tune.select]
 rollouts = 2
-confirm_rollouts = 4
+confirm_rollouts = 6
 """
+# The judge's flights at one compiled shape (12 rollouts of 6 s): the default ms_grid's 5 designs and
+# the start x 2 rollouts, the confirmation's 2 sets x 6, and the never-worse test's 2 sets x 6.
 
 
 # The excitation test flies the identification flights' shape (shapes.TUNE_ID_SETS), so it shares
@@ -229,7 +231,7 @@ def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
     hold; measured on ORACLE's selection flights 0.262 m against the start's
     0.046 m average position error) against the hand-set start (max Ms 2.05):
     the judge flies both and writes the start's loop gains, saying why."""
-    p = write(tmp_path, ORACLE + "ms_grid = [1.3]\n")
+    p = write(tmp_path, ORACLE.replace("rollouts = 2\nconfirm", "rollouts = 6\nconfirm") + "ms_grid = [1.3]\n")
     out = tmp_path / "g.toml"
     r = harness("tune", str(p), "--out", str(out), "--work", str(tmp_path / "w"), cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
