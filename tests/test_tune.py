@@ -228,8 +228,8 @@ def test_bad_loops_flag_is_one_line(tmp_path):
 
 def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
     """A candidate family of one conservative design (|S| <= 1.3: a sluggish
-    hold; measured on ORACLE's selection flights 0.262 m against the start's
-    0.046 m average position error) against the hand-set start (max Ms 2.05):
+    hold; measured on these selection flights, 6 rollouts, 0.201 m against the
+    start's 0.033 m average position error) against the hand-set start (max Ms 2.05):
     the judge flies both and writes the start's loop gains, saying why."""
     p = write(tmp_path, ORACLE.replace("rollouts = 2\nconfirm", "rollouts = 6\nconfirm") + "ms_grid = [1.3]\n")
     out = tmp_path / "g.toml"
