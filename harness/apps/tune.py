@@ -571,7 +571,9 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
     cands, skipped = design_family(plants, sc, start_loops(sc), noises)
     start = cands[0]
     others = [c for c in cands if c.name != judge.START]
-    ok = [c for c in others if c.meets(t.floor_ms, t.floor_dm_s)]
+    # The floor is on the loops tune designs: a candidate that keeps the start's loops (the noise fit)
+    # has the start's margins, and the start is judged whatever its margins (it is the fallback).
+    ok = [c for c in others if c.meets(t.floor_ms, t.floor_dm_s) or c.loops == start.loops]
     if not others:
         raise TuneError(f"tune: no candidate could be designed at any bound of tune.select.ms_grid "
                         f"({skipped[0][1] if skipped else 'empty grid'})")
@@ -612,7 +614,8 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
         ms, dm, where = c.worst()
         rec.append({"name": c.name, "ms_bound": c.ms_bound, "loops": c.loops, "noises": c.noises, "margins": c.margins,
                     "max_ms": ms, "min_dm_s": dm, "limiting_plant": where,
-                    "meets_floor": c.meets(t.floor_ms, t.floor_dm_s), "selection": sel_scores.get(c.name)})
+                    "meets_floor": c.meets(t.floor_ms, t.floor_dm_s), "start_loops": c.loops == start.loops,
+                    "selection": sel_scores.get(c.name)})
     return {"select": t.model_dump(mode="json"), "candidates": rec, "skipped": [{"ms": m, "why": w} for m, w in skipped],
             "seeds": {"selection": sel_scn.spec.seed, "confirmation": (sc.seed + judge.CONFIRM_SEED) % (2**31 - 1)},
             "best": best.name, "confirmation": conf, "chosen": chosen.name, "verdict": verdict,
