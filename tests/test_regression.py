@@ -321,3 +321,12 @@ def test_on_the_committed_baseline_a_change_twice_the_tolerance_fails_paired_and
     cmp = regression.compare(doc, worse, cs, platform={}, scenario=doc["scenario"])
     assert bad(cmp) == sorted(("paper", m) for m in regression.GATED)
     assert bad(cmp, "statistical") == [] and cmp.failed_checks == ["paired"]
+
+
+def test_the_baseline_hash_sees_the_flights_and_not_tune():
+    """A change any flight reads changes the recorded scenario hash; a tune.* key does not."""
+    from harness import scenario
+    h = lambda sets: regress.scenario_info(scenario.load(regress.SCENARIO, sets).spec, [])["resolved_sha256"]
+    base = h([])
+    assert h(["tune.select.rollouts=9"]) == base and h(["tune.design.ms_max=2.0"]) == base
+    assert h(["wind.mean_speed_mps=1.25"]) != base and h(["gains.horizontal_loop.kp_pos=0.9"]) != base

@@ -27,8 +27,13 @@ BASELINE = ROOT / "tests" / "baselines" / "regression.json"
 
 
 def scenario_info(sc: scenario.Spec, sets: list[str]) -> dict:
+    """The regression scenario as the baseline records it; its hash is over the
+    resolved scenario without ``tune.*``, which no flight reads (a key added
+    there would otherwise make every baseline stale with its rows unchanged)."""
+    tree = sc.model_dump(mode="json")
+    tree.pop("tune", None)
     return {"name": sc.name, "seed": sc.seed, "rollouts": sc.rollouts, "sets": list(sets),
-            "resolved_sha256": hashlib.sha256(rundir.resolved_toml(sc).encode()).hexdigest()[:16]}
+            "resolved_sha256": hashlib.sha256(json.dumps(tree, sort_keys=True).encode()).hexdigest()[:16]}
 
 
 def read_baseline(path: Path) -> dict:
