@@ -392,8 +392,7 @@ def design_family(plants: dict[str, list], sc: scenario.Spec, start: dict[str, d
             continue
         loops = {loop: dict(d[loop]["tuned"]) for loop in sc.tune.loops}
         cands.append(judge.Candidate(f"ms{ms:g}", loops, {}, margins(loops), ms_bound=float(ms)))
-    fitted = {sec: {n: _sig(v) for n, v in fit["values"].items()} for sec, fit in noises.items()
-              if usable(fit, sc.gains.model_dump(mode="json")[sec]) is None}
+    fitted = fitted_noises(sc, noises)
     if fitted:
         cands.append(judge.Candidate("noise_fit", start_loops, fitted, margins(start_loops)))
     return cands, skipped
@@ -531,25 +530,20 @@ def usable(fit: dict, start: dict) -> str | None:
     return None
 
 
-def gains_tree(sc: scenario.Spec, designs: dict, noises: dict) -> dict:
-    """The scenario's gains with the designed loops and fitted noises in, label 'tuned'."""
-    g = sc.gains.model_dump(mode="json")
-    g["label"] = "tuned"
-    for loop, d in designs.items():
-        g[LOOP_KEYS[loop]].update({k: round(v, 4) for k, v in d["tuned"].items()})
-    for sec, fit in noises.items():
-        if usable(fit, g[sec]) is None:
-            g[sec].update({n: _sig(v) for n, v in fit["values"].items()})
-    return g
+def fitted_noises(sc: scenario.Spec, noises: dict) -> dict[str, dict[str, float]]:
+    """The ALS fits that may be written (:func:`usable`), per gains section, rounded as written."""
+    start = sc.gains.model_dump(mode="json")
+    return {sec: {n: _sig(v) for n, v in fit["values"].items()} for sec, fit in noises.items()
+            if usable(fit, start[sec]) is None}
 
 
-def candidate_tree(sc: scenario.Spec, cand) -> dict:
-    """The scenario's gains with a judged candidate's loops and noises in, label 'tuned'."""
+def gains_tree(sc: scenario.Spec, loops: dict[str, dict[str, float]], noises: dict[str, dict[str, float]]) -> dict:
+    """The scenario's gains with these loops' gains and noise values in, label 'tuned'."""
     g = sc.gains.model_dump(mode="json")
     g["label"] = "tuned"
-    for loop, vals in cand.loops.items():
+    for loop, vals in loops.items():
         g[LOOP_KEYS[loop]].update({k: round(v, 4) for k, v in vals.items()})
-    for sec, vals in cand.noises.items():
+    for sec, vals in noises.items():
         g[sec].update(vals)
     return g
 
@@ -777,7 +771,11 @@ def run(scn: scenario.Scenario, out_gains: Path, work: Path,
         "judge": None if select is None else {k: v for k, v in select.items() if k != "chosen_candidate"},
         "tune": sc.tune.model_dump(mode="json"), "start_gains": sc.gains.model_dump(mode="json"),
     }
-    tree = candidate_tree(sc, select["chosen_candidate"]) if select else gains_tree(sc, designs, noises)
+    if select:
+        chosen = select["chosen_candidate"]
+        tree = gains_tree(sc, chosen.loops, chosen.noises)
+    else:
+        tree = gains_tree(sc, {loop: d["tuned"] for loop, d in designs.items()}, fitted_noises(sc, noises))
     text = gains_toml(tree, header_lines(sc, source, info))
     # tune validates its own output: the scenario with this gains table must load
     try:
