@@ -33,7 +33,7 @@ SCENARIO = ROOT / "scenarios" / "paper_table.toml"
 # Per backend: flight length for the batch sweep, batch sizes, lengths for the
 # length sweep (at the first batch size), reference rollouts, breakdown batch.
 SIZES = {
-    "cpu": dict(duration_s=4.0, batches=[8, 32], lengths=[2.0, 4.0], ref_rollouts=2, stage_batch=32),
+    "cpu": dict(duration_s=4.0, batches=[8, 32], lengths=[2.0, 4.0], ref_rollouts=2, stage_batch=32, naive_batch=32),
     "gpu": dict(duration_s=5.0, batches=[4096, 16384, 32768], lengths=[2.5, 5.0], ref_rollouts=3,
                 stage_batch=4096),
 }
@@ -54,13 +54,16 @@ def _inputs(sc, batch):
     return eng, p, bank
 
 
-def closed_loop(batch: int, duration_s: float, n_runs: int = 3) -> dict:
-    """One full closed-loop batch: compile (AOT, timed), then run, twice (the
-    second run is the figure)."""
+def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int | None = None) -> dict:
+    """One full closed-loop batch: compile (AOT, timed), then run n_runs times
+    (the best run after the first is the figure); camera_hz: the camera and flow
+    rate (default: the scenario's, 100 Hz)."""
     import jax
     import jax.numpy as jnp
     from harness.engine import sim
-    sc = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]).spec
+    rate = [f"camera.rate_hz={camera_hz}"] if camera_hz else []
+    sc = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
+               + rate).spec
     eng, p, bank = _inputs(sc, batch)
     idx = jnp.zeros(0, jnp.int32)
     t0 = time.perf_counter()
@@ -79,7 +82,8 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3) -> dict:
         runs.append(time.perf_counter() - t1)
     failed = int(jax.device_get(st.status.failed).sum())
     best = min(runs[1:])     # the first call may still pay one-time costs; the best of the runs after it
-    return {"batch": batch, "duration_s": duration_s, "compile_s": compile_s, "run_s": best, "runs_s": runs,
+    return {"batch": batch, "duration_s": duration_s, "camera_hz": int(sc.camera.rate_hz), "compile_s": compile_s,
+            "run_s": best, "runs_s": runs,
             "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / best,
             "bytes_per_rollout": per_rollout, "failed": failed}
 
@@ -254,6 +258,22 @@ print(json.dumps({{"rollouts": {rollouts}, "duration_s": {duration_s}, "compile_
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def naive(batch: int, duration_s: float, rates=(50, 100), n_runs: int = 3) -> list[dict]:
+    """Issue 21's CPU comparison: at each camera rate, the engine's closed loop
+    (batch x duration_s, compile apart) and the naive per-rollout loop
+    (benchmarks/naive_loop.py: MuJoCo C, OpenCV warp and LK, one process per
+    core) on the same number of rollouts, interleaved in the same run."""
+    import naive_loop
+    out = []
+    for hz in rates:
+        eng = closed_loop(batch, duration_s, n_runs, camera_hz=hz)
+        loops = [naive_loop.run(hz, batch, duration_s) for _ in range(2)]
+        best = max(loops, key=lambda r: r["flight_s_per_s"])
+        out.append({"camera_hz": hz, "engine": eng, "naive": best,
+                    "naive_runs_flight_s_per_s": [r["flight_s_per_s"] for r in loops]})
+    return out
+
+
 def machine() -> dict:
     import jax
     from harness.experiment import rundir
@@ -291,7 +311,7 @@ def main(argv=None) -> int:
         if os.environ.get("BENCH_BATCHES"):   # a device call short of time: fewer batch sizes
             z = dict(z, batches=[int(b) for b in os.environ["BENCH_BATCHES"].split(",")])
         if os.environ.get("BENCH_SMOKE"):   # every code path at toy sizes (checking the script, not measuring)
-            z = dict(duration_s=1.0, batches=[2], lengths=[0.5, 1.0], ref_rollouts=1, stage_batch=2)
+            z = dict(duration_s=1.0, batches=[2], lengths=[0.5, 1.0], ref_rollouts=1, stage_batch=2, naive_batch=2)
         res = {"machine": machine(), "command": "make bench" if kind == "cpu" else "python benchmarks/bench.py",
                "scenario": "paper_table.toml, case indoor (estimator paper, gravel, 1 m)"}
         t_all = time.perf_counter()
@@ -300,8 +320,9 @@ def main(argv=None) -> int:
         runs = 3 if kind == "cpu" else 2
         # BENCH_PARTS (e.g. "lengths,sweep") runs only those parts and keeps the rest of this
         # machine's results file: a run cut short by a device's time limit is finished by a second one.
-        parts = set(os.environ.get("BENCH_PARTS", "reference,batches,stages,lengths,sweep").split(","))
-        if parts != {"reference", "batches", "stages", "lengths", "sweep"} and (RESULTS / name).exists():
+        every = {"reference", "batches", "stages", "lengths", "sweep"} | ({"naive"} if kind == "cpu" else set())
+        parts = set(os.environ.get("BENCH_PARTS", ",".join(sorted(every))).split(","))
+        if parts != every and (RESULTS / name).exists():
             old = json.loads((RESULTS / name).read_text())
             cmd = f"BENCH_PARTS={','.join(sorted(parts))} {res['command']}"
             res = {**old, "machine": res["machine"], "command": f"{old.get('command')}; then {cmd}",
@@ -341,6 +362,13 @@ def main(argv=None) -> int:
                 print(f"closed loop batch {z['batches'][0]} x {L} s ...", flush=True)
                 res["lengths"].append(closed_loop(z["batches"][0], L, runs))
                 save()
+        if "naive" in parts:
+            print("the engine against the naive per-rollout loop, 50 and 100 Hz ...", flush=True)
+            res["naive"] = naive(z["naive_batch"], z["duration_s"], n_runs=runs)
+            for r in res["naive"]:
+                print(f"  {r['camera_hz']} Hz: engine {r['engine']['flight_s_per_s']:.1f}, naive "
+                      f"{r['naive']['flight_s_per_s']:.1f} flight-s/s", flush=True)
+            save()
         if "sweep" in parts:
             print("the same batch through harness sweep ...", flush=True)
             res["sweep_progress"] = sweep_progress(z["batches"][0], z["duration_s"])
@@ -397,6 +425,22 @@ def section(res: dict) -> str:
                      + f" flight-s/s.  Here, the first call after the compile: {_fmt(first)} (ratio "
                      f"{sp['flight_s_per_s'] / first:.2f}); the best later call: {_fmt(b0['flight_s_per_s'])} (ratio "
                      f"{sp['flight_s_per_s'] / b0['flight_s_per_s']:.2f}).\n")
+    if "naive" in res:
+        L.append("**Against the naive per-rollout loop** (`benchmarks/naive_loop.py`: a Python loop per rollout of "
+                 "MuJoCo's C `mj_step`, OpenCV's `warpPerspective` render with the same photometry and "
+                 "`calcOpticalFlowPyrLK` at the region centres, a PD cascade on the true state and no estimators, "
+                 "so a floor on such a loop's work; one process per core), the same rollouts, interleaved in this run:\n")
+        L.append("| camera Hz | rollouts x s | engine flight-s/s | engine compile s | naive flight-s/s (runs) | naive s per flight-s: render, flow, physics, control | engine / naive |")
+        L.append("|---|---|---|---|---|---|---|")
+        for r in res["naive"]:
+            e, n = r["engine"], r["naive"]
+            ns = n["stage_s_per_flight_s"]
+            L.append(f"| {r['camera_hz']} | {e['batch']} x {e['duration_s']:g} | {_fmt(e['flight_s_per_s'])} | "
+                     f"{e['compile_s']:.1f} | {_fmt(n['flight_s_per_s'])} ("
+                     + ", ".join(_fmt(x) for x in r["naive_runs_flight_s_per_s"]) + f") | "
+                     f"{ns['render']:.3f}, {ns['flow']:.3f}, {ns['physics']:.4f}, {ns['control']:.4f} | "
+                     f"{e['flight_s_per_s'] / n['flight_s_per_s']:.2f} |")
+        L.append("")
     rs = ref["stages_s_per_flight_s"]
     L.append("Reference engine, wall seconds per flight-second by stage: " +
              ", ".join(f"{k} {v:.3f}" for k, v in rs.items()) + ".\n")
