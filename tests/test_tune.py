@@ -38,6 +38,7 @@ duration_s = 8.0
 [tune.select]
 rollouts = 2
 confirm_rollouts = 6
+refine_rounds = 1
 """
 # The judge's flights at one compiled shape (12 rollouts of 6 s): the default ms_grid's 5 designs and
 # the start x 2 rollouts, the confirmation's 2 sets x 6, and the never-worse test's 2 sets x 6.
@@ -130,6 +131,21 @@ def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
     flown = [c for c in j["candidates"] if c["selection"]]
     assert flown[0]["name"] == "start" and len(flown) >= 2
     assert all(c["selection"]["n"] == 2 for c in flown)             # tune.select.rollouts x 1 condition
+    # the refinement: poll points +- refine_radius in log gain around the best floor-meeting candidate, each
+    # inside the floor, then the surrogate's step, inside its trust region around its centre
+    rf = j["refine"]
+    names = {c["name"]: c for c in j["candidates"]}
+    polls = [c for c in j["candidates"] if c["name"].startswith("poll.")]
+    assert polls and all(c["meets_floor"] and c["selection"] for c in polls), rf
+    log_g = lambda c: np.log([c["loops"][l][k] for l in ("altitude", "horizontal") for k in tune.GAIN_KEYS])
+    centre = log_g(names[rf["steps"][0]["centre"]]) if rf["steps"] else None
+    for c in polls:
+        moved = np.abs(log_g(c) - log_g(polls[0]))
+        assert np.sum(moved > 1e-3) <= 2, c          # two polls differ in at most two axes
+    for st in rf["steps"]:
+        if "score" in st:
+            new = names[f"surrogate{st['round']}"]
+            assert new["meets_floor"] and np.max(np.abs(log_g(new) - centre)) <= rf["radius"] * (1 + 1e-3), st
     # a scenario includes it
     s2 = d / "uses_tuned.toml"
     s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 10.0\n')
@@ -231,7 +247,8 @@ def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
     hold; measured on these selection flights, 6 rollouts, 0.201 m against the
     start's 0.033 m average position error) against the hand-set start (max Ms 2.05):
     the judge flies both and writes the start's loop gains, saying why."""
-    p = write(tmp_path, ORACLE.replace("rollouts = 2\nconfirm", "rollouts = 6\nconfirm") + "ms_grid = [1.3]\n")
+    p = write(tmp_path, ORACLE.replace("rollouts = 2\nconfirm", "rollouts = 6\nconfirm")
+              .replace("refine_rounds = 1", "refine_rounds = 0") + "ms_grid = [1.3]\n")
     out = tmp_path / "g.toml"
     r = harness("tune", str(p), "--out", str(out), "--work", str(tmp_path / "w"), cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

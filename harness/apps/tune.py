@@ -374,11 +374,7 @@ def design_family(plants: dict[str, list], sc: scenario.Spec, start: dict[str, d
     where an ALS fit is usable, the start's loops with the fitted noises.
     Returns (candidates, skipped [(bound, reason)])."""
     from harness.apps import judge
-    ps_of = {loop: plants[loop] for loop in sc.tune.loops}
-
-    def margins(gset: dict[str, dict]) -> dict[str, list]:
-        return {loop: [{**_margins(p, gset[loop]), "plant": p.name} for p in ps] for loop, ps in ps_of.items()}
-
+    margins = functools.partial(loop_margins, plants, sc)
     start_loops = {loop: dict(start[loop]) for loop in sc.tune.loops}
     cands = [judge.Candidate(judge.START, start_loops, {}, margins(start_loops))]
     skipped = []
@@ -396,6 +392,101 @@ def design_family(plants: dict[str, list], sc: scenario.Spec, start: dict[str, d
     if fitted:
         cands.append(judge.Candidate("noise_fit", start_loops, fitted, margins(start_loops)))
     return cands, skipped
+
+
+def loop_margins(plants: dict[str, list], sc: scenario.Spec, gset: dict[str, dict]) -> dict[str, list]:
+    """A gain set's margins (_margins) on every identified plant of every loop tune designs."""
+    return {loop: [{**_margins(p, gset[loop]), "plant": p.name} for p in plants[loop]] for loop in sc.tune.loops}
+
+
+GAIN_KEYS = ("kp_pos", "kp_vel", "ki_vel")
+
+
+def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, progress) -> dict[str, Any]:
+    """Refine with a convex surrogate (tuning/surrogate.py) around the best
+    floor-meeting candidate: in log gains of every designed loop (d = 3 per
+    loop), a poll of the centre +- tune.select.refine_radius along each axis,
+    then tune.select.refine_rounds steps to the PSD quadratic model's
+    minimiser in the trust region, each pulled back toward the centre until it
+    meets the margin floor.  Every point flies the selection's flights (same
+    seed and conditions: common random numbers with the family).  scored:
+    [(Candidate, selection score dict)] of the family.  Returns {"candidates":
+    [(Candidate, score dict)] of the new points, "steps": [...], "note": str}."""
+    from harness.apps import judge
+    from tuning import surrogate
+    sc = scn.spec
+    t = sc.tune.select
+    dims = [(loop, k) for loop in sc.tune.loops for k in GAIN_KEYS]
+    theta_of = lambda c: np.log([c.loops[loop][k] for loop, k in dims])
+    meets = lambda c: c.meets(t.floor_ms, t.floor_dm_s)
+    pool = [(c, s) for c, s in scored if meets(c)]
+    out: dict[str, Any] = {"candidates": [], "steps": [], "radius": t.refine_radius, "dims": [f"{a}.{b}" for a, b in dims]}
+    if t.refine_rounds == 0:
+        out["note"] = "off (tune.select.refine_rounds = 0)"
+        return out
+    if not pool:
+        out["note"] = "no flown candidate meets the margin floor: nothing to refine around"
+        return out
+
+    def cand(name: str, theta: np.ndarray) -> judge.Candidate:
+        loops: dict[str, dict[str, float]] = {loop: {} for loop in sc.tune.loops}
+        for (loop, k), v in zip(dims, np.exp(theta)):
+            loops[loop][k] = _sig(float(v), 4)
+        return judge.Candidate(name, loops, {}, loop_margins(plants, sc, loops))
+
+    def fly(cands: list) -> list:
+        run_ = runner.run(judge.flights(scn, cands, t.rollouts, judge.SELECT_SEED, LOOP_KEYS))
+        sc_ = judge.scores(judge.table(run_.rows, run_.conditions, t.metric, t.failure_penalty))
+        return [(c, sc_[c.name]) for c in cands]
+
+    def pulled_in(centre: np.ndarray, target: np.ndarray, name: str):
+        """The point on centre -> target furthest from the centre that meets the floor (5 halvings)."""
+        for frac in (1.0, 0.5, 0.25, 0.125, 0.0625):
+            c = cand(name, centre + frac * (target - centre))
+            if meets(c):
+                return c, frac
+        return None, 0.0
+
+    history = list(pool)
+    centre_c, _ = min(pool, key=lambda cs: cs[1]["score"])
+    centre = theta_of(centre_c)
+    r = float(t.refine_radius)
+    poll = []
+    for i, (loop, k) in enumerate(dims):
+        for sgn, tag in ((1.0, "+"), (-1.0, "-")):
+            c = cand(f"poll.{loop[0]}.{k}{tag}", centre + sgn * r * np.eye(len(dims))[i])
+            if meets(c):
+                poll.append(c)
+    if poll:
+        progress(f"tune: refining around {centre_c.name}: {len(poll)} poll points (log gains +-{r:g}, those inside "
+                 f"the margin floor) on the selection flights")
+        got = fly(poll)
+        history += got
+        out["candidates"] += got
+    for rnd in range(1, t.refine_rounds + 1):
+        best_c, best_s = min(history, key=lambda cs: cs[1]["score"])
+        centre = theta_of(best_c)
+        th = np.stack([theta_of(c) for c, _ in history])
+        y = np.array([s["score"] for _, s in history])
+        target, model = surrogate.step(th, y, centre, r)
+        new, frac = pulled_in(centre, target, f"surrogate{rnd}")
+        stepinfo = {"round": rnd, "centre": best_c.name, "centre_score": best_s["score"],
+                    "predicted": float(model(target)[0]), "fit_rms": model.rms_residual, "pulled_in": frac}
+        moved = new is not None and min(np.max(np.abs(theta_of(new) - theta_of(c))) for c, _ in history) > 0.01 * r
+        if not moved:
+            stepinfo["stop"] = "the model's minimiser is a point already flown (converged) or outside the floor"
+            out["steps"].append(stepinfo)
+            break
+        progress(f"tune: surrogate round {rnd}: from {best_c.name} ({best_s['score']:.4g}) to a predicted "
+                 f"{stepinfo['predicted']:.4g} (fit rms {model.rms_residual:.3g}"
+                 + (f", pulled in to {frac:g} of the step by the margin floor" if frac < 1 else "") + ")")
+        got = fly([new])
+        stepinfo["score"] = got[0][1]["score"]
+        out["steps"].append(stepinfo)
+        history += got
+        out["candidates"] += got
+    out["note"] = f"{len(out['candidates'])} points flown ({len(poll)} poll, {len(out['steps'])} surrogate rounds)"
+    return out
 
 
 def _feasible_start(loop: str, plants, start: dict, ms_max: float) -> tuple[dict, dict]:
@@ -585,6 +676,11 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
              f"(a failed rollout scores {t.failure_penalty:g})")
     sel = runner.run(sel_scn)
     sel_scores = judge.scores(judge.table(sel.rows, sel.conditions, t.metric, t.failure_penalty))
+    refine = refine_stage(scn, plants, [(c, sel_scores[c.name]) for c in eligible], progress)
+    for c, s_ in refine["candidates"]:
+        sel_scores[c.name] = s_
+    cands = cands + [c for c, _ in refine["candidates"]]
+    eligible = eligible + [c for c, _ in refine["candidates"]]
     best = min(eligible, key=lambda c: (sel_scores[c.name]["score"], c.name != judge.START))
     conf = None
     if best.name == judge.START:
@@ -613,6 +709,7 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
     return {"select": t.model_dump(mode="json"), "candidates": rec, "skipped": [{"ms": m, "why": w} for m, w in skipped],
             "seeds": {"selection": sel_scn.spec.seed, "confirmation": (sc.seed + judge.CONFIRM_SEED) % (2**31 - 1)},
             "best": best.name, "confirmation": conf, "chosen": chosen.name, "verdict": verdict,
+            "refine": {k: v for k, v in refine.items() if k != "candidates"},
             "chosen_candidate": chosen}
 
 
@@ -683,6 +780,15 @@ def header_lines(sc: scenario.Spec, source: str, info: dict) -> list[str]:
                          f"{(str(s_['n_failed']) + '/' + str(s_['n'])) if s_ else '-'} |")
         for sk in j["skipped"]:
             lines.append(f"  bound {sk['ms']:g}: not designed ({sk['why']})")
+        rf = j.get("refine")
+        if rf:
+            lines.append(f"Refinement (convex quadratic surrogate in log gains of {', '.join(rf['dims'])}, trust "
+                         f"region +-{rf['radius']:g}): {rf['note']}")
+            for st_ in rf["steps"]:
+                lines.append(f"  round {st_['round']}: from {st_['centre']} ({st_['centre_score']:.4g}), predicted "
+                             f"{st_['predicted']:.4g}, fit rms {st_['fit_rms']:.3g}"
+                             + (f", pulled in to {st_['pulled_in']:g} of the step" if st_["pulled_in"] < 1 else "")
+                             + (f", flown {st_['score']:.4g}" if "score" in st_ else f"; stopped: {st_.get('stop')}"))
         cf = j["confirmation"]
         if cf:
             lines.append(f"Confirmation (seed {j['seeds']['confirmation']}, {t['confirm_rollouts']} rollouts per condition, "

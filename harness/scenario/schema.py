@@ -418,6 +418,9 @@ class TuneSelect(Section):
     rollouts: int = Field(8, ge=2, le=100_000, description="selection flights: rollouts per candidate and condition")
     confirm_rollouts: int = Field(16, ge=4, le=100_000, description="confirmation flights (fresh seeds): rollouts of the winner "
                                                                   "and of the start per condition")
+    refine_rounds: int = Field(2, ge=0, le=20, description="convex-surrogate steps after the family and its poll "
+                                                         "(tuning/surrogate.py; 0: no refinement)")
+    refine_radius: float = F(0.3, gt=0, hi=2, doc="the refinement's trust region in log gain (0.3: gains x0.74 to x1.35)")
 
 
 class Tune(Section):
