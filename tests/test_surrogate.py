@@ -57,3 +57,14 @@ def test_trust_region_steps_reach_the_minimiser():
     best = th[np.argmin(y)]
     assert np.max(np.abs(best - THETA_STAR)) < 0.02, best
     assert y.min() - 0.1 < 1e-3
+
+
+def test_the_step_keeps_a_linear_constraint():
+    """|theta - (1, 1)|^2 from the origin with a trust region of 2, under theta_0 + theta_1 <= 1 (a
+    margin floor linearised): the step lands on the constraint's closest point (0.5, 0.5)."""
+    th = star(np.zeros(2), 0.5)
+    y = np.sum((th - 1.0) ** 2, 1)
+    new, _ = surrogate.step(th, y, np.zeros(2), 2.0, A_ub=np.array([[1.0, 1.0]]), b_ub=np.array([1.0]))
+    assert np.allclose(new, [0.5, 0.5], atol=1e-3), new
+    free, _ = surrogate.step(th, y, np.zeros(2), 2.0)     # unconstrained: the minimiser (to the fit's ridge, 3e-3)
+    assert np.allclose(free, [1.0, 1.0], atol=1e-2) and not np.allclose(free, new, atol=0.1), free

@@ -65,23 +65,29 @@ def fit(theta: np.ndarray, y: np.ndarray, centre: np.ndarray, radius: float, rid
     return q
 
 
-def minimiser(q: Quadratic, lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
-    """theta minimising the model inside the trust region |x|_inf <= 1 (and inside
-    optional bounds on theta): a convex QP."""
+def minimiser(q: Quadratic, A_ub: np.ndarray | None = None, b_ub: np.ndarray | None = None) -> np.ndarray:
+    """theta minimising the model inside the trust region |x|_inf <= 1 and the
+    linear constraints A_ub theta <= b_ub ((m, d), (m,); e.g. a margin floor
+    linearised at the centre): a convex QP.  Where the linear constraints
+    leave no point of the region, the centre."""
     import cvxpy as cp
     d = len(q.b)
     x = cp.Variable(d)
     cons = [x <= 1.0, x >= -1.0]
-    if lower is not None:
-        cons.append(x >= q.x_of(lower))
-    if upper is not None:
-        cons.append(x <= q.x_of(upper))
+    if A_ub is not None and len(A_ub):
+        A_ub = np.asarray(A_ub, np.float64)
+        cons.append((A_ub * q.radius) @ x <= np.asarray(b_ub, np.float64) - A_ub @ q.centre)
     Qp = q.Q + 1e-9 * np.eye(d)
-    cp.Problem(cp.Minimize(q.b @ x + 0.5 * cp.quad_form(x, cp.psd_wrap(Qp))), cons).solve(solver=cp.CLARABEL)
+    prob = cp.Problem(cp.Minimize(q.b @ x + 0.5 * cp.quad_form(x, cp.psd_wrap(Qp))), cons)
+    prob.solve(solver=cp.CLARABEL)
+    if x.value is None or prob.status not in ("optimal", "optimal_inaccurate"):
+        return q.centre.copy()
     return q.centre + q.radius * np.asarray(x.value)
 
 
-def step(theta: np.ndarray, y: np.ndarray, centre: np.ndarray, radius: float) -> tuple[np.ndarray, Quadratic]:
-    """Fit the surrogate around `centre` and return (its minimiser in the trust region, the model)."""
+def step(theta: np.ndarray, y: np.ndarray, centre: np.ndarray, radius: float,
+         A_ub: np.ndarray | None = None, b_ub: np.ndarray | None = None) -> tuple[np.ndarray, Quadratic]:
+    """Fit the surrogate around `centre` and return (its minimiser in the trust region
+    and under A_ub theta <= b_ub, the model)."""
     q = fit(theta, y, centre, radius)
-    return minimiser(q), q
+    return minimiser(q, A_ub, b_ub), q

@@ -407,8 +407,8 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
     floor-meeting candidate: in log gains of every designed loop (d = 3 per
     loop), a poll of the centre +- tune.select.refine_radius along each axis,
     then tune.select.refine_rounds steps to the PSD quadratic model's
-    minimiser in the trust region, each pulled back toward the centre until it
-    meets the margin floor.  Every point flies the selection's flights (same
+    minimiser in the trust region under the margin floor linearised at the
+    centre, each pulled back toward the centre until it meets the floor.  Every point flies the selection's flights (same
     seed and conditions: common random numbers with the family).  scored:
     [(Candidate, selection score dict)] of the family.  Returns {"candidates":
     [(Candidate, score dict)] of the new points, "steps": [...], "note": str}."""
@@ -439,6 +439,34 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
         sc_ = judge.scores(judge.table(run_.rows, run_.conditions, t.metric, t.failure_penalty))
         return [(c, sc_[c.name]) for c in cands]
 
+    def floor_rows(centre: np.ndarray, h: float = 0.02):
+        """The margin floor linearised at the centre, per loop: its worst Ms <= floor_ms and
+        its smallest delay margin >= floor_dm_s as rows of A theta <= b (finite differences
+        in the loop's own log gains; the other loops' gains do not move its margins)."""
+        A, b = [], []
+        for li, loop in enumerate(sc.tune.loops):
+            idx = [i for i, (l_, _) in enumerate(dims) if l_ == loop]
+
+            def worst(theta):
+                ms_ = loop_margins(plants, sc, cand("fd", theta).loops)[loop]
+                stable = all(m.get("stable", True) for m in ms_)
+                return (max(m["ms"] for m in ms_) if stable else math.inf,
+                        min(m.get("dm_s", math.inf) for m in ms_) if stable else 0.0)
+            ms0, dm0 = worst(centre)
+            g_ms, g_dm = np.zeros(len(dims)), np.zeros(len(dims))
+            for i in idx:
+                e = np.zeros(len(dims))
+                e[i] = h
+                ms1, dm1 = worst(centre + e)
+                g_ms[i], g_dm[i] = (ms1 - ms0) / h, (dm1 - dm0) / h
+            if math.isfinite(ms0) and np.all(np.isfinite(g_ms)):
+                A.append(g_ms)
+                b.append(t.floor_ms - ms0 + g_ms @ centre)
+            if math.isfinite(dm0) and np.all(np.isfinite(g_dm)):
+                A.append(-g_dm)
+                b.append(dm0 - t.floor_dm_s - g_dm @ centre)
+        return np.array(A).reshape(-1, len(dims)), np.array(b)
+
     def pulled_in(centre: np.ndarray, target: np.ndarray, name: str):
         """The point on centre -> target furthest from the centre that meets the floor (5 halvings)."""
         for frac in (1.0, 0.5, 0.25, 0.125, 0.0625):
@@ -468,7 +496,8 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
         centre = theta_of(best_c)
         th = np.stack([theta_of(c) for c, _ in history])
         y = np.array([s["score"] for _, s in history])
-        target, model = surrogate.step(th, y, centre, r)
+        A_ub, b_ub = floor_rows(centre)
+        target, model = surrogate.step(th, y, centre, r, A_ub, b_ub)
         new, frac = pulled_in(centre, target, f"surrogate{rnd}")
         stepinfo = {"round": rnd, "centre": best_c.name, "centre_score": best_s["score"],
                     "predicted": float(model(target)[0]), "fit_rms": model.rms_residual, "pulled_in": frac}
