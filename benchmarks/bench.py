@@ -325,8 +325,12 @@ def main(argv=None) -> int:
         if parts != every and (RESULTS / name).exists():
             old = json.loads((RESULTS / name).read_text())
             cmd = f"BENCH_PARTS={','.join(sorted(parts))} {res['command']}"
+            earlier = dict(old.get("parts_from", {}))
+            for part in every - parts:      # the parts kept from the earlier run(s): which commit and day made them
+                if part in old or (part == "batches" and "batches" in old) or (part == "sweep" and "sweep_progress" in old):
+                    earlier.setdefault(part, f"{old['machine']['commit']}, {old['machine']['date'][:10]}")
             res = {**old, "machine": res["machine"], "command": f"{old.get('command')}; then {cmd}",
-                   "scenario": res["scenario"]}
+                   "scenario": res["scenario"], "parts_from": earlier}
             t_all -= old.get("bench_wall_s", 0.0)
 
         def save():   # after every step, so a run cut short keeps what it measured
@@ -402,6 +406,12 @@ def section(res: dict) -> str:
              f"Software: python {m['python']}, " + ", ".join(f"{k} {v}" for k, v in m["packages"].items())
              + f". Commit {m['commit']}. Command: `{res['command']}` ({res['bench_wall_s']:.0f} s). "
              f"Scenario: {res['scenario']}. XLA_FLAGS: `{m['xla_flags'] or '(none)'}`.\n")
+    if res.get("parts_from"):
+        by: dict[str, list[str]] = {}
+        for part, where in sorted(res["parts_from"].items()):
+            by.setdefault(where, []).append(part)
+        L.append("**Parts from earlier runs** (the machine line above is the latest run's): "
+                 + "; ".join(f"{', '.join(ps)} at {w}" for w, ps in by.items()) + ".\n")
     L.append("**Throughput** (simulated flight-s per wall-s, full closed loop, compile excluded; "
              "the reference engine in the same run, one rollout at a time on one CPU core):\n")
     L.append("| engine | batch | flight s | run s | flight-s/s | x reference | compile s | device bytes / rollout | failed |")
