@@ -73,6 +73,8 @@ def _one(pg, e, esc) -> None:
             for n, x in v["values"].items():
                 body.append([esc(sec), esc(n), _fmt(_start_noise(t, sec, n), 4), _fmt(x, 4)])
     pg.table(["section", "key", "start", "tuned"], body, tid=_aid("gains-values", e.label))
+    if t.get("judge"):
+        _judge(pg, e, t["judge"])
 
     # ---- identified models
     body = []
@@ -131,6 +133,41 @@ def _one(pg, e, esc) -> None:
     if body:
         pg.p("Filter noises by autocovariance least squares (Odelson, Rajamani, Rawlings 2006) on the quiet hover window.")
         pg.table(["filter", "fitted", "samples", "note"], body, tid=_aid("gains-noise", e.label))
+
+
+def _judge(pg, e, j: dict) -> None:
+    """The judge's candidates (tune.json "judge"): a table and the margin-against-score
+    plot, the start and the written set marked, the margin floor drawn."""
+    sel = j["select"]
+    pg.p(f"The judge flew {sum(1 for c in j['candidates'] if c['selection'])} candidate gain sets on the scenario's "
+         f"conditions, {sel['rollouts']} rollouts each (seed {j['seeds']['selection']}, common random numbers), "
+         f"scored by mean {esc(sel['metric'])} (a failed rollout scores {_fmt(sel['failure_penalty'], 3)}); "
+         f"margin floor Ms &le; {_fmt(sel['floor_ms'], 3)} and delay margin &ge; {_fmt(sel['floor_dm_s'], 3)} s. "
+         f"Written: {esc(j['chosen'])} ({esc(j['verdict'])}).", raw=True)
+    body, pts = [], {"start": [], "written": [], "other": []}
+    for c in j["candidates"]:
+        s_ = c["selection"]
+        body.append([esc(c["name"]), _fmt(c["max_ms"], 3), _fmt(c["min_dm_s"], 3),
+                     "meets" if c["meets_floor"] else "fails", _fmt(s_["score"], 4) if s_ else "not flown",
+                     f"{s_['n_failed']}/{s_['n']}" if s_ else "-"])
+        if s_:
+            kind = "written" if c["name"] == j["chosen"] else "start" if c["name"] == "start" else "other"
+            pts[kind].append((c["max_ms"], s_["score"], c["name"]))
+    pg.table(["candidate", "max Ms", "min delay margin s", "floor", "score", "failed"], body,
+             tid=_aid("gains-judge", e.label))
+    data = []
+    for kind, sym, size in (("other", "circle", 8), ("start", "square", 12), ("written", "star", 16)):
+        if pts[kind]:
+            xs, ys, names = zip(*pts[kind])
+            data.append({"type": "scatter", "mode": "markers", "name": kind, "x": list(xs), "y": list(ys),
+                         "text": list(names), "marker": {"symbol": sym, "size": size}})
+    ys_all = [p[1] for v in pts.values() for p in v]
+    if ys_all:
+        data.append({"type": "scatter", "mode": "lines", "name": "margin floor", "x": [sel["floor_ms"]] * 2,
+                     "y": [min(ys_all), max(ys_all)], "line": {"dash": "dash"}})
+    pg.plot({"data": data, "layout": {"title": "The judge: margin against score (Pareto), start and written set marked",
+                                       "xaxis": {"title": "max Ms over the identified plants"},
+                                       "yaxis": {"title": f"mean {sel['metric']}"}}})
 
 
 def _verdict(f: dict, t: dict) -> str:

@@ -4,6 +4,7 @@ comparison scenario (one noise group), the paired gains factor, and the
 refusals (exit 2, one line, no gains file)."""
 import dataclasses
 import json
+import re
 import math
 import tomllib
 
@@ -183,6 +184,17 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned, tmp_path
     assert "Ms = 1.5 circle" in page and "Nyquist" in page
     ms = info["designs"]["altitude"]["margins_tuned"][0]["ms"]
     assert f"&rarr; {ms:.3f}" in sec
+    # the judge's candidates as tune.json has them, and the margin-against-score plot
+    rows = dict((c["name"], c) for c in info["judge"]["candidates"])
+    at = sec.index('id="gains-judge')
+    shown = re.findall(r'<tr><td>([^<]+)</td><td>([^<]+)</td><td>[^<]*</td><td>[^<]*</td><td>([^<]+)</td>',
+                       sec[at:sec.index("</table>", at)])
+    assert {n for n, _, _ in shown} == set(rows)
+    for n, max_ms, score in shown:      # shown to 3 and 4 decimals
+        assert float(max_ms) == pytest.approx(rows[n]["max_ms"], abs=5.01e-4)
+        if rows[n]["selection"]:
+            assert float(score) == pytest.approx(rows[n]["selection"]["score"], abs=5.01e-5)
+    assert "margin against score (Pareto)" in page      # the plots are the page's data, not the section's text
 
 
 @pytest.fixture(scope="module")
