@@ -327,7 +327,7 @@ def main(argv=None) -> int:
             cmd = f"BENCH_PARTS={','.join(sorted(parts))} {res['command']}"
             earlier = dict(old.get("parts_from", {}))
             for part in every - parts:      # the parts kept from the earlier run(s): which commit and day made them
-                if part in old or (part == "batches" and "batches" in old) or (part == "sweep" and "sweep_progress" in old):
+                if {"sweep": "sweep_progress"}.get(part, part) in old:
                     earlier.setdefault(part, f"{old['machine']['commit']}, {old['machine']['date'][:10]}")
             res = {**old, "machine": res["machine"], "command": f"{old.get('command')}; then {cmd}",
                    "scenario": res["scenario"], "parts_from": earlier}

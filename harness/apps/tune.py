@@ -408,8 +408,9 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
     loop), a poll of the centre +- tune.select.refine_radius along each axis,
     then tune.select.refine_rounds steps to the PSD quadratic model's
     minimiser in the trust region under the margin floor linearised at the
-    centre, each pulled back toward the centre until it meets the floor.  Every point flies the selection's flights (same
-    seed and conditions: common random numbers with the family).  scored:
+    centre, each pulled back toward the centre until it meets the floor.
+    Every point flies the selection's flights (same seed and conditions:
+    common random numbers with the family).  scored:
     [(Candidate, selection score dict)] of the family.  Returns {"candidates":
     [(Candidate, score dict)] of the new points, "steps": [...], "note": str}."""
     from harness.apps import judge
@@ -444,14 +445,11 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
         its smallest delay margin >= floor_dm_s as rows of A theta <= b (finite differences
         in the loop's own log gains; the other loops' gains do not move its margins)."""
         A, b = [], []
-        for li, loop in enumerate(sc.tune.loops):
+        for loop in sc.tune.loops:
             idx = [i for i, (l_, _) in enumerate(dims) if l_ == loop]
 
-            def worst(theta):
-                ms_ = loop_margins(plants, sc, cand("fd", theta).loops)[loop]
-                stable = all(m.get("stable", True) for m in ms_)
-                return (max(m["ms"] for m in ms_) if stable else math.inf,
-                        min(m.get("dm_s", math.inf) for m in ms_) if stable else 0.0)
+            def worst(theta):   # (worst Ms, smallest delay margin) of this loop's plants
+                return judge.Candidate("fd", {}, {}, {loop: cand("fd", theta).margins[loop]}).worst()[:2]
             ms0, dm0 = worst(centre)
             g_ms, g_dm = np.zeros(len(dims)), np.zeros(len(dims))
             for i in idx:
