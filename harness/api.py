@@ -141,11 +141,13 @@ class TuneResult:
 def tune(scn: Scenario | str | Path, *, sets: Iterable[str] = (), out: str | Path | None = None,
          work: str | Path | None = None, loops: Sequence[str] | None = None, compare: bool = False,
          compare_sets: Iterable[str] = (), compare_scenario: str | Path | None = None,
-         progress: Callable[[str], None] | None = None) -> TuneResult:
+         progress: Callable[[str], None] | None = None, display: bool = False) -> TuneResult:
     """Identify the scenario's plants, design the loop gains (cvxpy) and fit the
     filter noises; write the gains file (default ``WORK/tuned.toml``, WORK
     default ``runs/NAME-tune``) and, with ``compare``, fly the default
-    against the tuned gains on the same rollouts."""
+    against the tuned gains on the same rollouts.  progress: called with each
+    stage's one-line message; display: a progress display of each stage's
+    flights on stderr (rollouts, rate, ETA)."""
     from harness.apps import tune as _tune
     sets = list(sets)
     if loops is not None:
@@ -158,7 +160,7 @@ def tune(scn: Scenario | str | Path, *, sets: Iterable[str] = (), out: str | Pat
     work = Path(work) if work is not None else Path("runs") / f"{scn.name}-tune"
     out = Path(out) if out is not None else work / "tuned.toml"
     info = _tune.run(scn, out, work, progress=progress or (lambda m: None),
-                     compare_path=None if compare_scenario is None else Path(compare_scenario))
+                     compare_path=None if compare_scenario is None else Path(compare_scenario), show=display)
     res = TuneResult(gains_path=out, details_path=work / _rundir.TUNE_FILE,
                      compare_scenario=Path(info["compare_scenario"]), designs=info["designs"],
                      noises=info["noises"], timing_s=info["timing_s"], info=info)

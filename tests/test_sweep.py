@@ -169,6 +169,25 @@ def test_progress_reports_flight_seconds_per_second(reference):
     assert first["batches_flown"] == [0, 1, 2, 3] and first["flight_s_per_s"] == pytest.approx(pr.flight_s_per_s)
 
 
+def test_the_display_line_counts_and_its_eta_is_the_rate_so_far(monkeypatch):
+    """Off a terminal, a line per batch: the stage's name, rollouts and conditions done, the rate, and the
+    ETA at the wall time per rollout flown so far: 8 of 32 rollouts in 20 s leave 24 x 2.5 s = 60 s."""
+    import io
+    from harness.experiment import progress
+    clock = iter([100.0, 120.0, 150.0])
+    monkeypatch.setattr(progress.time, "monotonic", lambda: next(clock))
+    pr = progress.Progress(rollouts_total=32, conditions_total=4)
+    out = io.StringIO()
+    disp = progress.Display(pr, "tune: selection", stream=out)
+    pr.rollouts_done, pr.conditions_done, pr.flight_s, pr.run_s, pr.compile_s = 8, 1, 80.0, 16.0, 4.0
+    disp.update(8)
+    pr.rollouts_done, pr.conditions_done, pr.flight_s, pr.run_s = 32, 4, 320.0, 64.0
+    disp.update(24)
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "tune: selection [8/32 rollouts] conditions 1/4, 5 flight-s/s, compile 4 s, ETA 60 s"
+    assert lines[1] == "tune: selection [32/32 rollouts] conditions 4/4, 5 flight-s/s, compile 4 s"   # done: no ETA
+
+
 def test_ray_backend_gives_the_local_rows_and_retries_a_killed_worker(scen, reference, tmp_path, monkeypatch):
     """One Ray task per batch on a local cluster gives the local rows; the task
     that the test makes kill its worker (as a crashed node would; injected

@@ -147,6 +147,18 @@ def test_tune_writes_a_gains_file_that_loads_and_meets_ms(tuned):
         if "score" in st:
             new = names[f"surrogate{st['round']}"]
             assert new["meets_floor"] and np.max(np.abs(log_g(new) - centre)) <= rf["radius"] * (1 + 1e-3), st
+    # every stage's flights showed their progress (stderr is no terminal here: a line per batch), the
+    # last line of each stage all of its rollouts: the selection's candidates x conditions x rollouts
+    stages = {}
+    for ln in r.stderr.splitlines():
+        m = re.match(r"(tune: [a-z ]+\d*) \[(\d+)/(\d+) rollouts\] conditions (\d+)/(\d+), .* flight-s/s", ln)
+        if m:
+            stages[m.group(1)] = tuple(int(x) for x in m.groups()[1:])
+    assert {"tune: identification", "tune: selection", "tune: poll"} <= set(stages), r.stderr[-3000:]
+    for name, (done, total, cdone, ctotal) in stages.items():
+        assert done == total and cdone == ctotal, (name, stages)
+    n_sel = len([c for c in flown if not c["name"].startswith(("poll.", "surrogate"))])
+    assert stages["tune: selection"][1] == 2 * n_sel, (stages, n_sel)
     # a scenario includes it
     s2 = d / "uses_tuned.toml"
     s2.write_text('include = ["gains/tuned.toml"]\n[sim]\nduration_s = 10.0\n')

@@ -402,7 +402,8 @@ def loop_margins(plants: dict[str, list], sc: scenario.Spec, gset: dict[str, dic
 GAIN_KEYS = ("kp_pos", "kp_vel", "ki_vel")
 
 
-def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, progress) -> dict[str, Any]:
+def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, progress,
+                 show: bool = False) -> dict[str, Any]:
     """Refine with a convex surrogate (tuning/surrogate.py) around the best
     floor-meeting candidate: in log gains of every designed loop (d = 3 per
     loop), a poll of the centre +- tune.select.refine_radius along each axis,
@@ -435,8 +436,9 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
             loops[loop][k] = _sig(float(v), 4)
         return judge.Candidate(name, loops, {}, loop_margins(plants, sc, loops))
 
-    def fly(cands: list) -> list:
-        run_ = runner.run(judge.flights(scn, cands, t.rollouts, judge.SELECT_SEED, LOOP_KEYS))
+    def fly(cands: list, display: str) -> list:
+        run_ = runner.run(judge.flights(scn, cands, t.rollouts, judge.SELECT_SEED, LOOP_KEYS),
+                          display=display if show else None)
         sc_ = judge.scores(judge.table(run_.rows, run_.conditions, t.metric, t.failure_penalty))
         return [(c, sc_[c.name]) for c in cands]
 
@@ -486,7 +488,7 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
     if poll:
         progress(f"tune: refining around {centre_c.name}: {len(poll)} poll points (log gains +-{r:g}, those inside "
                  f"the margin floor) on the selection flights")
-        got = fly(poll)
+        got = fly(poll, "tune: poll")
         history += got
         out["candidates"] += got
     for rnd in range(1, t.refine_rounds + 1):
@@ -507,7 +509,7 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
         progress(f"tune: surrogate round {rnd}: from {best_c.name} ({best_s['score']:.4g}) to a predicted "
                  f"{stepinfo['predicted']:.4g} (fit rms {model.rms_residual:.3g}"
                  + (f", pulled in to {frac:g} of the step by the margin floor" if frac < 1 else "") + ")")
-        got = fly([new])
+        got = fly([new], f"tune: surrogate round {rnd}")
         stepinfo["score"] = got[0][1]["score"]
         out["steps"].append(stepinfo)
         history += got
@@ -672,7 +674,8 @@ def start_loops(sc: scenario.Spec) -> dict[str, dict[str, float]]:
             for loop, key in LOOP_KEYS.items()}
 
 
-def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, progress) -> dict[str, Any]:
+def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, progress,
+                show: bool = False) -> dict[str, Any]:
     """Fly the candidate family (design_family) on the scenario's conditions, choose
     on the selection flights and confirm the winner against the start on fresh seeds
     (harness/apps/judge.py).  Returns the judge's record, with the chosen Candidate
@@ -701,9 +704,9 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
     progress(f"tune: judging {len(eligible)} candidates ({', '.join(c.name for c in eligible)}) on {n_world} "
              f"condition(s) x {t.rollouts} rollouts, common random numbers, scored by {t.metric} "
              f"(a failed rollout scores {t.failure_penalty:g})")
-    sel = runner.run(sel_scn)
+    sel = runner.run(sel_scn, display="tune: selection" if show else None)
     sel_scores = judge.scores(judge.table(sel.rows, sel.conditions, t.metric, t.failure_penalty))
-    refine = refine_stage(scn, plants, [(c, sel_scores[c.name]) for c in eligible], progress)
+    refine = refine_stage(scn, plants, [(c, sel_scores[c.name]) for c in eligible], progress, show)
     for c, s_ in refine["candidates"]:
         sel_scores[c.name] = s_
     cands = cands + [c for c, _ in refine["candidates"]]
@@ -715,7 +718,8 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
     else:
         progress(f"tune: confirming {best.name} against the start on fresh seeds ({n_world} condition(s) x "
                  f"{t.confirm_rollouts} rollouts each)")
-        c_run = runner.run(judge.flights(scn, [start, best], t.confirm_rollouts, judge.CONFIRM_SEED, LOOP_KEYS))
+        c_run = runner.run(judge.flights(scn, [start, best], t.confirm_rollouts, judge.CONFIRM_SEED, LOOP_KEYS),
+                           display="tune: confirmation" if show else None)
         conf = judge.confirm(judge.table(c_run.rows, c_run.conditions, t.metric, t.failure_penalty), best.name)
         if conf["accepted"]:
             chosen = best
@@ -857,10 +861,11 @@ def compare_raw(source: str, sc: scenario.Spec, raw: dict, gains: dict, where: P
 
 
 def run(scn: scenario.Scenario, out_gains: Path, work: Path,
-        progress=print, compare_path: Path | None = None) -> dict[str, Any]:
+        progress=print, compare_path: Path | None = None, show: bool = False) -> dict[str, Any]:
     """The whole tune (flights, fits, design, noise fit) into out_gains and
     work/ (tune.json; the comparison scenario at compare_path, default
-    work/compare.toml).  Returns the info written to tune.json."""
+    work/compare.toml).  show: a progress display of each stage's flights on
+    stderr (rollouts, rate, ETA).  Returns the info written to tune.json."""
     compare_path = compare_path or work / "compare.toml"
     t0 = time.perf_counter()
     sc, raw, source = scn.spec, scn.tree, scn.source
@@ -872,7 +877,7 @@ def run(scn: scenario.Scenario, out_gains: Path, work: Path,
     progress(f"tune: flying {len(conds)} condition(s) x {isc.rollouts} identification rollouts x "
              f"{isc.sim.duration_s:g} s (quiet {sc.tune.quiet_s:g} s, then {isc.flight.excitation.signal} "
              f"{isc.flight.excitation.duration_s:g} s)")
-    res = runner.run(ids)
+    res = runner.run(ids, display="tune: identification" if show else None)
     t1 = time.perf_counter()
     recs, failed = records(res, conds)
     if not recs:
@@ -888,7 +893,7 @@ def run(scn: scenario.Scenario, out_gains: Path, work: Path,
     for k, v in noises.items():
         v["not_written"] = usable(v, start_g[k])
     t4 = time.perf_counter()
-    select = judge_stage(scn, plants, noises, progress) if sc.tune.select.enabled else None
+    select = judge_stage(scn, plants, noises, progress, show) if sc.tune.select.enabled else None
     t5 = time.perf_counter()
     info = {
         "scenario": sc.name, "source": source, "commit": rundir.git_commit(),

@@ -175,7 +175,7 @@ def cmd_tune(a) -> int:
     from reports import summary
     loops = None if a.loops is None else [x.strip() for x in a.loops.split(",") if x.strip()]
     res = api.tune(a.scenario, sets=a.set, out=a.out, work=a.work, loops=loops, compare_scenario=a.compare_scenario,
-                   progress=lambda m: print(m, file=sys.stderr))
+                   progress=lambda m: print(m, file=sys.stderr), display=True)
     print(summary.tune_text(res))
     if not a.compare:
         return 0

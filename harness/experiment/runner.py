@@ -448,16 +448,24 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     return cols
 
 
-def run(scn: scenario.Scenario, batch_rollouts: int | None = None, engine: str = "mjx") -> rundir.Run:
-    """Fly every batch of the scenario's plan in this process, in memory (no run directory: ``path`` is None)."""
+def run(scn: scenario.Scenario, batch_rollouts: int | None = None, engine: str = "mjx",
+        display: str | None = None) -> rundir.Run:
+    """Fly every batch of the scenario's plan in this process, in memory (no run directory: ``path`` is None).
+    display: a name for a progress display on stderr (harness.experiment.progress), or None for none."""
     import datetime as dt
+    from harness.experiment.progress import Tracker
     started = dt.datetime.now(dt.timezone.utc)
     pl = plan(scn, batch_rollouts, engine)
     rows, traces = [], {}
-    for b in pl.batches:
-        res = run_batch(pl, b)
-        rows += res.rows
-        traces.update(res.traces)
+    track = Tracker(pl.batches, len(pl.conditions), name=display)
+    try:
+        for b in pl.batches:
+            res = run_batch(pl, b)
+            rows += res.rows
+            traces.update(res.traces)
+            track.finished(b, pl.flight_s(b), res.run_s, res.compile_s)
+    finally:
+        track.close()
     rows.sort(key=lambda r: (r["condition"], r["rollout"]))
     prov = rundir.provenance(scn.spec, started, dt.datetime.now(dt.timezone.utc), [str(d) for d in jax.devices()])
     return rundir.Run(path=None, name=scn.name, description=scn.description, key=None, rows=rows,

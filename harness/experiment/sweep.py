@@ -26,6 +26,7 @@ import numpy as np
 
 from harness import scenario
 from harness.experiment import rundir, runner
+from harness.experiment.progress import Progress, Tracker
 from harness.experiment.rundir import RunDirError, batch_path, trace_path  # the run directory's format lives in rundir
 from harness import paths
 
@@ -88,48 +89,6 @@ def check_batch(out: Path, key: str, b: runner.Batch) -> str | None:
     return None
 
 
-@dataclasses.dataclass
-class Progress:
-    """What the progress display shows, updated once per finished batch."""
-    rollouts_total: int
-    conditions_total: int
-    rollouts_done: int = 0
-    conditions_done: int = 0
-    flight_s: float = 0.0       # simulated, in batches flown by this invocation
-    run_s: float = 0.0          # their execution time (compile excluded)
-    compile_s: float = 0.0
-
-    @property
-    def flight_s_per_s(self) -> float:
-        return self.flight_s / self.run_s if self.run_s > 0 else float("nan")
-
-
-class Display:
-    """tqdm bar on a terminal; a line per batch otherwise (logs, CI)."""
-
-    def __init__(self, pr: Progress, name: str, stream=None):
-        self.pr, self.stream = pr, stream or sys.stderr
-        self.bar = None
-        if self.stream.isatty():
-            from tqdm import tqdm
-            self.bar = tqdm(total=pr.rollouts_total, initial=pr.rollouts_done, unit="rollout", desc=name,
-                            file=self.stream, dynamic_ncols=True, smoothing=0.0)
-
-    def update(self, n_rollouts: int) -> None:
-        pr = self.pr
-        text = (f"conditions {pr.conditions_done}/{pr.conditions_total}, "
-                f"{pr.flight_s_per_s:.3g} flight-s/s, compile {pr.compile_s:.0f} s")
-        if self.bar is not None:
-            self.bar.set_postfix_str(text, refresh=False)
-            self.bar.update(n_rollouts)
-        else:
-            print(f"[{pr.rollouts_done}/{pr.rollouts_total} rollouts] {text}", file=self.stream, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 BatchRunner = Callable[[runner.Plan, list[runner.Batch]], Iterator[tuple[runner.Batch, runner.BatchResult]]]
 
 
@@ -182,15 +141,8 @@ def sweep(scn: scenario.Scenario, out: Path | None = None, batch_rollouts: int |
             if why != "missing":
                 print(f"harness: batch {b.index}: {why}; recomputing it", file=sys.stderr)
             todo.append(b)
-    done = set(reused)
-    cond_batches: dict[int, set[int]] = {}
-    for b in pl.batches:
-        for s in b.slices:
-            cond_batches.setdefault(s.cond, set()).add(b.index)
-    pr = Progress(rollouts_total=sum(b.n_rollouts for b in pl.batches), conditions_total=len(pl.conditions),
-                  rollouts_done=sum(b.n_rollouts for b in pl.batches if b.index in done))
-    pr.conditions_done = sum(1 for bs in cond_batches.values() if bs <= done)
-    disp = Display(pr, sc.name) if display else None
+    track = Tracker(pl.batches, len(pl.conditions), already=reused, name=sc.name if display else None)
+    pr = track.pr
     computed = []
     try:
         for b, res in backend(pl, todo):
@@ -204,19 +156,11 @@ def sweep(scn: scenario.Scenario, out: Path | None = None, batch_rollouts: int |
                                   {"run_key": key, "batch": str(b.index), "traces": "1" if res.traces else "0"})
             except OSError as e:
                 raise RunDirError(f"{out}: cannot write batch {b.index}: {e.strerror or e}; "
-                                  f"{len(done)} finished batch(es) kept, run the same command again to resume") from None
-            done.add(b.index)
+                                  f"{len(track.done)} finished batch(es) kept, run the same command again to resume") from None
             computed.append(b.index)
-            pr.rollouts_done += b.n_rollouts
-            pr.conditions_done = sum(1 for bs in cond_batches.values() if bs <= done)
-            pr.flight_s += pl.flight_s(b)
-            pr.run_s += res.run_s
-            pr.compile_s += res.compile_s
-            if disp:
-                disp.update(b.n_rollouts)
+            track.finished(b, pl.flight_s(b), res.run_s, res.compile_s)
     finally:
-        if disp:
-            disp.close()
+        track.close()
     rows, traces = gather(out, pl)
     ended = dt.datetime.now(dt.timezone.utc)
     try:
