@@ -123,3 +123,49 @@ def test_a_metric_that_is_not_a_row_column_is_one_line():
     with pytest.raises(TuneError, match=r"tune.select.metric: 'nope' is not .*columns: .*avg_pos_err_m"):
         judge.check_metric("nope")
     judge.check_metric("max_pos_err_m")
+
+
+# The identified plants of a `harness tune scenarios/paper_table.toml` run (its tune.json, rounded):
+# altitude thrust -> height rate, horizontal command -> velocity, delays with the hold's half sample.
+PAPER_PLANTS = {
+    "altitude": [("altitude indoor", (0.97326,), (1.0, 0.024480), 0.09),
+                 ("altitude outdoor_calm", (0.97570,), (1.0, 0.031315), 0.09)],
+    "horizontal": [("horizontal indoor", (11.2896,), (1.0, 12.3971, 1.47166), 0.27),
+                   ("horizontal outdoor_calm", (8.31921,), (1.0, 9.43465, 2.86010), 0.33)],
+}
+
+
+def test_the_family_designs_both_objectives_at_each_bound():
+    """tune.select.objectives = [ki, load_h2]: each bound gives the ki design and, from it, the
+    gust-band load design; both meet their bound on every plant, and at each bound the load
+    design's position variance under that load is no larger than the ki design's (it starts
+    there and its iterates are monotone), its names h2ms<bound>."""
+    from tuning import pid
+    from tuning.lti import Plant
+    scn = scenario.load(scenario.SCENARIO_DIR / "paper_table.toml",
+                        ['tune.select.objectives=["ki", "load_h2"]', "tune.select.ms_grid=[1.6, 2.5]"])
+    sc = scn.spec
+    plants = {k: [Plant(*p) for p in v] for k, v in PAPER_PLANTS.items()}
+    cands, skipped = tune.design_family(plants, sc, tune.start_loops(sc), {})
+    names = [c.name for c in cands]
+    assert not skipped and names[0] == "start" and {"ms1.6", "ms2.5"} <= set(names), (names, skipped)
+    fc = 2 * np.pi * sc.tune.select.load_corner_hz
+    psd = lambda w: 1.0 / (1.0 + (w / fc) ** 2)
+
+    def variance(loop, g):
+        ps = plants[loop]
+        w = pid.default_grid(ps, n=400)
+        W = pid.load_h2_weights(ps, w, psd)
+        num, den = pid.cascade_tf(g["kp_pos"], g["kp_vel"], g["ki_vel"])
+        C = np.polyval(num, 1j * w) / np.polyval(den, 1j * w)
+        return float(np.sum(W / np.abs(1 + C[None] * np.stack([p.freq(w) for p in ps])) ** 2))
+
+    by = {c.name: c for c in cands}
+    h2 = [n for n in names if n.startswith("h2ms")]
+    assert h2, names         # at least one load design differs from every ki design
+    for n in h2:
+        ms = by[n].ms_bound
+        assert n == f"h2ms{ms:g}"
+        for loop in ("altitude", "horizontal"):
+            assert all(m["stable"] and m["ms"] <= ms * 1.005 for m in by[n].margins[loop]), (n, loop)
+            assert variance(loop, by[n].loops[loop]) <= variance(loop, by[f"ms{ms:g}"].loops[loop]) * (1 + 1e-6), (n, loop)

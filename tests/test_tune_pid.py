@@ -197,6 +197,79 @@ def test_design_cascade_matches_brute_force():
     assert b.objective <= r.objective * (1 + 1e-6)
 
 
+def _brute_h2(plants, w, W, q_grid, kv_grid, ki_grid, ms):
+    """The smallest sum W |S|^2 over the gain grid with |S| <= ms on the grid and a stable
+    closed loop for every plant: (J, q, kv, ki)."""
+    P = np.stack([p.freq(w) for p in plants])
+    s = 1j * w
+    best = (np.inf, None, None, None)
+    for q in q_grid:
+        for kv in kv_grid:
+            C = (kv + ki_grid[:, None] / s) * (1 + q / s)                      # (n_ki, n_w)
+            S = 1 / np.abs(1 + C[None] * P[:, None, :])                         # (n_p, n_ki, n_w)
+            ok = S.max(axis=(0, 2)) <= ms
+            J = np.sum(W[:, None, :] * S ** 2, axis=(0, 2))
+            for i in np.argsort(J):
+                if J[i] >= best[0]:
+                    break
+                if ok[i] and _stable(plants, *_cascade_poly(q, kv, ki_grid[i])):
+                    best = (float(J[i]), q, kv, float(ki_grid[i]))
+                    break
+    return best
+
+
+def test_load_h2_cascade_matches_brute_force():
+    """design_cascade's second objective, the position variance under a gust-band load
+    (first-order, corner 2 rad/s) at the plant input, on the plants of the ki test: from the
+    ki design (as tune starts it) the majorisation-minimisation iterates are monotone and
+    feasible, the variance they report is the grid sum written out here, and it is within
+    a few percent of a brute-force search over (kp_pos, kp_vel, ki_vel)."""
+    plants = [Plant(f"vel/tau{t:g}", (1.0,), (1.0, 0.5), t) for t in (0.08, 0.10, 0.12)]
+    w = pid.default_grid(plants)
+    ms = 1.5
+    spec = pid.Spec(ms_max=ms, w_rps=w)
+    psd = lambda w: 1.0 / (1.0 + (w / 2.0) ** 2)
+    ki = pid.design_cascade(plants, spec, dict(kp_pos=0.3, kp_vel=0.5, ki_vel=0.1))
+    r = pid.design_cascade(plants, spec, dict(zip(ki.names, ki.theta)), objective="load_h2", load_psd=psd)
+    q, kv, k_i = r.theta
+    # the weights, written out: psd |G_v / (jw)|^2 dw, dw the trapezoid rule's on the grid
+    dw = np.empty_like(w)
+    dw[1:-1] = (w[2:] - w[:-2]) / 2
+    dw[0], dw[-1] = w[1] - w[0], w[-1] - w[-2]
+    W = np.stack([psd(w) * np.abs(p.freq(w)) ** 2 / w ** 2 * dw for p in plants])
+    num, den = _cascade_poly(q, kv, k_i)
+    C = np.polyval(num, 1j * w) / np.polyval(den, 1j * w)
+    J = float(np.sum(W / np.abs(1 + C[None] * np.stack([p.freq(w) for p in plants])) ** 2))
+    assert r.objective == pytest.approx(J, rel=1e-9)
+    h = np.array(r.history)
+    assert np.all(np.diff(h) <= 1e-9 * h[0]) and h[-1] < 0.95 * h[0], h     # monotone, and it moved
+    _check_design_feasible(plants, w, r, num, den, ms)
+    best = _brute_h2(plants, w, W, np.linspace(0.1, 3.0, 20), np.linspace(0.3, 6.0, 20),
+                     np.concatenate([[0.0], np.geomspace(1e-3, 10.0, 25)]), ms)
+    _, q_bf, kv_bf, _ = best
+    best2 = _brute_h2(plants, w, W, np.linspace(q_bf - 0.15, q_bf + 0.15, 13), np.linspace(kv_bf - 0.3, kv_bf + 0.3, 13),
+                      np.concatenate([[0.0], np.geomspace(1e-3, 1.0, 30)]), ms)
+    best = min(best, best2)
+    print(f"\nload_h2: kp_pos {q:.4f} kp_vel {kv:.4f} ki_vel {k_i:.4g} J {r.objective:.5f} ({r.iterations} it, "
+          f"{r.status}); ki design J {float(np.sum(W / np.abs(1 + np.polyval(*[_cascade_poly(*ki.theta)[0]], 1j * w)[None] / (1j * w) ** 2 * np.stack([p.freq(w) for p in plants])) ** 2)):.5f}; "
+          f"brute force {best}")
+    assert r.objective <= 1.01 * best[0]
+    assert r.objective >= 0.97 * best[0]
+
+    # an integrating load (a random walk, band-limited), at Ms 2.5, from the ki test's poor start (a
+    # variance 3e4 times the ki design's): the iterates end no worse than the ki design, a feasible
+    # point of the same problem (its subproblems are scaled to their value at each iterate: unscaled,
+    # the solver's tolerances stop them at 70x the ki design's variance)
+    spec = pid.Spec(ms_max=2.5, w_rps=w)
+    walk = lambda w: 1.0 / (w ** 2 * (1.0 + (w / 2.0) ** 2))
+    W = np.stack([walk(w) * np.abs(p.freq(w)) ** 2 / w ** 2 * dw for p in plants])
+    ki = pid.design_cascade(plants, spec, dict(kp_pos=0.3, kp_vel=0.5, ki_vel=0.1))
+    C = np.polyval(*[_cascade_poly(*ki.theta)[0]], 1j * w) / (1j * w) ** 2
+    J_ki = float(np.sum(W / np.abs(1 + C[None] * np.stack([p.freq(w) for p in plants])) ** 2))
+    r = pid.design_cascade(plants, spec, dict(kp_pos=0.3, kp_vel=0.5, ki_vel=0.1), objective="load_h2", load_psd=walk)
+    assert r.history[0] > 1e4 * J_ki and r.objective <= 1.01 * J_ki, (r.history[0], r.objective, J_ki)
+
+
 @pytest.mark.parametrize("k,tau", [(1.0, 0.5), (2.0, 0.3), (0.5, 2.0)])
 def test_margins_integrator_with_delay(k, tau):
     # L = k exp(-s tau) / s: wgc = k, pm = pi/2 - k tau, dm = pi/(2k) - tau, gm = pi/(2 tau k)

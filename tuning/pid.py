@@ -49,6 +49,7 @@ output per unit error).
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -61,13 +62,15 @@ from tuning.lti import Plant
 
 __all__ = [
     "DesignError", "Spec", "DesignResult", "default_grid", "design_affine",
-    "pid_basis", "pid_tf", "cascade_tf", "design_pid", "design_cascade",
+    "pid_basis", "pid_tf", "cascade_tf", "design_pid", "design_cascade", "load_h2_weights",
     "margins", "closed_loop_poles",
 ]
 
 # Relative tolerance on the exact constraints for a solver's iterate (Clarabel
 # meets the linear half planes to ~1e-8 of the normalised rows).
 _FEAS_RTOL = 1e-6
+# An H2 design's rows with a weight below this fraction of the largest are left out of its subproblems.
+H2_ROW_CUT = 1e-6
 # Closed-loop poles with real part >= -_STAB_TOL * (1 + |pole|) count as unstable.
 _STAB_TOL = 1e-9
 
@@ -382,11 +385,11 @@ def margins(plant: Plant, ctrl_num, ctrl_den, w_rps: np.ndarray | None = None, p
 # the convex subproblem (cvxpy, DPP: compiled once per shape, re-solved)
 
 class _Subproblem:
-    """max c'theta s.t. Gs theta >= hs (Ms), Gt theta >= ht (Mt),
-    ||(Dre theta + dre, Dim theta + dim)|| <= Gk theta + gk (Mks), bounds."""
+    """max c'theta (or, h2: min sum 1/(Gh theta + gh)^2) s.t. Gs theta >= hs (Ms),
+    Gt theta >= ht (Mt), ||(Dre theta + dre, Dim theta + dim)|| <= Gk theta + gk (Mks), bounds."""
 
     def __init__(self, N: int, m: int, has_mt: bool, has_mks: bool, lo_mask: tuple, hi_mask: tuple,
-                 n_extra: int = 0):
+                 n_extra: int = 0, h2: int = 0):
         # cvxpy is imported here, not at module level: importing it probes every solver
         # interface it knows, and one of them imports jax (tests/test_layers.py keeps
         # jax out of tuning's imports); solving still loads it, cvxpy's doing.
@@ -417,12 +420,22 @@ class _Subproblem:
         if n_extra:
             self.Ge, self.he = cp.Parameter((n_extra, m)), cp.Parameter(n_extra)
             self.cons["extra"] = self.Ge @ th >= self.he
-        self.prob = cp.Problem(cp.Maximize(self.c @ th), list(self.cons.values()))
+        if h2:
+            # minimise sum_r 1 / (Gh theta + gh)_r^2: rows are lin|1+L| / sqrt(weight) (design_affine's
+            # h2_weights), h2 of them (the rows whose weight counts, _Loop.set_h2)
+            self.Gh, self.gh = cp.Parameter((h2, m)), cp.Parameter(h2)
+            self.prob = cp.Problem(cp.Minimize(cp.sum(cp.power(self.Gh @ th + self.gh, -2))), list(self.cons.values()))
+        else:
+            self.prob = cp.Problem(cp.Maximize(self.c @ th), list(self.cons.values()))
 
     def solve(self):
         cp = self._cp
         try:
-            self.prob.solve(solver=cp.CLARABEL)
+            with warnings.catch_warnings():
+                # an inaccurate optimum is accepted here and checked exactly by the caller
+                # (feasibility on the grid, stability, a monotone objective)
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                self.prob.solve(solver=cp.CLARABEL)
         except cp.error.SolverError as e:
             return None, f"solver error ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
         if self.prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.theta.value is None:
@@ -468,6 +481,24 @@ class _Loop:
             # self.ct = -c_t = Mt^2/(Mt^2-1) > 0, so that the constraint reads |ct + L| >= rt
             self.ct, self.rt = mt2 / (mt2 - 1), spec.mt_max / (mt2 - 1)
         self.inv_ms = 1.0 / ms
+        self.h2_w = self.h2_root = None
+
+    def set_h2(self, weights):
+        """The H2 objective's weights (n_p, n_w) >= 0, normalised to a largest of 1."""
+        W = np.broadcast_to(np.asarray(weights, np.float64), self.P.shape)
+        if not (np.all(np.isfinite(W)) and np.all(W > 0)):
+            raise ValueError("design_affine: h2_weights must be finite and > 0 at every plant and grid point")
+        self.h2_w = W / W.max()
+        self.h2_scale = float(W.max())
+        self.h2_root = np.sqrt(self.h2_w).reshape(-1)
+        # Rows below H2_ROW_CUT of the largest weight are left out of the subproblems' objective (with
+        # |1+L| >= 1/Ms each adds at most W Ms^2, and their 1/sqrt(W) would span many decades and stall
+        # the solver); J itself (h2) and the acceptance of iterates use every row.
+        self.h2_rows = np.nonzero(self.h2_w.reshape(-1) >= H2_ROW_CUT)[0]
+
+    def h2(self, theta) -> float:
+        """sum_p sum_w W |S|^2 at theta, in the weights' own scale."""
+        return float(np.sum(self.h2_w / np.abs(1 + self.L(theta)) ** 2) * self.h2_scale)
 
     def L(self, theta):
         return self.a0 + np.einsum("pmw,m->pw", self.A, theta)
@@ -521,6 +552,12 @@ class _Loop:
         h = self.inv_ms - g
         s = _row_scale(G, h)
         sp.Gs.value, sp.hs.value = G * s[:, None], h * s
+        if self.h2_root is not None:     # W / lin|1+L|^2 = 1 / (lin|1+L| / sqrt(W))^2, on the rows that count
+            r = self.h2_rows
+            # scaled so that the subproblem's objective is 1 at theta_k (its value there, ~1e-9 of the
+            # weights' scale, is otherwise below the solver's tolerances and its "optimum" can be worse)
+            root = self.h2_root[r] / math.sqrt(float(np.sum(self.h2_root[r] ** 2 / (G[r] @ theta_k + g[r]) ** 2)))
+            sp.Gh.value, sp.gh.value = G[r] / root[:, None], g[r] / root
         if self.ct is not None:
             v = np.conj(self.ct + Lk) / np.abs(self.ct + Lk)
             Gt = (v[:, None] * A).real
@@ -581,7 +618,7 @@ def _binding(loop: _Loop, sp: _Subproblem | None, duals: dict | None, theta, lo,
 def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Callable, names: Sequence[str],
                   objective, theta0, spec: Spec, lo, hi, max_iter: int = 60, tol: float = 1e-5, *,
                   ctrl_tf: Callable | None = None, pade_order: int = 6, with_margins: bool = True,
-                  extra_linearised: Callable | None = None) -> DesignResult:
+                  extra_linearised: Callable | None = None, h2_weights=None) -> DesignResult:
     """Convex-concave design of a controller affine in theta.
 
     plants     list of Plant (n_p)
@@ -603,6 +640,13 @@ def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Cal
                linearisation at theta_k, an inner approximation, and slack their exact
                relative slack at theta_k (>= 0 feasible; checked at the start and at
                every iterate).  Not reported in binding.
+    h2_weights (n_p, n_w) > 0, or None: minimise J = sum_p sum_w W_pw |S_p(jw_k)|^2
+               (S = 1/(1+L); a weighted H2 norm on the grid, W carrying the quadrature
+               weights) instead of maximising c'theta (objective is then ignored).
+               |1+L| >= Re{conj(u)(1+L)} (the Ms linearisation), so each subproblem
+               minimises an upper bound on J that touches it at theta_k
+               (majorisation-minimisation: J is monotone non-increasing); objective
+               and history are J.
 
     Raises DesignError when the start is out of bounds, violates a constraint on
     the grid or is not stabilizing (the message names the plant).  A subproblem
@@ -623,7 +667,7 @@ def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Cal
         raise ValueError(f"design_affine: basis must be (m, n_w) = ({len(names)}, {w.size}), got {B.shape}")
     C0 = np.zeros(w.size, np.complex128) if C0_fn is None else np.broadcast_to(
         np.asarray(C0_fn(w), np.complex128), w.shape).copy()
-    c = np.asarray(objective, np.float64).reshape(m)
+    c = np.zeros(m) if h2_weights is not None else np.asarray(objective, np.float64).reshape(m)
     theta = np.asarray(theta0, np.float64).reshape(m).copy()
     lo = np.full(m, -np.inf) if lo is None else np.array([-np.inf if v is None else v for v in lo], np.float64)
     hi = np.full(m, np.inf) if hi is None else np.array([np.inf if v is None else v for v in hi], np.float64)
@@ -632,6 +676,11 @@ def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Cal
             raise DesignError(f"start violates the bounds: {names[j]} = {theta[j]:g} not in [{lo[j]:g}, {hi[j]:g}]")
 
     loop = _Loop(plants, w, C0, B, spec)
+    if h2_weights is not None:
+        loop.set_h2(h2_weights)
+    # the design maximises value(theta): c'theta, or -J for an H2 design
+    value = (lambda th: -loop.h2(th)) if h2_weights is not None else (lambda th: float(c @ th))
+    sign = -1.0 if h2_weights is not None else 1.0     # objective and history = sign * value
     ptfs = [p.tf(pade_order) for p in plants]
 
     def unstable(th):
@@ -656,14 +705,15 @@ def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Cal
         raise DesignError(msg)
 
     sp = _subproblem(len(plants) * w.size, m, loop.ct is not None, spec.mks_max is not None,
-                     tuple(np.isfinite(lo)), tuple(np.isfinite(hi)), n_extra)
+                     tuple(np.isfinite(lo)), tuple(np.isfinite(hi)), n_extra,
+                     0 if h2_weights is None else int(loop.h2_rows.size))
     if sp.lo_idx.size:
         sp.lo.value = lo[sp.lo_idx]
     if sp.hi_idx.size:
         sp.hi.value = hi[sp.hi_idx]
 
-    obj = float(c @ theta)
-    history = [obj]
+    obj = value(theta)
+    history = [sign * obj]
     status = "max_iter"
     solved = None    # the subproblem whose solution is theta (for the multipliers)
     duals = None
@@ -692,13 +742,13 @@ def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Cal
             status = (f"stopped: iterate {it + 1} unstable for plant {bad[0]} (closed-loop pole at "
                       f"{_fmt_pole(bad[1])}); returned iterate {it}")
             break
-        new_obj = float(c @ new)
+        new_obj = value(new)
         scale = max(abs(obj), abs(new_obj), 1e-12)
         if new_obj < obj - 1e-9 * scale:   # cannot happen but for solver noise
             status = "converged"
             break
         theta, it = new, it + 1
-        history.append(new_obj)
+        history.append(sign * new_obj)
         duals = {k: (None if con.dual_value is None else np.array(con.dual_value)) for k, con in sp.cons.items()}
         solved = sp
         improved = new_obj - obj
@@ -713,7 +763,7 @@ def design_affine(plants: Sequence[Plant], C0_fn: Callable | None, basis_fn: Cal
     if with_margins:
         num, den = ctrl_tf(theta)
         per_plant = [{"plant": p.name, **margins(p, num, den, pade_order=pade_order)} for p in plants]
-    return DesignResult(theta=theta, names=names, objective=obj, iterations=it, status=status,
+    return DesignResult(theta=theta, names=names, objective=sign * obj, iterations=it, status=status,
                         history=history, binding=binding, per_plant=per_plant)
 
 
@@ -801,9 +851,24 @@ def _cascade_from_abc(a: float, b: float, c: float, inner_zero_faster: bool) -> 
     return {"kp_vel": a, "ki_vel": ki, "kp_pos": akp / a}
 
 
+def load_h2_weights(plants: Sequence[Plant], w: np.ndarray, load_psd: Callable) -> np.ndarray:
+    """The weights (n_p, n_w) of the position error's variance under a load at the
+    plant input: a velocity plant G_v driven by a load acceleration of power
+    spectrum load_psd(w) (relative) moves the position by G_v/(jw) S, so
+
+        E[x^2] ~ (1/pi) int load_psd(w) |G_v(jw)/(jw)|^2 |S(jw)|^2 dw,
+
+    on the grid by the trapezoid rule (the 1/pi dropped: the scale does not move
+    the minimiser)."""
+    w = np.asarray(w, np.float64)
+    dw = np.gradient(w)
+    psd = np.broadcast_to(np.asarray(load_psd(w), np.float64), w.shape)
+    return np.stack([psd * np.abs(p.freq(w)) ** 2 / w ** 2 * dw for p in plants])
+
+
 def design_cascade(plants: Sequence[Plant], spec: Spec, start: dict, bounds: dict | None = None,
                    max_rounds: int = 30, tol: float = 1e-5, max_iter: int = 60,
-                   method: str = "auto") -> DesignResult:
+                   method: str = "auto", objective: str = "ki", load_psd: Callable | None = None) -> DesignResult:
     """The position/velocity cascade the flight controller flies,
 
         vel_sp = kp_pos (pos_sp - pos)
@@ -839,6 +904,13 @@ def design_cascade(plants: Sequence[Plant], spec: Spec, start: dict, bounds: dic
     history: ki_eq at the start and after each accepted joint iterate, then after
     each block step (monotone).
 
+    objective 'ki' (default): maximise ki_eq, as above.  'load_h2': minimise the
+      position error's variance under a load at the plant input of relative power
+      spectrum load_psd(w) (rad/s -> (n_w,); load_h2_weights), summed over the
+      plants: the joint parametrisation with design_affine's h2_weights, no block
+      rounds (they maximise ki).  objective and history are then that variance
+      (monotone non-increasing), in the units of load_psd times (m/s^2)^-2 m^2.
+
     start   {'kp_pos':, 'kp_vel':, 'ki_vel':} stabilising and meeting spec, all >= 0
     bounds  {name: (lo, hi)}; default (0, None) each
     per_plant: margins at the plant input, and 'inner': the velocity loop's
@@ -855,6 +927,12 @@ def design_cascade(plants: Sequence[Plant], spec: Spec, start: dict, bounds: dic
     if method == "joint" and not joint_ok:
         raise ValueError("design_cascade: method 'joint' needs start gains > 0 and no bounds on kp_pos, ki_vel")
     use_joint = method == "joint" or (method == "auto" and joint_ok)
+    if objective not in ("ki", "load_h2"):
+        raise ValueError(f"design_cascade: objective must be 'ki' or 'load_h2' (got {objective!r})")
+    h2 = objective == "load_h2"
+    if h2 and (load_psd is None or not joint_ok or method == "block"):
+        raise ValueError("design_cascade: objective 'load_h2' needs load_psd and the joint method "
+                         "(start gains > 0, no bounds on kp_pos, ki_vel)")
     plants = list(plants)
     w = spec.grid(plants)
     spec = Spec(spec.ms_max, spec.mt_max, spec.mks_max, w)    # one grid for every block
@@ -870,8 +948,18 @@ def design_cascade(plants: Sequence[Plant], spec: Spec, start: dict, bounds: dic
                           [0.0 if lo["kp_vel"] is None else max(lo["kp_vel"], 0.0), 0.0, 0.0],
                           [hi["kp_vel"], None, None], max_iter=max_iter, tol=tol, with_margins=False,
                           ctrl_tf=lambda th: (_trim(th), np.array([1.0, 0.0, 0.0])),
-                          extra_linearised=_cascade_realisable)
+                          extra_linearised=_cascade_realisable,
+                          h2_weights=load_h2_weights(plants, w, load_psd) if h2 else None)
         iterations += r.iterations
+        if h2:
+            if r.iterations:
+                g.update(_cascade_from_abc(*r.theta, inner_zero_faster=inner_faster))
+            num, den = cascade_tf(g["kp_pos"], g["kp_vel"], g["ki_vel"])
+            per_plant = [{"plant": p.name, **margins(p, num, den),
+                          "inner": margins(p, *pid_tf(g["kp_vel"], g["ki_vel"], 0.0))} for p in plants]
+            return DesignResult(theta=np.array([g[k] for k in _CASCADE]), names=_CASCADE, objective=r.objective,
+                                iterations=r.iterations, status=r.status, history=r.history,
+                                binding=r.binding, per_plant=per_plant)
         if r.iterations:
             g.update(_cascade_from_abc(*r.theta, inner_zero_faster=inner_faster))
             ki_eq = g["ki_vel"] * g["kp_pos"]

@@ -332,9 +332,14 @@ LOOP_KEYS = {"altitude": "altitude_loop", "horizontal": "horizontal_loop"}
 GRID_SPARES = ((1e-3, 200), (4e-3, 400), (1.6e-2, 800))
 
 
-def design(plants: dict[str, list], sc: scenario.Spec, curves: bool = True) -> dict[str, Any]:
+def design(plants: dict[str, list], sc: scenario.Spec, curves: bool = True, objective: str = "ki") -> dict[str, Any]:
+    """Every loop's cascade designed at tune.design's bounds: the largest ki_eq (objective
+    'ki'), or from that design the smallest position variance under tune.select's gust-band
+    load ('load_h2': the convex-concave iteration is local, and the ki design is its start)."""
     from tuning import pid
     d = sc.tune.design
+    fc = 2 * math.pi * sc.tune.select.load_corner_hz
+    load_psd = lambda w: 1.0 / (1.0 + (w / fc) ** 2)
     out = {}
     for loop in sc.tune.loops:
         g = getattr(sc.gains, LOOP_KEYS[loop])
@@ -348,6 +353,9 @@ def design(plants: dict[str, list], sc: scenario.Spec, curves: bool = True) -> d
             x0, scale = _feasible_start(loop, ps, start, spec.ms_max)
             try:
                 res = pid.design_cascade(ps, spec, x0, max_iter=d.max_iter)
+                if objective == "load_h2":
+                    res = pid.design_cascade(ps, spec, dict(zip(res.names, (float(x) for x in res.theta))),
+                                             max_iter=d.max_iter, objective="load_h2", load_psd=load_psd)
             except pid.DesignError as e:
                 raise TuneError(f"tune: {loop} loop: {e}") from None
             tuned = dict(zip(res.names, (float(x) for x in res.theta)))
@@ -369,8 +377,10 @@ def design(plants: dict[str, list], sc: scenario.Spec, curves: bool = True) -> d
 
 def design_family(plants: dict[str, list], sc: scenario.Spec, start: dict[str, dict], noises: dict):
     """The judge's candidates (harness/apps/judge.py): the start; the design of
-    every loop at each bound of tune.select.ms_grid (one bound for all loops; a
-    bound the design cannot meet from this start is skipped and named); and,
+    every loop for each of tune.select.objectives at each bound of
+    tune.select.ms_grid (one bound for all loops; a bound the design cannot meet
+    from this start is skipped and named; a design equal to one already in is
+    left out); and,
     where an ALS fit is usable, the start's loops with the fitted noises.
     Returns (candidates, skipped [(bound, reason)])."""
     from harness.apps import judge
@@ -378,16 +388,20 @@ def design_family(plants: dict[str, list], sc: scenario.Spec, start: dict[str, d
     start_loops = {loop: dict(start[loop]) for loop in sc.tune.loops}
     cands = [judge.Candidate(judge.START, start_loops, {}, margins(start_loops))]
     skipped = []
-    for ms in sc.tune.select.ms_grid:
-        at = sc.model_copy(update={"tune": sc.tune.model_copy(update={
-            "design": sc.tune.design.model_copy(update={"ms_max": float(ms)})})})
-        try:
-            d = design(plants, at, curves=False)
-        except TuneError as e:
-            skipped.append((float(ms), str(e)))
-            continue
-        loops = {loop: dict(d[loop]["tuned"]) for loop in sc.tune.loops}
-        cands.append(judge.Candidate(f"ms{ms:g}", loops, {}, margins(loops), ms_bound=float(ms)))
+    for objective in sc.tune.select.objectives:
+        for ms in sc.tune.select.ms_grid:
+            at = sc.model_copy(update={"tune": sc.tune.model_copy(update={
+                "design": sc.tune.design.model_copy(update={"ms_max": float(ms)})})})
+            try:
+                d = design(plants, at, curves=False, objective=objective)
+            except TuneError as e:
+                skipped.append((float(ms), str(e)))
+                continue
+            loops = {loop: dict(d[loop]["tuned"]) for loop in sc.tune.loops}
+            name = f"ms{ms:g}" if objective == "ki" else f"h2ms{ms:g}"
+            if any(c.loops == loops for c in cands):     # the same gains as a candidate already in
+                continue
+            cands.append(judge.Candidate(name, loops, {}, margins(loops), ms_bound=float(ms)))
     fitted = fitted_noises(sc, noises)
     if fitted:
         cands.append(judge.Candidate("noise_fit", start_loops, fitted, margins(start_loops)))

@@ -418,6 +418,14 @@ class TuneSelect(Section):
     rollouts: int = Field(8, ge=2, le=100_000, description="selection flights: rollouts per candidate and condition")
     confirm_rollouts: int = Field(16, ge=4, le=100_000, description="confirmation flights (fresh seeds): rollouts of the winner "
                                                                   "and of the start per condition")
+    objectives: list[Literal["ki", "load_h2"]] = Field(
+        ["ki"], min_length=1, max_length=2,
+        description="the design objectives of the candidate family, each at every ms_grid bound: ki (the largest "
+                    "load-rejection gain ki_vel kp_pos) and load_h2 (the smallest position variance under a gust-band "
+                    "load at the plant input, tuning/pid.py design_cascade)")
+    load_corner_hz: float = F(0.3, gt=0, hi=50, unit="Hz",
+                              doc="load_h2's load: a first-order low-pass acceleration spectrum with this corner "
+                                  "(Dryden's V/L band, not integrating: no integral action is forced)")
     refine_rounds: int = Field(2, ge=0, le=20, description="convex-surrogate steps after the family and its poll "
                                                          "(tuning/surrogate.py; 0: no refinement)")
     refine_radius: float = F(0.3, gt=0, hi=2, doc="the refinement's trust region in log gain (0.3: gains x0.74 to x1.35)")
