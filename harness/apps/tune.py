@@ -452,7 +452,7 @@ def refine_stage(scn: scenario.Scenario, plants: dict[str, list], scored: list, 
 
     def fly(cands: list, display: str) -> list:
         run_ = runner.run(judge.flights(scn, cands, t.rollouts, judge.SELECT_SEED, LOOP_KEYS),
-                          display=display if show else None)
+                          judge_batch(t.rollouts), display=display if show else None)
         sc_ = judge.scores(judge.table(run_.rows, run_.conditions, t.metric, t.failure_penalty))
         return [(c, sc_[c.name]) for c in cands]
 
@@ -688,6 +688,15 @@ def start_loops(sc: scenario.Spec) -> dict[str, dict[str, float]]:
             for loop, key in LOOP_KEYS.items()}
 
 
+def judge_batch(rollouts: int) -> int | None:
+    """The judge's batch size: on a CPU one candidate's condition per batch (every group
+    of its flights is a whole number of them, so one compiled shape, and the progress
+    display moves per condition; a CPU's throughput per rollout does not grow with the
+    batch, BENCHMARKS.md); on an accelerator None, what fits its memory."""
+    import jax
+    return rollouts if jax.default_backend() == "cpu" else None
+
+
 def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, progress,
                 show: bool = False) -> dict[str, Any]:
     """Fly the candidate family (design_family) on the scenario's conditions, choose
@@ -718,7 +727,7 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
     progress(f"tune: judging {len(eligible)} candidates ({', '.join(c.name for c in eligible)}) on {n_world} "
              f"condition(s) x {t.rollouts} rollouts, common random numbers, scored by {t.metric} "
              f"(a failed rollout scores {t.failure_penalty:g})")
-    sel = runner.run(sel_scn, display="tune: selection" if show else None)
+    sel = runner.run(sel_scn, judge_batch(t.rollouts), display="tune: selection" if show else None)
     sel_scores = judge.scores(judge.table(sel.rows, sel.conditions, t.metric, t.failure_penalty))
     refine = refine_stage(scn, plants, [(c, sel_scores[c.name]) for c in eligible], progress, show)
     for c, s_ in refine["candidates"]:
@@ -733,7 +742,7 @@ def judge_stage(scn: scenario.Scenario, plants: dict[str, list], noises: dict, p
         progress(f"tune: confirming {best.name} against the start on fresh seeds ({n_world} condition(s) x "
                  f"{t.confirm_rollouts} rollouts each)")
         c_run = runner.run(judge.flights(scn, [start, best], t.confirm_rollouts, judge.CONFIRM_SEED, LOOP_KEYS),
-                           display="tune: confirmation" if show else None)
+                           judge_batch(t.confirm_rollouts), display="tune: confirmation" if show else None)
         conf = judge.confirm(judge.table(c_run.rows, c_run.conditions, t.metric, t.failure_penalty), best.name)
         if conf["accepted"]:
             chosen = best
