@@ -484,7 +484,7 @@ class _Loop:
         self.h2_w = self.h2_root = None
 
     def set_h2(self, weights):
-        """The H2 objective's weights (n_p, n_w) >= 0, normalised to a largest of 1."""
+        """The H2 objective's weights (n_p, n_w) > 0, normalised to a largest of 1."""
         W = np.broadcast_to(np.asarray(weights, np.float64), self.P.shape)
         if not (np.all(np.isfinite(W)) and np.all(W > 0)):
             raise ValueError("design_affine: h2_weights must be finite and > 0 at every plant and grid point")
@@ -954,12 +954,7 @@ def design_cascade(plants: Sequence[Plant], spec: Spec, start: dict, bounds: dic
         if h2:
             if r.iterations:
                 g.update(_cascade_from_abc(*r.theta, inner_zero_faster=inner_faster))
-            num, den = cascade_tf(g["kp_pos"], g["kp_vel"], g["ki_vel"])
-            per_plant = [{"plant": p.name, **margins(p, num, den),
-                          "inner": margins(p, *pid_tf(g["kp_vel"], g["ki_vel"], 0.0))} for p in plants]
-            return DesignResult(theta=np.array([g[k] for k in _CASCADE]), names=_CASCADE, objective=r.objective,
-                                iterations=r.iterations, status=r.status, history=r.history,
-                                binding=r.binding, per_plant=per_plant)
+            return _cascade_result(plants, g, r.objective, r.iterations, r.status, r.history, r.binding)
         if r.iterations:
             g.update(_cascade_from_abc(*r.theta, inner_zero_faster=inner_faster))
             ki_eq = g["ki_vel"] * g["kp_pos"]
@@ -1009,12 +1004,15 @@ def design_cascade(plants: Sequence[Plant], spec: Spec, start: dict, bounds: dic
             break
     if notes:
         status = "stopped: " + "; ".join(notes)
+    return _cascade_result(plants, g, ki_eq, iterations, status, history, last.binding if last is not None else {})
+
+
+def _cascade_result(plants, g: dict, objective: float, iterations: int, status: str, history: list,
+                    binding: dict) -> DesignResult:
+    """The cascade's DesignResult at gains g, with its margins per plant at the plant input
+    and, as 'inner', the velocity loop's (C = kp_vel + ki_vel/s)."""
     num, den = cascade_tf(g["kp_pos"], g["kp_vel"], g["ki_vel"])
-    per_plant = []
-    for p in plants:
-        d = {"plant": p.name, **margins(p, num, den)}
-        d["inner"] = margins(p, *pid_tf(g["kp_vel"], g["ki_vel"], 0.0))
-        per_plant.append(d)
-    return DesignResult(theta=np.array([g[k] for k in _CASCADE]), names=_CASCADE, objective=ki_eq,
-                        iterations=iterations, status=status, history=history,
-                        binding=last.binding if last is not None else {}, per_plant=per_plant)
+    per_plant = [{"plant": p.name, **margins(p, num, den),
+                  "inner": margins(p, *pid_tf(g["kp_vel"], g["ki_vel"], 0.0))} for p in plants]
+    return DesignResult(theta=np.array([g[k] for k in _CASCADE]), names=_CASCADE, objective=objective,
+                        iterations=iterations, status=status, history=history, binding=binding, per_plant=per_plant)
