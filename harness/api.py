@@ -19,7 +19,8 @@ from harness.experiment import rundir as _rundir
 from harness.experiment.rundir import Run
 from harness.scenario import Scenario
 
-__all__ = ["Run", "Scenario", "ReplayResult", "TuneResult", "load", "sweep", "run", "read", "report", "replay", "tune",
+__all__ = ["Run", "Scenario", "ReplayResult", "TuneResult", "load", "sweep", "run", "read", "report", "replay",
+           "import_ulog", "export_ulog", "tune",
            "tune_compare"]
 
 
@@ -123,6 +124,35 @@ def replay(logs: str | Path | Sequence[str | Path], *, estimator: str | None = N
             results.append(ReplayResult(log=str(p), estimator=estimator or "", scores={"log": str(p)},
                                         error=e.line()))
     return results
+
+
+def import_ulog(log: str | Path, out: str | Path | None = None, *, allow_sparse: bool = False) -> dict[str, Any]:
+    """A PX4 ULog as a replayable MCAP (docs/flight-logs.md, "PX4 ULog"); out
+    defaults to LOG.mcap beside it.  Returns {"out", "topics": {topic: (messages,
+    PX4 topic)}, "reference", "notes"}; LogError (one line) when it cannot be."""
+    from harness.experiment import ulog
+    log = Path(log)
+    out = Path(out) if out is not None else log.with_suffix(".mcap")
+    res = ulog.to_mcap(log, out, allow_sparse=allow_sparse)
+    return {"out": out, **res}
+
+
+def export_ulog(src: str | Path, out: str | Path) -> list[tuple[Path, Path, dict[str, int]]]:
+    """Flight logs (an MCAP, or a folder such as a run directory holding several)
+    as PX4 ULogs: one file for one log, else a folder of NAME.ulg.  Returns
+    (source, written, samples per ULog topic) per log."""
+    from harness.apps import replay as _replay
+    from harness.experiment import ulog
+    paths = [p for p in _replay.logs_in([Path(src)]) if p.suffix == ".mcap"]
+    out = Path(out)
+    many = len(paths) > 1 or Path(src).is_dir()
+    if many:
+        out.mkdir(parents=True, exist_ok=True)
+    done = []
+    for p in paths:
+        dest = out / f"{p.stem}.ulg" if many else out
+        done.append((p, dest, ulog.from_mcap(p, dest)))
+    return done
 
 
 @dataclasses.dataclass

@@ -172,24 +172,26 @@ def replay_text(results: list[dict[str, Any]]) -> str:
 
 def replay_table(results: list[dict[str, Any]]) -> str:
     """`harness replay`'s text: one row per log and error, the statistics as
-    columns (results as replay's --json lists them under "logs")."""
-    head = ["log", "estimator", "error", "rmse", "mean", "median", "std", "min", "max"]
+    columns (results as replay's --json lists them under "logs"), and what each
+    log's errors are measured against (its truth, or its reference estimate)."""
+    head = ["log", "estimator", "against", "error", "rmse", "mean", "median", "std", "min", "max"]
     body = []
     for r in results:
         name = Path(r["log"]).name
         if r.get("error"):
-            body.append([name, r.get("estimator") or "-", "not replayed (error above)"] + [""] * 6)
+            body.append([name, r.get("estimator") or "-", "-", "not replayed (error above)"] + [""] * 6)
             continue
         if not r.get("metrics"):
-            body.append([name, r["estimator"], "no truth in the log"] + [""] * 6)
+            body.append([name, r["estimator"], "-", "no truth or reference in the log"] + [""] * 6)
             continue
+        ref = r["metrics"].get("reference", "truth")
         for key, label in REPLAY_ERRORS:
             s = r["metrics"].get(key)
             if s is not None:
-                body.append([name, r["estimator"], label] + [_fmt(s[k], 4) for k in
-                                                              ("rmse", "mean", "median", "std", "min", "max")])
+                body.append([name, r["estimator"], ref, label] + [_fmt(s[k], 4) for k in
+                                                                 ("rmse", "mean", "median", "std", "min", "max")])
     w = [max(len(h), *(len(row[i]) for row in body)) if body else len(h) for i, h in enumerate(head)]
-    line = lambda cells: "  ".join(c.rjust(w[i]) if i > 2 else c.ljust(w[i]) for i, c in enumerate(cells)).rstrip()
+    line = lambda cells: "  ".join(c.rjust(w[i]) if i > 3 else c.ljust(w[i]) for i, c in enumerate(cells)).rstrip()
     return "\n".join([line(head), line(["-" * x for x in w])] + [line(row) for row in body])
 
 

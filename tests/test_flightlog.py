@@ -126,7 +126,7 @@ def test_messages_meet_their_schemas(recorded):
             if seen.get(channel.topic, 0) < 3 or channel.topic in ("/status", "/scene"):
                 jsonschema.validate(json.loads(message.data), sch, cls=jsonschema.Draft202012Validator)
             seen[channel.topic] = seen.get(channel.topic, 0) + 1
-    assert len(seen) == len(flightlog.TOPICS)          # every topic was written
+    assert set(seen) == set(flightlog.TOPICS) - set(flightlog.IMPORTED_ONLY)    # every topic a recording has
 
 
 def test_sensor_rates(recorded):
@@ -168,6 +168,46 @@ def test_replay_reproduces_closed_loop(recorded, flow):
         for k in ("vel_xy_mps", "pos_xy_m", "h_m", "h_dot_mps", "rpy_rad"):
             np.testing.assert_allclose(est[k][idx], rec[k], rtol=0, atol=REPRO_ATOL, err_msg=k)
         assert np.abs(rec["vel_xy_mps"]).max() > 0.02                # the test sees motion, not zeros
+
+
+def test_ulog_round_trip_reproduces_the_closed_loop(recorded, tmp_path):
+    """A recording exported as a PX4 ULog (`harness export`, pyulog's writer: PX4's
+    topics, FRD/NED, pixel_flow in rad), imported back (`harness import`) and
+    replayed gives the closed loop's estimates within REPRO_ATOL, as the MCAP
+    replay does; the truth comes back from the *_groundtruth topics, and
+    `harness replay` takes the .ulg directly.  The importer's main correctness
+    test: a sign, an axis or a time stamp lost on either side moves the estimates."""
+    ulg, back = tmp_path / "r0.ulg", tmp_path / "r0.mcap"
+    r = _harness("export", str(recorded[0]), "--ulog", str(ulg))
+    assert r.returncode == 0, r.stderr
+    from pyulog import ULog
+    ul = ULog(str(ulg))
+    names = {d.name for d in ul.data_list}
+    assert {"sensor_combined", "sensor_optical_flow", "distance_sensor", "vehicle_attitude",
+            "vehicle_local_position", "vehicle_local_position_groundtruth"} <= names, names
+    sc = ul.get_dataset("sensor_combined").data
+    assert np.median(sc["accelerometer_m_s2[2]"][:50]) == pytest.approx(-9.81, abs=0.2)   # FRD at rest: -g
+    assert ul.initial_parameters["SENS_FLOW_ROT"] == 0
+    r = _harness("import", str(ulg), "--out", str(back))
+    assert r.returncode == 0, r.stderr
+    assert "reference: PX4's estimate (vehicle_local_position, vehicle_attitude)" in r.stdout, r.stdout
+    log = flightlog.read(back, replay.READ_TOPICS)
+    rp = replay.prepare(log, [], None, None, "flow")
+    est = replay.run(rp)
+    rec = replay.recorded_estimates(flightlog.read(recorded[0], replay.READ_TOPICS))
+    idx = np.searchsorted(rp.t_ns, rec["t_ns"])
+    assert np.array_equal(rp.t_ns[idx], rec["t_ns"])
+    for k in ("vel_xy_mps", "pos_xy_m", "h_m", "h_dot_mps", "rpy_rad"):
+        err = np.abs(est[k][idx] - rec[k]).max()
+        print(f"{k}: max |ULog round trip - closed loop| = {err:.2e}")
+        np.testing.assert_allclose(est[k][idx], rec[k], rtol=0, atol=REPRO_ATOL, err_msg=k)
+    s = replay.score(rp, est)
+    assert s["reference"] == "truth" and s["n_steps"] > 400
+    direct = _harness("replay", str(ulg), "--json")
+    assert direct.returncode == 0, direct.stderr
+    res = json.loads(direct.stdout)["logs"][0]
+    assert res["metrics"]["vel_err_mps"]["rmse"] == pytest.approx(s["vel_err_mps"]["rmse"], rel=1e-6)
+    assert any("imported from PX4 ULog: /flow from sensor_optical_flow" in n for n in res["notes"]), res["notes"]
 
 
 def test_replay_other_variant_differs(recorded):

@@ -62,7 +62,9 @@ _XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
 _XYZW = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
 
 
-def write_log(path: Path, seed: int = 0) -> None:
+def write_log(path: Path, seed: int = 0, flow_invalid: bool = False) -> None:
+    """flow_invalid: every /flow message says no flow was measured (quality 0, dt 0,
+    flow_px 0), as a flow sensor over a featureless floor or with its lens covered."""
     rng = np.random.default_rng(seed)
     du, dv = expected_flow_px()
     n_imu = int(round(DURATION_S * IMU_HZ)) + 1
@@ -111,7 +113,8 @@ def write_log(path: Path, seed: int = 0) -> None:
                 put("range", t_ns, {"distance": float(HEIGHT_M + RANGE_NOISE * rng.standard_normal()), "valid": True})
             if i % every_flow == 0 and i > 0:
                 n = FLOW_NOISE_PX * rng.standard_normal(2)
-                put("flow", t_ns, {"dt": FLOW_DT_S, "flow_px": [float(du + n[0]), float(dv + n[1])], "quality": 255})
+                put("flow", t_ns, {"dt": 0.0, "flow_px": [0.0, 0.0], "quality": 0} if flow_invalid else
+                    {"dt": FLOW_DT_S, "flow_px": [float(du + n[0]), float(dv + n[1])], "quality": 255})
             gyro = GYRO_NOISE * rng.standard_normal(3)
             accel = np.array([0.0, 0.0, G]) + ACCEL_NOISE * rng.standard_normal(3)
             put("imu", t_ns, {"gyro": [float(x) for x in gyro], "accel": [float(x) for x in accel]})
@@ -178,3 +181,37 @@ def test_replay_recovers_constant_velocity(handmade_log, tmp_path, variant):
           f"h mean {d['h_m'][late].mean():.4f} m; vel_err_mps {entry['metrics']['vel_err_mps']}")
     assert abs(err_mean[0]) < TOL_MPS and abs(err_mean[1]) < TOL_MPS, f"mean velocity error {err_mean}"
     assert ma_err[0] < TOL_MPS and ma_err[1] < TOL_MPS, f"1 s moving-average max error {ma_err}"
+
+
+def test_a_log_whose_flow_is_invalid_throughout_replays(tmp_path):
+    """Every /flow message invalid (quality 0, dt 0): a loss-of-flow flight, not a
+    log missing its topic.  Replay runs, says how many flow messages were invalid,
+    and the estimator, which never had a usable frame, holds its velocity at the
+    initial 0 while the vehicle moves at 0.47 m/s (the error is the whole velocity)."""
+    path = tmp_path / "no_flow.mcap"
+    write_log(path, flow_invalid=True)
+    out_csv = tmp_path / "no_flow.csv"
+    r = subprocess.run([sys.executable, "-m", "harness", "replay", str(path), "--estimator", "paper",
+                        "--set", "sonar.mount_offset_m=0", "--csv", str(out_csv), "--json"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, f"exit {r.returncode}\nstdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
+    entry = json.loads(r.stdout)["logs"][0]
+    n_flow = int(round(DURATION_S * FLOW_HZ))
+    assert entry["messages"]["/flow"] == n_flow and entry["messages"]["/flow invalid"] == n_flow, entry["messages"]
+    assert "/flow" not in entry["skipped"], entry["skipped"]
+    assert any(f"{n_flow} of {n_flow} message(s) invalid" in n for n in entry["notes"]), entry["notes"]
+    d = _read_csv(out_csv)
+    assert np.max(np.abs(d["vel_x_mps"])) < 1e-3 and np.max(np.abs(d["vel_y_mps"])) < 1e-3
+    assert entry["metrics"]["vel_err_mps"]["mean"] == pytest.approx(np.linalg.norm(V_WORLD[:2]), abs=2e-3)
+    # the text printout names the invalid messages too
+    r = subprocess.run([sys.executable, "-m", "harness", "replay", str(path), "--set", "sonar.mount_offset_m=0"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0 and f"{n_flow} of {n_flow} message(s) invalid" in r.stdout, r.stdout[-2000:]
+
+
+def test_a_flow_message_with_dt_0_but_a_quality_is_still_malformed():
+    from harness.experiment import flightlog
+    assert flightlog.check_message("/flow", {"dt": 0.0, "flow_px": [0.0, 0.0], "quality": 0}) is None
+    assert "dt not positive" in flightlog.check_message("/flow", {"dt": 0.0, "flow_px": [1.0, 0.0], "quality": 40})
+    assert "dt not positive" in flightlog.check_message("/flow", {"dt": -0.01, "flow_px": [0.0, 0.0], "quality": 0})
+    assert "quality outside" in flightlog.check_message("/flow", {"dt": 0.01, "flow_px": [0.0, 0.0], "quality": 300})

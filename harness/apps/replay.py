@@ -234,7 +234,15 @@ def prepare(log: flightlog.Log, overrides: list[str] = (), estimator: str | None
         f_px, f_q = _arr(fm, "flow_px", 2), _arr(fm, "quality") / 255.0
     else:
         f_t, f_dt, f_px, f_q = image_flow(log, full.flow)
-    frame_dt = float(np.median(f_dt))
+    # a message saying no flow was measured (quality 0, dt 0: flightlog.is_invalid_flow) is a frame
+    # with quality 0 that the estimator cannot use, as in flight; it has no period of its own
+    invalid = (f_dt == 0) & (f_q == 0)
+    if flow_source == "flow" and invalid.any():
+        notes.append(f"/flow: {int(invalid.sum())} of {len(f_dt)} message(s) invalid (quality 0, dt 0): "
+                     "the estimator saw no flow from them")
+    frame_dt = float(np.median(f_dt[~invalid])) if (~invalid).any() else 1.0 / sc.camera.rate_hz
+    f_dt = np.where(invalid, frame_dt, f_dt)
+    f_px = np.where(invalid[:, None], 0.0, f_px)
     scale = np.where(f_dt == frame_dt, 1.0, frame_dt / f_dt)      # exact 1 for a uniform stream
     fl, fl_new = sensor("/flow", f_px * scale[:, None], np.zeros(2), times=f_t)
     fq, _ = sensor("/flow", f_q, 0.0, times=f_t)
@@ -257,6 +265,8 @@ def prepare(log: flightlog.Log, overrides: list[str] = (), estimator: str | None
         flow_px=f32(np.zeros(2)), flow_quality=f32(0.0), flow_valid=jnp.asarray(False))
     if not bool(r0_ok):
         notes.append("no valid /range at or before the first /imu message: the height starts at the rest height")
+    if flow_source == "flow":
+        counts["/flow invalid"] = int(invalid.sum())
     return Prepared(log=log, scenario=sc, scenario_source=src, flow_source=flow_source, p=est, m0=m0,
                     t0_ns=t0, t_ns=ts, meas=meas, dt_s=dt_s, counts=counts, notes=notes)
 
@@ -287,23 +297,35 @@ def _stats(x: np.ndarray) -> dict[str, float]:
             "std": float(np.std(x, ddof=1)) if len(x) > 1 else 0.0, "min": float(np.min(x)), "max": float(np.max(x))}
 
 
-def truth(log: flightlog.Log, t_ns: np.ndarray) -> dict[str, np.ndarray] | None:
-    """/truth/pose and /truth/velocity interpolated (linearly) to the step times
-    inside their span; None without /truth/pose."""
-    if "/truth/pose" not in log.times or len(log.times["/truth/pose"]) < 2:
+def reference_of(log: flightlog.Log) -> str | None:
+    """What replay scores against: "truth" (/truth/*), the log's reference
+    estimate named as its metadata names it (/reference/*: an imported PX4 log's
+    EKF2 estimate), or None."""
+    for prefix in ("/truth", "/reference"):
+        if f"{prefix}/pose" in log.times and len(log.times[f"{prefix}/pose"]) >= 2:
+            if prefix == "/truth":
+                return "truth"
+            return log.metadata.get("px4", {}).get("reference") or "the log's reference estimate (/reference/*)"
+    return None
+
+
+def truth(log: flightlog.Log, t_ns: np.ndarray, prefix: str = "/truth") -> dict[str, np.ndarray] | None:
+    """{prefix}/pose and {prefix}/velocity interpolated (linearly) to the step times
+    inside their span; None without {prefix}/pose."""
+    if f"{prefix}/pose" not in log.times or len(log.times[f"{prefix}/pose"]) < 2:
         return None
-    tp = log.times["/truth/pose"].astype(np.float64)
-    pos = np.asarray([[m["pose"]["position"][k] for k in "xyz"] for m in log.messages["/truth/pose"]], np.float64)
-    q = np.stack([flightlog.quat_wxyz_of_pose(m) for m in log.messages["/truth/pose"]])
+    tp = log.times[f"{prefix}/pose"].astype(np.float64)
+    pos = np.asarray([[m["pose"]["position"][k] for k in "xyz"] for m in log.messages[f"{prefix}/pose"]], np.float64)
+    q = np.stack([flightlog.quat_wxyz_of_pose(m) for m in log.messages[f"{prefix}/pose"]])
     inside = (t_ns >= tp[0]) & (t_ns <= tp[-1])
     t = t_ns.astype(np.float64)
     out = {"inside": inside, "pos": np.stack([np.interp(t, tp, pos[:, i]) for i in range(3)], -1)}
     # attitude: the nearest earlier sample (no quaternion interpolation needed at the truth's rate)
     j = np.clip(np.searchsorted(tp, t, side="right") - 1, 0, len(tp) - 1)
     out["rpy"] = np.asarray(jax.vmap(est_frames.quat_wxyz_to_euler)(jnp.asarray(q[j], jnp.float32)), np.float64)
-    if "/truth/velocity" in log.times and len(log.times["/truth/velocity"]) >= 2:
-        tv = log.times["/truth/velocity"].astype(np.float64)
-        v = _arr(log.messages["/truth/velocity"], "v", 3)
+    if f"{prefix}/velocity" in log.times and len(log.times[f"{prefix}/velocity"]) >= 2:
+        tv = log.times[f"{prefix}/velocity"].astype(np.float64)
+        v = _arr(log.messages[f"{prefix}/velocity"], "v", 3)
         out["vel"] = np.stack([np.interp(t, tv, v[:, i]) for i in range(3)], -1)
         out["inside"] = inside & (t_ns >= tv[0]) & (t_ns <= tv[-1])
     return out
@@ -315,15 +337,19 @@ def score(rp: Prepared, est: dict[str, np.ndarray], from_s: float | None = None)
     rmse, mean, median, std, min and max of the horizontal velocity error
     norm (m/s), the horizontal position error norm (m), the height error
     (m, against the true z: a flat floor) and the roll/pitch error (deg)."""
-    tr = truth(rp.log, rp.t_ns)
-    if tr is None:
+    ref = reference_of(rp.log)
+    if ref is None:
         return None
+    tr = truth(rp.log, rp.t_ns, "/truth" if ref == "truth" else "/reference")
+    if ref != "truth":
+        # an estimator's position has its own origin: both from the replay's first step
+        tr["pos"][:, :2] -= tr["pos"][:1, :2]
     if from_s is None:
         meta = rp.log.metadata.get("rollout", {})
         off = json.loads(meta.get("time_offset_ns", "0")) / 1e9
         from_s = json.loads(meta["hold_start_s"]) + off if "hold_start_s" in meta else 0.0
     sel = tr["inside"] & (rp.t_ns - rp.t0_ns >= round(from_s * 1e9))
-    out: dict[str, Any] = {"from_s": from_s, "n_steps": int(sel.sum())}
+    out: dict[str, Any] = {"from_s": from_s, "n_steps": int(sel.sum()), "reference": ref}
     if "vel" in tr:
         out["vel_err_mps"] = _stats(np.linalg.norm(est["vel_xy_mps"][sel] - tr["vel"][sel, :2], axis=-1))
     out["pos_err_m"] = _stats(np.linalg.norm(est["pos_xy_m"][sel] - tr["pos"][sel, :2], axis=-1))
@@ -370,14 +396,14 @@ def write_mcap(path: Path, rp: Prepared, est: dict[str, np.ndarray], info: dict[
 
 
 def logs_in(paths: list[Path]) -> list[Path]:
-    """The .mcap files named, a folder's in name order."""
+    """The .mcap (and PX4 .ulg) files named, a folder's in name order."""
     out = []
     for p in paths:
         p = Path(p)
         if p.is_dir():
-            found = sorted(p.rglob("*.mcap"))
+            found = sorted([*p.rglob("*.mcap"), *p.rglob("*.ulg")])
             if not found:
-                raise LogError(f"{p}: folder holds no .mcap file")
+                raise LogError(f"{p}: folder holds no .mcap or .ulg file")
             out += found
         elif not p.exists():
             raise LogError(f"{p}: no such file")
@@ -392,8 +418,22 @@ def replay_log(path: Path, overrides: list[str] = (), estimator: str | None = No
     """One log, read, replayed, scored and written (CSV and MCAP where asked):
     `harness replay`'s row for it (the keys its --json lists).  LogError or
     scenario.ScenarioError when it cannot be replayed; nothing is written then."""
-    log = flightlog.read(path, READ_TOPICS)
+    imported = None
+    if Path(path).suffix.lower() == ".ulg":      # a PX4 log: imported onto the contract first (harness import)
+        import tempfile
+
+        from harness.experiment import ulog
+        with tempfile.TemporaryDirectory(prefix="harness-ulog-") as tmp:
+            mc = Path(tmp) / (Path(path).stem + ".mcap")
+            imported = ulog.to_mcap(Path(path), mc)
+            log = flightlog.read(mc, READ_TOPICS)
+        log.path = Path(path)
+    else:
+        log = flightlog.read(path, READ_TOPICS)
     rp = prepare(log, overrides, estimator, scenario_path, flow_source)
+    if imported is not None:
+        rp.notes[:0] = [f"imported from PX4 ULog: {k} from {src} ({n} messages)" for k, (n, src) in
+                        imported["topics"].items() if src] + imported["notes"]
     est = run(rp)
     res = {"log": str(path), "estimator": rp.scenario.estimator.variant, "scenario": rp.scenario_source,
            "flow": rp.flow_source, "steps": len(rp.t_ns), "messages": rp.counts, "skipped": log.skipped,

@@ -69,7 +69,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--compare-set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a value of the comparison (e.g. rollouts=1024)")
     rl = sub.add_parser("replay", help="run an estimator open-loop on MCAP flight logs and score it (docs/flight-logs.md)")
-    rl.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="flight logs, or folders of them")
+    rl.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap",
+                    help="flight logs (MCAP, or PX4 .ulg: imported first), or folders of them")
     rl.add_argument("--estimator", default=None, metavar="VARIANT",
                     help="estimator variant (default: the recording's, else the scenario's)")
     rl.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -85,6 +86,15 @@ def _parser() -> argparse.ArgumentParser:
                     help="write the estimates as MCAP (a folder when several logs are given)")
     rl.add_argument("--csv", type=Path, default=None, metavar="FILE", help="write the estimates as CSV (a folder for several logs)")
     rl.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    im = sub.add_parser("import", help="convert a PX4 ULog (.ulg) into a replayable MCAP flight log (docs/flight-logs.md)")
+    im.add_argument("log", type=Path, metavar="LOG.ulg")
+    im.add_argument("--out", type=Path, default=None, metavar="OUT.mcap", help="default: LOG.mcap beside the log")
+    im.add_argument("--allow-sparse", action="store_true",
+                    help="write it even when its topics are logged too sparsely to replay (for viewing)")
+    ex = sub.add_parser("export", help="write a flight log (a recording, or a run directory's) as a PX4 ULog")
+    ex.add_argument("src", type=Path, metavar="RUN_DIR|LOG.mcap")
+    ex.add_argument("--ulog", type=Path, required=True, metavar="OUT.ulg",
+                    help="the ULog to write (a folder when the source holds several logs)")
     ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
     ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
@@ -208,6 +218,25 @@ def cmd_replay(a) -> int:
     return 2 if any(r.error is not None for r in results) else 0
 
 
+def cmd_import(a) -> int:
+    from harness import api
+    res = api.import_ulog(a.log, a.out, allow_sparse=a.allow_sparse)
+    print(f"{a.log} -> {res['out']}")
+    for topic, (n, src) in res["topics"].items():
+        print(f"  {topic:<20} {n:>7} messages from {src}")
+    print(f"  reference: {res['reference'] or 'none (replay will report no errors)'}")
+    for n in res["notes"]:
+        print(f"  note: {n}")
+    return 0
+
+
+def cmd_export(a) -> int:
+    from harness import api
+    for src, out, counts in api.export_ulog(a.src, a.ulog):
+        print(f"{src} -> {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
+
+
 def cmd_reference(a) -> int:
     from harness.scenario import reference
     text = reference.reference_markdown() + "\n"
@@ -220,7 +249,8 @@ def cmd_reference(a) -> int:
 
 COMMANDS = {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
             "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
-            "regress": cmd_regress, "tune": cmd_tune, "replay": cmd_replay}
+            "regress": cmd_regress, "tune": cmd_tune, "replay": cmd_replay, "import": cmd_import,
+            "export": cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -140,6 +140,13 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
           "true pose of the centre of gravity, world ENU", replay="optional"),
     Topic("/truth/velocity", "harness.Velocity", "camera.rate_hz", "world ENU", "m/s", "true velocity",
           {"v": _vec(3, "m/s world ENU")}, replay="optional"),
+    # ---- a reference estimate a real log carries (an imported PX4 log: EKF2's), scored against without truth
+    Topic("/reference/pose", "foxglove.PoseInFrame", "as logged", WORLD, "m; quaternion",
+          "a reference estimate of the pose, world ENU (an imported PX4 log: vehicle_local_position, its resets "
+          "unwrapped, with vehicle_attitude); replay scores against it when the log has no truth", replay="optional"),
+    Topic("/reference/velocity", "harness.Velocity", "as logged", "world ENU", "m/s",
+          "a reference estimate of the velocity (an imported PX4 log: vehicle_local_position)",
+          {"v": _vec(3, "m/s world ENU")}, replay="optional"),
     Topic("/tf", "foxglove.FrameTransform", "camera.rate_hz", "world -> base_link, base_link_est; base_link -> camera",
           "m; quaternion", "true and estimated body frames, and the camera's optical frame"),
     Topic("/scene", "foxglove.SceneUpdate", "once", WORLD, "m", "the floor tile and the boxes on it"),
@@ -189,6 +196,7 @@ _by_schema: dict[str, dict] = {}
 for _t in TOPICS.values():     # topics that share a type share its fields (the file holds one schema per name)
     if _t.fields is not None and _by_schema.setdefault(_t.schema, _t.fields) != _t.fields:
         raise AssertionError(f"flightlog: {_t.name} gives {_t.schema} other fields than another topic does")
+IMPORTED_ONLY = ("/reference/pose", "/reference/velocity")   # written by an import (a real log's estimate), not a recording
 REQUIRED_METADATA = {"camera": ("width", "height", "fx", "fy", "cx", "cy", "offset_xyz")}
 
 
@@ -520,6 +528,15 @@ def _bad_num(v) -> bool:
     return not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
 
 
+def is_invalid_flow(msg: dict) -> bool:
+    """A /flow message that says no flow was measured: quality 0 and dt 0, as a flow
+    sensor reports over a featureless floor or with its lens covered (PX4's
+    sensor_optical_flow with quality 0 and integration_timespan_us 0).  A valid
+    message of the log (replay takes it: the estimator sees a frame it cannot
+    use), not a malformed one."""
+    return msg.get("quality") == 0 and msg.get("dt") == 0
+
+
 def check_message(topic: str, msg: Any) -> str | None:
     """Why a replay-input message is unusable (None if it is usable): the
     documented skip rule's reasons."""
@@ -534,18 +551,20 @@ def check_message(topic: str, msg: Any) -> str | None:
     elif topic == "/flow":
         if _bad_array(msg.get("flow_px"), 2) or _bad_num(msg.get("dt")) or _bad_num(msg.get("quality")):
             return "flow_px/dt/quality not finite numbers of the right length"
-        if msg["dt"] <= 0 or not 0 <= msg["quality"] <= 255:
-            return "dt not positive or quality outside 0..255"
+        if not 0 <= msg["quality"] <= 255:
+            return "quality outside 0..255"
+        if msg["dt"] <= 0 and not is_invalid_flow(msg):
+            return "dt not positive (and quality not 0)"
     elif topic == "/mag":
         if _bad_array(msg.get("field"), 3):
             return "field not 3 finite numbers"
     elif topic == "/baro":
         if _bad_num(msg.get("altitude")):
             return "altitude not a finite number"
-    elif topic in ("/oracle/velocity", "/truth/velocity"):
+    elif topic in ("/oracle/velocity", "/truth/velocity", "/reference/velocity"):
         if _bad_array(msg.get("v"), 3):
             return "v not 3 finite numbers"
-    elif topic == "/truth/pose":
+    elif topic in ("/truth/pose", "/reference/pose"):
         try:
             p, o = msg["pose"]["position"], msg["pose"]["orientation"]
             vals = [p["x"], p["y"], p["z"], o["w"], o["x"], o["y"], o["z"]]
