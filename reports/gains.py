@@ -131,7 +131,8 @@ def _one(pg, e, esc) -> None:
         else:
             body.append([esc(sec), "not fitted", "-", esc(v.get("error", ""))])
     if body:
-        pg.p("Filter noises by autocovariance least squares (Odelson, Rajamani, Rawlings 2006) on the quiet hover window.")
+        pg.p("Filter noises by autocovariance least squares (Odelson, Rajamani, Rawlings 2006) from take-off to the "
+             "excitation (the climb, the hover and its gusts), dropouts and spikes as missing samples.")
         pg.table(["filter", "fitted", "samples", "note"], body, tid=_aid("gains-noise", e.label))
 
 

@@ -267,7 +267,7 @@ def test_bad_loops_flag_is_one_line(tmp_path):
 
 
 def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
-    """A candidate family of one conservative design (|S| <= 1.3: a sluggish
+    """A candidate family of one conservative design and the ALS fit (|S| <= 1.3: a sluggish
     hold; measured on these selection flights, 6 rollouts, 0.201 m against the
     start's 0.033 m average position error) against the hand-set start (max Ms 2.05):
     the judge flies both and writes the start's loop gains, saying why."""
@@ -279,7 +279,7 @@ def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
     info = json.loads((tmp_path / "w" / "tune.json").read_text())
     j = info["judge"]
     sel = {c["name"]: c["selection"] for c in j["candidates"] if c["selection"]}
-    assert set(sel) == {"start", "ms1.3"}
+    assert set(sel) - {"noise_fit"} == {"start", "ms1.3"}     # and the ALS fit, where one is usable
     print("selection scores", {k: v["score"] for k, v in sel.items()}, j["verdict"])
     g = tomllib.loads(out.read_text())["gains"]
     start = tune.start_loops(scenario.load(p).spec)
@@ -290,4 +290,5 @@ def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
     else:
         assert j["confirmation"]["accepted"]
     assert sel["ms1.3"]["score"] > 2 * sel["start"]["score"]
-    assert j["chosen"] == "start" and j["confirmation"] is None
+    # the ALS fit scores within noise of the start here: its confirmation, when it runs, refuses it
+    assert j["chosen"] == "start" and (j["confirmation"] is None or not j["confirmation"]["accepted"])

@@ -8,7 +8,9 @@ a mean error well inside that (so the tolerance is not met by luck).  The
 innovation autocovariance formula is also checked on its own against a long
 simulated run with a deliberately suboptimal gain, and the identifiability
 note (full 2x2 Q from a scalar height: rank 3 of 4) and the errors (too short
-a record, an unstable gain) are pinned.  Pure numpy; about 30 s.
+a record, an unstable gain) are pinned; so are records with burst dropouts as
+missing samples (the gapped autocovariance against simulation, the fit
+against cutting the records at the gaps).  Pure numpy; about 50 s.
 """
 import numpy as np
 import pytest
@@ -182,21 +184,108 @@ def test_errors_short_record_and_unstable_gain():
     z = sim_flow(rng, 2000, axes=1)
     with pytest.raises(A_.AlsError, match=r"not stable.*1 >= 1"):
         A_.als([z], np.eye(1), np.eye(1), [np.eye(1)], [np.eye(1)], np.zeros((1, 1)))
-    with pytest.raises(A_.AlsError, match="non-finite"):
-        A_.als([np.where(np.arange(2000) == 900, np.nan, z[:, 0])], np.eye(1), np.eye(1),
-               [np.eye(1)], [np.eye(1)], np.full((1, 1), 0.3))
+    with pytest.raises(A_.AlsError, match="input segment 0 has 1 non-finite"):
+        A_.fit_altitude_kf([sim_altitude(rng, 2000)], T_SONAR, PSD, R_M,
+                           accel_segments=[np.where(np.arange(2000) == 900, np.nan, 0.0)])
 
 
-def test_split_segments_at_dropouts_and_spikes():
+# ------------------------------------------------------------------ missing samples (dropouts, spikes)
+
+def dropouts(rng, n, p_start=0.02, mean_len=10):
+    """(n,) bool, False in bursts: a burst starts with probability p_start per sample and
+    lasts a geometric number of samples of mean mean_len (about 17 % of the samples missing)."""
+    ok = np.ones(n, bool)
+    k = 0
+    while k < n:
+        if rng.random() < p_start:
+            m = rng.geometric(1.0 / mean_len)
+            ok[k:k + m] = False
+            k += m
+        else:
+            k += 1
+    return ok
+
+
+def test_gapped_autocovariance_formula_matches_simulation():
+    """The time-varying model (module docstring) against a 400k-sample run with a
+    fixed, deliberately slow gain and burst dropouts, lags 0..4: the stationary
+    formula is off by 1.7 to 3.8x there (the error grows over every gap), the gapped
+    one within the sampling error; and with nothing missing the gapped matrix
+    is the stationary one."""
+    rng = np.random.default_rng(3)
+    A, C, _, Qs = A_.altitude_model(T_SONAR)
+    L = np.array([[0.3], [2.0]])
+    n = 400_000
+    z = sim_altitude(rng, n)
+    ok = dropouts(rng, n)
+    z[~ok] = np.nan
+    e = A_.innovations(z, A, C, L)
+    e[:200] = np.nan
+    acc, cnt = A_._pair_sums([e], 5)
+    got = acc[:, 0, 0] / cnt
+    want = A_.als_matrix_missing(A, C, L, [Qs], [np.eye(1)], 5, [ok], 200, cnt) @ [PSD, R_M ** 2]
+    stationary = A_._model_autocov(A, C, L, PSD * Qs, np.eye(1) * R_M ** 2, 5)[:, 0, 0]
+    print("sample", got, "gapped model", want, "stationary", stationary)
+    assert np.all(np.abs(got / want - 1) < 0.06), got / want
+    assert np.all(want / stationary > 1.5), want / stationary
+    full = np.ones(3000, bool)
+    cnt_full = np.array([3000 - 100 - j for j in range(5)], float)
+    M_gap = A_.als_matrix_missing(A, C, L, [Qs], [np.eye(1)], 5, [full], 100, cnt_full)
+    np.testing.assert_allclose(M_gap, A_.als_matrix(A, C, L, [Qs], [np.eye(1)], 5), rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_altitude_fit_through_dropouts_beats_cutting_at_them(seed):
+    """Eight 5000-sample records with burst dropouts (about 17 % missing): fitted
+    with the gaps as missing samples, accel_psd within 6 % and r_m within 3 %,
+    on every record's samples; cut into pieces at the gaps (min 50 samples, as
+    the fit did before) the same data lose a third of their samples to the
+    pieces' burn-ins and short pieces.  The whitening matters: unweighted (one
+    ALS pass at the true Kalman gain), the innovations just after the long gaps
+    dominate the lag sums (accel_psd -7.9 %, +43 %, -6.2 % on seeds 0, 1, 2,
+    against -0.2 %, +2.6 %, +1.2 % whitened)."""
+    rng = np.random.default_rng(seed)
+    recs = []
+    for _ in range(8):
+        z = sim_altitude(rng, 5000)
+        z[~dropouts(rng, 5000)] = np.nan
+        recs.append(z)
+    res = A_.fit_altitude_kf(recs, T_SONAR, PSD * 10, R_M * 0.1)
+    e_psd, e_r = rel_err(res["accel_psd"], PSD), rel_err(res["r_m"], R_M)
+    print(f"seed {seed}: accel_psd {e_psd:+.1%}, r_m {e_r:+.1%}, {res.n_samples} samples, {res.n_missing} missing")
+    assert res.n_segments == 8 and res.n_missing > 5000 and res.n_samples > 32_000
+    assert "NOT" not in res.note
+    assert abs(e_psd) < 0.06 and abs(e_r) < 0.03, (e_psd, e_r)
+    pieces = []
+    for z in recs:
+        edges = np.diff(np.concatenate([[0], np.isfinite(z).astype(np.int8), [0]]))
+        pieces += [z[a:b] for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)) if b - a >= 50]
+    cut = A_.fit_altitude_kf(pieces, T_SONAR, PSD * 10, R_M * 0.1)
+    print(f"  cut into {cut.n_segments} pieces: accel_psd {rel_err(cut['accel_psd'], PSD):+.1%}, {cut.n_samples} samples")
+    assert cut.n_samples < 0.7 * res.n_samples
+    A, C, _, Qs = A_.altitude_model(T_SONAR)
+    Q, R = PSD * Qs, np.eye(1) * R_M ** 2
+    L = A_.kalman_gain(A, C, Q, R)
+    q_w = A_.als(recs, A, C, [Qs], [np.eye(1)], L, guess=(Q, R))[0][0]
+    q_u = A_.als(recs, A, C, [Qs], [np.eye(1)], L)[0][0]
+    print(f"  one pass at the Kalman gain: whitened {rel_err(q_w, PSD):+.1%}, unweighted {rel_err(q_u, PSD):+.1%}")
+    assert abs(rel_err(q_w, PSD)) < abs(rel_err(q_u, PSD)) and abs(rel_err(q_w, PSD)) < 0.03
+
+
+def test_mask_outliers_drops_dropouts_and_spikes():
     rng = np.random.default_rng(9)
     z = sim_altitude(rng, 6000)
     valid = np.ones(6000, bool)
     valid[1000:1100] = False
     z[[500, 3000, 3001, 5990]] += 0.5                         # sonar spikes
-    sl = A_.split_segments(z, valid, min_len=200, spike_sigma=6.0, return_slices=True)
-    assert [(s.start, s.stop) for s in sl] == [(0, 499), (502, 1000), (1100, 2999), (3003, 5989)], sl
-    pieces = A_.split_segments(z, valid, min_len=200)          # no spike test: only the dropout
-    assert [len(p) for p in pieces] == [1000, 4900]
-    assert not A_.split_segments(z, np.zeros(6000, bool), min_len=10)
-    res = A_.fit_altitude_kf([z[s] for s in sl], T_SONAR, PSD * 10, R_M * 0.1)
-    assert res.n_segments == 4 and abs(rel_err(res["r_m"], R_M)) < 0.20, res.values
+    m = A_.mask_outliers(z, valid, spike_sigma=6.0)
+    missing = np.flatnonzero(~np.isfinite(m))
+    # the dropout, each spike and the neighbours a spike pulls past the threshold
+    want = set(range(1000, 1100)) | {499, 500, 501, 2999, 3000, 3001, 3002, 5989, 5990, 5991}
+    assert set(missing.tolist()) == want, sorted(set(missing.tolist()) ^ want)
+    assert np.array_equal(m[np.isfinite(m)], z[np.isfinite(m)])
+    assert np.isfinite(A_.mask_outliers(z, valid)).sum() == 5900          # no spike test: only the dropout
+    res = A_.fit_altitude_kf([m], T_SONAR, PSD * 10, R_M * 0.1)
+    assert res.n_segments == 1 and abs(rel_err(res["r_m"], R_M)) < 0.20, res.values
+    spiky = A_.fit_altitude_kf([np.where(valid, z, np.nan)], T_SONAR, PSD * 10, R_M * 0.1)
+    assert rel_err(spiky["r_m"], R_M) > 0.5, spiky.values                 # what the spikes do unmasked

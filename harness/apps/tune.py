@@ -16,8 +16,9 @@ The shell around :mod:`tuning` (the numerics):
 3. **Design** the altitude and horizontal cascades (P on position, PI on
    velocity) by convex-concave optimisation, every identified plant at once,
    from the current gains (tuning.pid); margins per plant with python-control.
-4. **Fit noises** of the sonar altitude filter and the flow filter by ALS on
-   the quiet window (tuning.als).
+4. **Fit noises** of the sonar altitude filter and the flow filter by ALS
+   from take-off to the excitation: the climb, the hover with its gusts, and
+   the dropouts as missing samples (tuning.als).
 5. **Write** a gains file of the shape of scenarios/gains/default.toml (label
    "tuned"), validated by loading it, a ``tune.json`` with everything the
    report shows, and a comparison scenario flying both gain sets on the same
@@ -65,8 +66,10 @@ class Record:
     a_cmd_w: np.ndarray       # (n, 2) m/s^2 horizontal acceleration command, world (from the tilt setpoints)
     vel_est_w: np.ndarray     # (n, 2) m/s
     saturated: np.ndarray     # (n,) bool: a rotor command at a limit or the tilt setpoint at tilt_max
-    sonar_z: np.ndarray       # (m,) m height measurements at the sonar rate (NaN: no echo)
-    flow_px: np.ndarray       # (f, 2) px/frame at the frame rate (NaN: below quality_min or outside the gate)
+    sonar_z: np.ndarray       # (m,) m height measurements at the sonar rate from take-off to the excitation
+                              #   (NaN: no echo, or outside that window)
+    flow_px: np.ndarray       # (f, 2) px/frame at the frame rate, the same window (NaN: below quality_min,
+                              #   outside the gate or the window)
     sonar_dt_s: float
 
 
@@ -152,12 +155,15 @@ def _record(tr: dict[str, np.ndarray], ci: int, r: int, name: str, sc: scenario.
     ssl = slice(son_dec - 1, None, son_dec)
     ts = t[ssl]
     z = np.asarray(tr["sonar_range_m"], np.float64)[ssl] + sc.sonar.mount_offset_m
-    z = np.where(np.asarray(tr["sonar_valid"])[ssl] & (ts >= quiet0) & (ts < ex0), z, np.nan)
+    # The noise fit's window: from take-off (the climb) through the hover to the excitation, gusts
+    # and dropouts included (the dropouts are missing samples to ALS, not cuts).
+    fit0 = sc.flight.takeoff_at_s
+    z = np.where(np.asarray(tr["sonar_valid"])[ssl] & (ts >= fit0) & (ts < ex0), z, np.nan)
     flow = np.asarray(tr["flow_px"], np.float64)
     q = np.asarray(tr["flow_quality"], np.float64)
     h = np.asarray(tr["est_h_m"], np.float64)
     g = sc.gains.flow
-    use = (q >= g.quality_min) & (h >= g.gate_h_min_m) & (h <= g.gate_h_max_m) & (t >= quiet0) & (t < ex0)
+    use = (q >= g.quality_min) & (h >= g.gate_h_min_m) & (h <= g.gate_h_max_m) & (t >= fit0) & (t < ex0)
     if trace_hz != sc.camera.rate_hz or not _camera(sc):
         use &= False
     return Record(
@@ -625,20 +631,22 @@ def _curves(plants, start: dict, tuned: dict, w: np.ndarray) -> dict:
 # ---------------------------------------------------------------- noise fit
 
 def fit_noises(recs: list[Record], sc: scenario.Spec) -> dict[str, Any]:
-    """ALS on the quiet window: the sonar altitude filter (accel_psd, r_m) and
-    the flow filter (q_px, r_px).  Records are cut at dropouts and spikes."""
+    """ALS from take-off to the excitation (the climb, the hover, its gusts and
+    dropouts): the sonar altitude filter (accel_psd, r_m) and the flow filter
+    (q_px, r_px).  Dropouts, spikes and gated frames are missing samples that
+    the filter predicts through (tuning.als), one record per rollout."""
     from tuning import als
     out: dict[str, Any] = {}
     g = sc.gains
-    segs = [p for r in recs for p in als.split_segments(r.sonar_z, min_len=50, spike_sigma=5.0)]
+    segs = [als.mask_outliers(r.sonar_z, spike_sigma=5.0) for r in recs]
     try:
         out["altitude_kf"] = als.fit_altitude_kf(segs, recs[0].sonar_dt_s, g.altitude_kf.accel_psd,
                                                  g.altitude_kf.r_m).as_dict()
     except als.AlsError as e:
         out["altitude_kf"] = {"error": str(e)}
-    fsegs = [p for r in recs for p in als.split_segments(r.flow_px, min_len=100)]
+    fsegs = [als.mask_outliers(r.flow_px) for r in recs if np.isfinite(r.flow_px).all(axis=1).any()]
     if not fsegs:
-        out["flow"] = {"error": "no flow samples in the quiet window (no camera, or every frame gated)"}
+        out["flow"] = {"error": "no flow samples from take-off to the excitation (no camera, or every frame gated)"}
         return out
     try:
         out["flow"] = als.fit_flow_kf(fsegs, g.flow.q_px, g.flow.r_px).as_dict()
@@ -810,12 +818,12 @@ def header_lines(sc: scenario.Spec, source: str, info: dict) -> list[str]:
         lines.append(f"  {loop}: {d['status']} after {d['iterations']} iterations; "
                      + ", ".join(f"{k} {d['start'][k]:.3g} -> {d['tuned'][k]:.3g}" for k in d["tuned"])
                      + f"; binding: {b.get('constraint')} on {b.get('plant')} at {b.get('w_rps', float('nan')):.3g} rad/s")
-    lines += ["", "Noise fit (ALS on the quiet hover window):"]
+    lines += ["", "Noise fit (ALS from take-off to the excitation, dropouts as missing samples):"]
     for k, v in info["noises"].items():
         why = usable(v, info["start_gains"][k])
         if "values" in v:
             lines.append(f"  {k}: " + ", ".join(f"{n} = {x:.4g}" for n, x in v["values"].items())
-                         + f" ({v['n_samples']} samples, {v['n_segments']} segments; {v['note']})"
+                         + f" ({v['n_samples']} samples and {v.get('n_missing', 0)} missing in {v['n_segments']} records; {v['note']})"
                          + (f"; NOT written: {why}, the scenario's values are kept" if why else "; written"))
         else:
             lines.append(f"  {k}: not fitted ({v['error']}); the scenario's values are kept")
