@@ -20,7 +20,7 @@ from harness.experiment.rundir import Run
 from harness.scenario import Scenario
 
 __all__ = ["Run", "Scenario", "ReplayResult", "TuneResult", "load", "sweep", "run", "read", "report", "replay",
-           "import_ulog", "export_ulog", "tune",
+           "import_ulog", "export_ulog", "diagnose", "tune",
            "tune_compare"]
 
 
@@ -153,6 +153,13 @@ def export_ulog(src: str | Path, out: str | Path) -> list[tuple[Path, Path, dict
         dest = out / f"{p.stem}.ulg" if many else out
         done.append((p, dest, ulog.from_mcap(p, dest)))
     return done
+
+
+def diagnose(log: str | Path) -> dict[str, Any]:
+    """The flow sensor's axes, sign, scale and time offset to the IMU, from a
+    log's rotation (harness/apps/diagnose.py): the fit and its verdict in words."""
+    from harness.apps import diagnose as _diagnose
+    return _diagnose.diagnose(Path(log))
 
 
 @dataclasses.dataclass

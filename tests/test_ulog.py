@@ -269,3 +269,75 @@ def test_a_px4_estimate_is_the_reference_when_there_is_no_truth(tmp_path):
     # the heading from the magnetometer puts both in one world frame: the flow's velocity is PX4's
     assert m["vel_err_mps"]["median"] < 0.03 and m["alt_err_m"]["rmse"] < 0.02
     assert m["pos_err_m"]["max"] < 0.3
+
+
+# ------------------------------------------------------------------ the flow diagnosis (harness diagnose)
+
+def rocking_log(path: Path, swap=False, invert_x=False, scale=1.0, lag_s=0.0, amp_rps=1.0, rot=0) -> Path:
+    """A hover rocking in roll and pitch (body rates 1 rad/s at 0.7 and 1.1 Hz) over
+    a floor at H_CAM_M with a slow drift, logged in PX4's convention: the flow
+    sensor reads the rotation's integral (plus the drift's v / h), with a fault:
+    its x and y swapped, x inverted, a scale, or its stamps late by lag_s."""
+    rng = np.random.default_rng(3)
+    ti = _ts(250)
+    t = (ti.astype(np.float64) - ti[0]) / 1e6
+    w = lambda tt: np.stack([amp_rps * np.sin(2 * math.pi * 0.7 * tt), amp_rps * np.sin(2 * math.pi * 1.1 * tt + 1.0)], -1)
+    W = lambda tt: np.stack([-amp_rps * np.cos(2 * math.pi * 0.7 * tt) / (2 * math.pi * 0.7),
+                             -amp_rps * np.cos(2 * math.pi * 1.1 * tt + 1.0) / (2 * math.pi * 1.1)], -1)
+    gyro = np.column_stack([w(t), np.zeros(len(t))]) + 0.003 * rng.standard_normal((len(t), 3))
+    topics = [("sensor_combined", {"timestamp": ti, "gyro_rad": gyro,
+                                   "accelerometer_m_s2": np.tile([0.0, 0.0, -G], (len(t), 1))})]
+    tf = _ts(50)
+    tt = (tf.astype(np.float64) - ti[0]) / 1e6
+    dt = 0.02
+    body = W(tt) - W(tt - dt)                                           # the rotation over each frame
+    body += np.column_stack([-0.1 * np.sin(0.2 * tt), 0.15 * np.cos(0.13 * tt)]) / H_CAM_M * dt   # slow drift
+    f = body[:, ::-1] if swap else body.copy()
+    if invert_x:
+        f[:, 0] = -f[:, 0]
+    f = f * scale + 0.0003 * rng.standard_normal(f.shape)
+    stamp = tf + np.uint64(round(lag_s * 1e6))
+    topics.append(("sensor_optical_flow", {
+        "timestamp": stamp, "timestamp_sample": stamp, "pixel_flow": ulog.rotate_sens_flow(f, (8 - rot) % 8),
+        "delta_angle": np.zeros((len(tf), 3)), "delta_angle_available": np.zeros(len(tf), bool),
+        "distance_m": np.full(len(tf), H_CAM_M), "integration_timespan_us": np.full(len(tf), 20000),
+        "quality": np.full(len(tf), 255)}))
+    tr = _ts(20)
+    topics.append(("distance_sensor", {"timestamp": tr, "current_distance": np.full(len(tr), H_CAM_M),
+                                       "min_distance": np.full(len(tr), 0.05), "max_distance": np.full(len(tr), 4.0),
+                                       "signal_quality": np.full(len(tr), 100), "orientation": np.full(len(tr), 25)}))
+    ulog.write_ulog(path, topics, {"SENS_FLOW_ROT": 0}, {"sys_name": "PX4"})
+    return path
+
+
+@pytest.mark.parametrize("fault", ["none", "swap", "invert_x", "scale", "lag", "rot90"])
+def test_the_diagnosis_finds_the_fault(tmp_path, fault):
+    """A swapped axis, an inverted axis, a 20 % scale error, a 30 ms time offset and a
+    sensor turned by 90 deg that SENS_FLOW_ROT does not say, each found; and a
+    clean log said clean.  Scale within 3 %, offset within 3 ms.  The sensor turned by
+    90 deg (sensor = R_z(-90 deg) body, SENS_FLOW_ROT 0 in the log) is SENS_FLOW_ROT 2
+    missing."""
+    kw = {"none": {}, "swap": {"swap": True}, "invert_x": {"invert_x": True}, "scale": {"scale": 1.2},
+          "lag": {"lag_s": 0.030}, "rot90": {"rot": 2}}[fault]
+    r = api.diagnose(rocking_log(tmp_path / f"{fault}.ulg", **kw))
+    print(fault, r["mapping"], r["kind"], round(r["psi_deg"], 1), round(r["scale"], 4), round(r["tau_s"] * 1e3, 2),
+          round(r["r2"], 4))
+    assert r["r2"] > 0.95 and r["n_rotating"] > 500
+    want_map = {"swap": "flow x = +gyro y, flow y = +gyro x", "invert_x": "flow x = -gyro x, flow y = +gyro y",
+                "rot90": "flow x = +gyro y, flow y = -gyro x"}.get(fault, "flow x = +gyro x, flow y = +gyro y")
+    assert r["mapping"] == want_map
+    assert r["kind"] == ("reflection" if fault in ("swap", "invert_x") else "rotation")
+    assert r["scale"] == pytest.approx(1.2 if fault == "scale" else 1.0, rel=0.03)
+    assert r["tau_s"] == pytest.approx(0.030 if fault == "lag" else 0.0, abs=0.003)
+    text = " ".join(r["verdict"])
+    if fault == "none":
+        assert "as the parameters say" in text
+    if fault in ("swap", "invert_x"):
+        assert "a mirrored axis" in text
+    if fault == "rot90":
+        assert r["sens_flow_rot_change"] == 2 and "SENS_FLOW_ROT should be 2 step(s) of 45 deg more" in text
+
+
+def test_the_diagnosis_says_when_there_is_too_little_rotation(tmp_path):
+    r = api.diagnose(rocking_log(tmp_path / "still.ulg", amp_rps=0.05))
+    assert "too_few" in r and r["verdict"][0].startswith("not enough rotation to diagnose")

@@ -91,6 +91,9 @@ def _parser() -> argparse.ArgumentParser:
     im.add_argument("--out", type=Path, default=None, metavar="OUT.mcap", help="default: LOG.mcap beside the log")
     im.add_argument("--allow-sparse", action="store_true",
                     help="write it even when its topics are logged too sparsely to replay (for viewing)")
+    dg = sub.add_parser("diagnose", help="the flow sensor's axes, sign, scale and time offset, from a log's rotation")
+    dg.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="flight logs (.ulg or .mcap)")
+    dg.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     ex = sub.add_parser("export", help="write a flight log (a recording, or a run directory's) as a PX4 ULog")
     ex.add_argument("src", type=Path, metavar="RUN_DIR|LOG.mcap")
     ex.add_argument("--ulog", type=Path, required=True, metavar="OUT.ulg",
@@ -230,6 +233,20 @@ def cmd_import(a) -> int:
     return 0
 
 
+def cmd_diagnose(a) -> int:
+    from harness import api
+    res = [api.diagnose(p) for p in a.logs]
+    if a.json:
+        json.dump({"logs": res}, sys.stdout, default=float)
+        sys.stdout.write("\n")
+        return 0
+    for r in res:
+        print(f"{r['log']}:")
+        for line in r["verdict"]:
+            print(f"  {line}")
+    return 0
+
+
 def cmd_export(a) -> int:
     from harness import api
     for src, out, counts in api.export_ulog(a.src, a.ulog):
@@ -250,7 +267,7 @@ def cmd_reference(a) -> int:
 COMMANDS = {"run": cmd_run, "sweep": cmd_sweep, "validate": cmd_validate, "list": cmd_list,
             "reference": cmd_reference, "report": cmd_report, "rundir": cmd_rundir,
             "regress": cmd_regress, "tune": cmd_tune, "replay": cmd_replay, "import": cmd_import,
-            "export": cmd_export}
+            "export": cmd_export, "diagnose": cmd_diagnose}
 
 
 def main(argv: list[str] | None = None) -> int:
