@@ -203,9 +203,8 @@ def test_ulog_round_trip_reproduces_the_closed_loop(recorded, tmp_path):
         np.testing.assert_allclose(est[k][idx], rec[k], rtol=0, atol=REPRO_ATOL, err_msg=k)
     s = replay.score(rp, est)
     assert s["reference"] == "truth" and s["n_steps"] > 400
-    direct = _harness("replay", str(ulg), "--json")
-    assert direct.returncode == 0, direct.stderr
-    res = json.loads(direct.stdout)["logs"][0]
+    from harness import api
+    res = api.replay(ulg)[0].scores                         # a .ulg directly (imported on the fly)
     assert res["metrics"]["vel_err_mps"]["rmse"] == pytest.approx(s["vel_err_mps"]["rmse"], rel=1e-6)
     assert any("imported from PX4 ULog: /flow from sensor_optical_flow" in n for n in res["notes"]), res["notes"]
 

@@ -204,9 +204,8 @@ def test_a_log_whose_flow_is_invalid_throughout_replays(tmp_path):
     assert np.max(np.abs(d["vel_x_mps"])) < 1e-3 and np.max(np.abs(d["vel_y_mps"])) < 1e-3
     assert entry["metrics"]["vel_err_mps"]["mean"] == pytest.approx(np.linalg.norm(V_WORLD[:2]), abs=2e-3)
     # the text printout names the invalid messages too
-    r = subprocess.run([sys.executable, "-m", "harness", "replay", str(path), "--set", "sonar.mount_offset_m=0"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=600)
-    assert r.returncode == 0 and f"{n_flow} of {n_flow} message(s) invalid" in r.stdout, r.stdout[-2000:]
+    from reports import summary
+    assert f"{n_flow} of {n_flow} message(s) invalid" in summary.replay_text([entry])
 
 
 def test_a_flow_message_with_dt_0_but_a_quality_is_still_malformed():

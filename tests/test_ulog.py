@@ -259,11 +259,10 @@ def test_a_px4_estimate_is_the_reference_when_there_is_no_truth(tmp_path):
     pos = np.array([[m["pose"]["position"][k] for k in "xyz"] for m in log.messages["/reference/pose"]])
     np.testing.assert_allclose(pos[:, 1], north, atol=1e-5)        # ENU y = north, the reset taken off
     np.testing.assert_allclose(pos[:, 0], east, atol=1e-5)
-    r = subprocess.run([sys.executable, "-m", "harness", "replay", str(path), "--estimator", "paper",
-                        "--set", "sonar.mount_offset_m=0", "--json"], capture_output=True, text=True, cwd=ROOT,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    m = json.loads(r.stdout)["logs"][0]["metrics"]
+    rep = api.replay(path, estimator="paper", sets=["sonar.mount_offset_m=0"])[0]
+    m = rep.scores["metrics"]
+    from reports import summary
+    assert res["reference"] in summary.replay_text([rep.scores])          # the table names it
     assert m["reference"] == res["reference"]
     print({k: round(v["rmse"], 4) for k, v in m.items() if isinstance(v, dict)})
     # the heading from the magnetometer puts both in one world frame: the flow's velocity is PX4's
