@@ -340,3 +340,81 @@ def test_the_diagnosis_finds_the_fault(tmp_path, fault):
 def test_the_diagnosis_says_when_there_is_too_little_rotation(tmp_path):
     r = api.diagnose(rocking_log(tmp_path / "still.ulg", amp_rps=0.05))
     assert "too_few" in r and r["verdict"][0].startswith("not enough rotation to diagnose")
+
+
+def _with(path: Path, extra: list) -> Path:
+    """The ULog at path rewritten with extra (name, fields) topics added (pyulog's reader, then the writer)."""
+    from pyulog import ULog
+    base = ULog(str(path))
+    topics = []
+    for d in base.data_list:
+        fields = {name: (np.stack([d.data[f"{name}[{i}]"] for i in range(size)], -1) if size else d.data[name])
+                  for typ, size, name in ulog.FORMATS[d.name]}
+        fields["timestamp"] = d.data["timestamp"]
+        topics.append((d.name, fields))
+    ulog.write_ulog(path, topics + extra, base.initial_parameters, {"sys_name": "PX4"})
+    return path
+
+
+def test_ekf2_flow_fields_are_read_with_their_sign_reversed(tmp_path):
+    """estimator_optical_flow_vel in EKF2's own sign (flow_rate = -pixel_flow / dt,
+    gyro_rate = -delta_angle / dt): imported as /reference/flow, its flow is the
+    sensor's pixel_flow rate again, equal to the IMU's rate under the rocking, and
+    its gyro the IMU's body FLU rate."""
+    path = rocking_log(tmp_path / "ekf2.ulg")
+    from pyulog import ULog
+    ul = ULog(str(path))
+    imu = ul.get_dataset("sensor_combined").data
+    ti = imu["timestamp"]
+    w_frd = np.stack([imu[f"gyro_rad[{i}]"] for i in range(3)], -1).astype(np.float64)
+    fl = ul.get_dataset("sensor_optical_flow").data
+    tf = fl["timestamp"]
+    pf_rate = np.stack([fl["pixel_flow[0]"], fl["pixel_flow[1]"]], -1).astype(np.float64) / 0.02
+    j = np.searchsorted(ti, tf)
+    ekf = {"timestamp": tf, "flow_rate_uncompensated": -pf_rate, "gyro_rate": -w_frd[j],
+           "vel_body": np.zeros((len(tf), 2))}
+    _with(path, [("estimator_optical_flow_vel", ekf)])
+    mc = tmp_path / "ekf2.mcap"
+    res = api.import_ulog(path, mc)
+    assert res["topics"]["/reference/flow"][1] == "estimator_optical_flow_vel"
+    from harness.experiment import flightlog
+    log = flightlog.read(mc, ("/reference/flow",))
+    fr = np.array([m["flow_rate"] for m in log.messages["/reference/flow"]])
+    gr = np.array([m["gyro_rate"] for m in log.messages["/reference/flow"]])
+    np.testing.assert_allclose(fr, pf_rate, atol=1e-6)
+    np.testing.assert_allclose(gr, ulog.body_flu_of_frd(w_frd[j]), atol=1e-6)
+    # under the rocking the sensor-sign flow follows the gyro (corr > 0.95 per axis), as PX4 states
+    for a in range(2):
+        assert np.corrcoef(fr[:, a], w_frd[j, a])[0, 1] > 0.95
+
+
+def test_motion_capture_and_gnss_references_come_before_px4s_estimate(tmp_path):
+    """vehicle_visual_odometry (NED) is the reference over vehicle_local_position; a
+    GNSS fix track (vehicle_gps_position) becomes a local ENU track from its first fix."""
+    t = _ts(10)
+    tt = (t - t[0]).astype(np.float64) / 1e6
+    north, east = V_BODY_FRD[0] * tt, V_BODY_FRD[1] * tt
+    lpos = {"timestamp": t, "x": north + 1.0, "y": east, "z": np.full(len(t), -H_CAM_M), "vx": np.zeros(len(t)),
+            "vy": np.zeros(len(t)), "vz": np.zeros(len(t))}
+    mocap = {"timestamp": t, "timestamp_sample": t, "pose_frame": np.ones(len(t)),
+             "position": np.column_stack([north, east, np.full(len(t), -H_CAM_M)]), "q": np.tile([1.0, 0, 0, 0], (len(t), 1)),
+             "velocity_frame": np.ones(len(t)), "velocity": np.tile([V_BODY_FRD[0], V_BODY_FRD[1], 0.0], (len(t), 1))}
+    p1 = _with(px4_log(tmp_path / "mocap.ulg"), [("vehicle_local_position", lpos), ("vehicle_visual_odometry", mocap)])
+    r1 = api.import_ulog(p1, tmp_path / "mocap.mcap")
+    assert r1["reference"] == "motion capture (vehicle_visual_odometry)"
+    from harness.experiment import flightlog
+    log = flightlog.read(tmp_path / "mocap.mcap")
+    v = np.array([m["v"] for m in log.messages["/reference/velocity"]])
+    np.testing.assert_allclose(v[0], [V_BODY_FRD[1], V_BODY_FRD[0], 0.0], atol=1e-6)     # ENU: (east, north, up)
+    lat0, lon0 = 47.397742, 8.545594
+    gps = {"timestamp": t, "latitude_deg": lat0 + np.degrees(north / ulog.EARTH_RADIUS_M),
+           "longitude_deg": lon0 + np.degrees(east / (ulog.EARTH_RADIUS_M * math.cos(math.radians(lat0)))),
+           "altitude_msl_m": np.full(len(t), 488.0), "vel_n_m_s": np.full(len(t), V_BODY_FRD[0]),
+           "vel_e_m_s": np.full(len(t), V_BODY_FRD[1]), "vel_d_m_s": np.zeros(len(t)), "fix_type": np.full(len(t), 3)}
+    p2 = _with(px4_log(tmp_path / "gps.ulg"), [("vehicle_local_position", lpos), ("vehicle_gps_position", gps)])
+    r2 = api.import_ulog(p2, tmp_path / "gps.mcap")
+    assert r2["reference"].startswith("GNSS (vehicle_gps_position")
+    log = flightlog.read(tmp_path / "gps.mcap")
+    pos = np.array([[m["pose"]["position"][k] for k in "xyz"] for m in log.messages["/reference/pose"]])
+    np.testing.assert_allclose(pos[:, 0], east, atol=2e-3)
+    np.testing.assert_allclose(pos[:, 1], north, atol=2e-3)

@@ -147,6 +147,12 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("/reference/velocity", "harness.Velocity", "as logged", "world ENU", "m/s",
           "a reference estimate of the velocity (an imported PX4 log: vehicle_local_position)",
           {"v": _vec(3, "m/s world ENU")}, replay="optional"),
+    Topic("/reference/flow", "harness.Ekf2Flow", "as logged", "body (flow about x, y FRD; gyro and velocity FLU)",
+          "rad/s; m/s", "an imported PX4 log's EKF2 flow samples (estimator_optical_flow_vel), EKF2's reversed sign "
+          "taken back: the uncompensated flow in the sensor's sign (equal to the gyro under a pure rotation), the "
+          "gyro rate and EKF2's flow velocity",
+          {"flow_rate": _vec(2, "rad/s about body x, y FRD (PX4's pixel_flow sign)"), "gyro_rate": _vec(3, "rad/s body FLU"),
+           "vel_body": _vec(2, "m/s body FLU")}),
     Topic("/tf", "foxglove.FrameTransform", "camera.rate_hz", "world -> base_link, base_link_est; base_link -> camera",
           "m; quaternion", "true and estimated body frames, and the camera's optical frame"),
     Topic("/scene", "foxglove.SceneUpdate", "once", WORLD, "m", "the floor tile and the boxes on it"),
@@ -196,7 +202,7 @@ _by_schema: dict[str, dict] = {}
 for _t in TOPICS.values():     # topics that share a type share its fields (the file holds one schema per name)
     if _t.fields is not None and _by_schema.setdefault(_t.schema, _t.fields) != _t.fields:
         raise AssertionError(f"flightlog: {_t.name} gives {_t.schema} other fields than another topic does")
-IMPORTED_ONLY = ("/reference/pose", "/reference/velocity")   # written by an import (a real log's estimate), not a recording
+IMPORTED_ONLY = ("/reference/pose", "/reference/velocity", "/reference/flow")   # written by an import (a real log's estimate), not a recording
 REQUIRED_METADATA = {"camera": ("width", "height", "fx", "fy", "cx", "cy", "offset_xyz")}
 
 

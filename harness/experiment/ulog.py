@@ -34,10 +34,12 @@ ULog"):
   valid when signal_quality is not 0 (-1: unknown) and the distance lies in
   [min_distance, max_distance].
 
-What replay cannot use is kept for viewing: PX4's own estimate
+What replay does not feed the estimator is kept as a reference: motion
+capture (`vehicle_visual_odometry`), else GNSS, else PX4's own estimate
 (`vehicle_local_position`, resets unwrapped, and `vehicle_attitude`) becomes
 `/reference/pose` and `/reference/velocity`, which replay scores against when
-the log has no truth (and says so).
+the log has no truth (and names); EKF2's flow samples
+(`estimator_optical_flow_vel`) become `/reference/flow` in the sensor's sign.
 """
 from __future__ import annotations
 
@@ -303,6 +305,88 @@ def _unwrap_resets(t: dict[str, np.ndarray], field: str, counter: str, delta: st
     return x - cum
 
 
+def _attitude_at(px: Px4Log, topic: str, lt: np.ndarray) -> np.ndarray:
+    """quat_wxyz (FLU -> ENU) of `topic`'s q at or before each time lt (us); identity without it."""
+    if not px.has(topic):
+        return np.tile([1.0, 0.0, 0.0, 0.0], (len(lt), 1))
+    ta = px.topics[topic]
+    qa = quat_wxyz_enu_flu(_vec(ta, "q", 4))
+    return qa[np.clip(np.searchsorted(ta["timestamp"].astype(np.int64), lt, side="right") - 1, 0, len(qa) - 1)]
+
+
+EARTH_RADIUS_M = 6_371_000.0
+
+
+def _reference(px: Px4Log):
+    """The log's best reference for replay to score against, of those logged: motion
+    capture (vehicle_visual_odometry), else GNSS (vehicle_gps_position or sensor_gps),
+    else PX4's own estimate (vehicle_local_position, its resets unwrapped, with
+    vehicle_attitude).  (t_us, pos ENU (n, 3), vel ENU (n, 3), quat_wxyz FLU -> ENU
+    (n, 4), its name in words, its topic), or None."""
+    if px.has("vehicle_visual_odometry"):
+        t = px.topics["vehicle_visual_odometry"]
+        lt = t.get("timestamp_sample", t["timestamp"]).astype(np.int64)
+        pos = _vec(t, "position", 3) if "position[0]" in t else np.stack([t["x"], t["y"], t["z"]], -1).astype(np.float64)
+        vel = _vec(t, "velocity", 3) if "velocity[0]" in t else np.stack([t["vx"], t["vy"], t["vz"]], -1).astype(np.float64)
+        q_ned = _vec(t, "q", 4)
+        if "velocity_frame" in t and (t["velocity_frame"] == 3).any():    # VELOCITY_FRAME_BODY_FRD: to the world
+            from estimators import frames
+            R = np.asarray([np.asarray(frames.quat_wxyz_to_rotmat(np.asarray(qq, np.float32)), np.float64) for qq in q_ned])
+            body = (t["velocity_frame"] == 3)[:, None]
+            vel = np.where(body, np.einsum("kij,kj->ki", R, vel), vel)
+        return (lt, world_enu_of_ned(pos), world_enu_of_ned(np.nan_to_num(vel)), quat_wxyz_enu_flu(q_ned),
+                "motion capture (vehicle_visual_odometry)", "vehicle_visual_odometry")
+    for name in ("vehicle_gps_position", "sensor_gps"):
+        if not px.has(name):
+            continue
+        t = px.topics[name]
+        fix = t["fix_type"].astype(int) >= 3 if "fix_type" in t else np.ones(len(t["timestamp"]), bool)
+        if not fix.any():
+            continue
+        if "latitude_deg" in t:
+            lat, lon, alt = t["latitude_deg"].astype(np.float64), t["longitude_deg"].astype(np.float64), \
+                t["altitude_msl_m"].astype(np.float64)
+        else:                                         # before v1.14: 1e-7 deg and mm
+            lat, lon, alt = t["lat"] * 1e-7, t["lon"] * 1e-7, t["alt"] * 1e-3
+        lat, lon, alt = lat[fix], lon[fix], alt[fix]
+        lt = t["timestamp"].astype(np.int64)[fix]
+        lat0 = math.radians(lat[0])
+        east = np.radians(lon - lon[0]) * EARTH_RADIUS_M * math.cos(lat0)
+        north = np.radians(lat - lat[0]) * EARTH_RADIUS_M
+        vel = np.stack([t["vel_e_m_s"][fix], t["vel_n_m_s"][fix], -t["vel_d_m_s"][fix]], -1).astype(np.float64)
+        return (lt, np.stack([east, north, alt - alt[0]], -1), vel, _attitude_at(px, "vehicle_attitude", lt),
+                f"GNSS ({name}, local tangent plane at its first fix)", name)
+    if px.has("vehicle_local_position"):
+        t = px.topics["vehicle_local_position"]
+        pos = np.stack([t["x"], t["y"], t["z"]], -1).astype(np.float64)
+        pos[:, :2] = _unwrap_resets(t, ("x", "y"), "xy_reset_counter", "delta_xy", 2)
+        pos[:, 2] = _unwrap_resets(t, "z", "z_reset_counter", "delta_z", 1)
+        vel = np.stack([t["vx"], t["vy"], t["vz"]], -1).astype(np.float64)
+        vel[:, :2] = _unwrap_resets(t, ("vx", "vy"), "vxy_reset_counter", "delta_vxy", 2)
+        lt = t["timestamp"].astype(np.int64)
+        p_enu = world_enu_of_ned(pos)
+        if "dist_bottom" in t:     # the height above the ground where EKF2 had one (range-aided), as the harness's h
+            okb = t["dist_bottom_valid"].astype(bool) if "dist_bottom_valid" in t else np.ones(len(lt), bool)
+            p_enu[:, 2] = np.where(okb, t["dist_bottom"].astype(np.float64), p_enu[:, 2])
+        name = "PX4's estimate (vehicle_local_position" + (", vehicle_attitude)" if px.has("vehicle_attitude") else ")")
+        return lt, p_enu, world_enu_of_ned(vel), _attitude_at(px, "vehicle_attitude", lt), name, "vehicle_local_position"
+    return None
+
+
+def ekf2_flow(t: dict[str, np.ndarray]):
+    """estimator_optical_flow_vel's samples in the sensor's sign and the harness's
+    frames: EKF2 stores the flow and gyro with the sign reversed (EKF2::UpdateFlowSample:
+    flow_rate = -pixel_flow / dt, gyro_rate = -delta_angle / dt), so they are negated
+    back: (flow_rate (n, 2) rad/s about body x, y FRD, PX4's pixel_flow sign; gyro_rate
+    (n, 3) rad/s body FLU; vel_body (n, 2) m/s body FLU).  v1.13's *_integral fields
+    are integrals without their interval: not read.  Needs flow_rate_uncompensated,
+    gyro_rate and vel_body (v1.14 on)."""
+    fr = -_vec(t, "flow_rate_uncompensated", 2)
+    gr = body_flu_of_frd(-_vec(t, "gyro_rate", 3))
+    vb = _vec(t, "vel_body", 2) * np.array([1.0, -1.0])
+    return fr, gr, vb
+
+
 def rates_problem(px: Px4Log) -> str | None:
     """Why the log is too sparse to replay (one clause per topic), or None."""
     imu = _imu(px)
@@ -382,40 +466,28 @@ def to_mcap(path: Path, out: Path, allow_sparse: bool = False, f_px: float | Non
         srcs["/baro"] = "vehicle_air_data"
         notes.append(f"/baro: vehicle_air_data.baro_alt_meter less {zero:.3f} m (its first sample: the take-off point)")
     reference = None
-    if px.has("vehicle_local_position"):
-        t = px.topics["vehicle_local_position"]
-        pos = np.stack([t["x"], t["y"], t["z"]], -1).astype(np.float64)
-        pos[:, :2] = _unwrap_resets(t, ("x", "y"), "xy_reset_counter", "delta_xy", 2)
-        pos[:, 2] = _unwrap_resets(t, "z", "z_reset_counter", "delta_z", 1)
-        vel = np.stack([t["vx"], t["vy"], t["vz"]], -1).astype(np.float64)
-        vel[:, :2] = _unwrap_resets(t, ("vx", "vy"), "vxy_reset_counter", "delta_vxy", 2)
-        lt = t["timestamp"].astype(np.int64)
-        if px.has("vehicle_attitude"):
-            ta = px.topics["vehicle_attitude"]
-            qa = quat_wxyz_enu_flu(_vec(ta, "q", 4))
-            ja = np.clip(np.searchsorted(ta["timestamp"].astype(np.int64), lt, side="right") - 1, 0, len(qa) - 1)
-            q = qa[ja]
-        else:
-            q = np.tile([1.0, 0.0, 0.0, 0.0], (len(lt), 1))
-        p_enu, v_enu = world_enu_of_ned(pos), world_enu_of_ned(vel)
-        if "dist_bottom" in t:     # the height above the ground where EKF2 had one (range-aided), as the harness's h
-            okb = t["dist_bottom_valid"].astype(bool) if "dist_bottom_valid" in t else np.ones(len(lt), bool)
-            p_enu[:, 2] = np.where(okb, t["dist_bottom"].astype(np.float64), p_enu[:, 2])
+    ref = _reference(px)
+    if ref is not None:
+        lt, p_enu, v_enu, q, reference, src = ref
         streams += [(int(a), 2, "/reference/pose", flightlog.pose_msg(int(a) * 1000, p, qq))
                     for a, p, qq in zip(lt, p_enu, q)]
         streams += [(int(a), 2, "/reference/velocity", {"v": v.tolist()}) for a, v in zip(lt, v_enu)]
-        reference = "PX4's estimate (vehicle_local_position" + (", vehicle_attitude)" if px.has("vehicle_attitude") else ")")
-        srcs["/reference/pose"] = srcs["/reference/velocity"] = "vehicle_local_position"
+        srcs["/reference/pose"] = srcs["/reference/velocity"] = src
+    if px.has("estimator_optical_flow_vel") and "flow_rate_uncompensated[0]" not in px.topics["estimator_optical_flow_vel"]:
+        notes.append("estimator_optical_flow_vel: a pre-v1.14 layout (integrals without their interval), not read")
+    elif px.has("estimator_optical_flow_vel"):         # EKF2's flow samples, its sign taken back (ekf2_flow)
+        t = px.topics["estimator_optical_flow_vel"]
+        ok = np.all(np.isfinite(np.column_stack(ekf2_flow(t))), axis=1)
+        for a, fr, gr, vb in zip(t["timestamp"].astype(np.int64)[ok], *(x[ok] for x in ekf2_flow(t))):
+            streams.append((int(a), 2, "/reference/flow", {"flow_rate": fr.tolist(), "gyro_rate": gr.tolist(),
+                                                           "vel_body": vb.tolist()}))
+        srcs["/reference/flow"] = "estimator_optical_flow_vel"
     if px.has("vehicle_local_position_groundtruth"):      # PX4 SITL's truth (and a harness export's)
         t = px.topics["vehicle_local_position_groundtruth"]
         lt = t["timestamp"].astype(np.int64)
         p_enu = world_enu_of_ned(np.stack([t["x"], t["y"], t["z"]], -1).astype(np.float64))
         v_enu = world_enu_of_ned(np.stack([t["vx"], t["vy"], t["vz"]], -1).astype(np.float64))
-        q = np.tile([1.0, 0.0, 0.0, 0.0], (len(lt), 1))
-        if px.has("vehicle_attitude_groundtruth"):
-            ta = px.topics["vehicle_attitude_groundtruth"]
-            qa = quat_wxyz_enu_flu(_vec(ta, "q", 4))
-            q = qa[np.clip(np.searchsorted(ta["timestamp"].astype(np.int64), lt, side="right") - 1, 0, len(qa) - 1)]
+        q = _attitude_at(px, "vehicle_attitude_groundtruth", lt)
         streams += [(int(a), 2, "/truth/pose", flightlog.pose_msg(int(a) * 1000, p, qq)) for a, p, qq in zip(lt, p_enu, q)]
         streams += [(int(a), 2, "/truth/velocity", {"v": v.tolist()}) for a, v in zip(lt, v_enu)]
         srcs["/truth/pose"] = srcs["/truth/velocity"] = "vehicle_local_position_groundtruth"
@@ -483,6 +555,15 @@ FORMATS: dict[str, list[tuple[str, int, str]]] = {
                                ("uint8_t", 0, "z_reset_counter"), _F("vx"), _F("vy"), _F("vz"), _F2("delta_vxy"),
                                ("uint8_t", 0, "vxy_reset_counter"), _F("dist_bottom"), ("bool", 0, "dist_bottom_valid")],
 }
+FORMATS["estimator_optical_flow_vel"] = [("uint64_t", 0, "timestamp_sample"), _F2("vel_body"), _F2("vel_ne"),
+                                         _F2("vel_body_filtered"), _F2("vel_ne_filtered"),
+                                         _F2("flow_rate_uncompensated"), _F2("flow_rate_compensated"), _F3("gyro_rate"),
+                                         _F3("gyro_bias"), _F3("ref_gyro")]
+FORMATS["vehicle_visual_odometry"] = [("uint64_t", 0, "timestamp_sample"), ("uint8_t", 0, "pose_frame"), _F3("position"),
+                                      ("float", 4, "q"), ("uint8_t", 0, "velocity_frame"), _F3("velocity")]
+FORMATS["vehicle_gps_position"] = [("uint64_t", 0, "timestamp_sample"), ("double", 0, "latitude_deg"),
+                                   ("double", 0, "longitude_deg"), ("double", 0, "altitude_msl_m"), _F("vel_n_m_s"),
+                                   _F("vel_e_m_s"), _F("vel_d_m_s"), ("uint8_t", 0, "fix_type")]
 FORMATS["vehicle_optical_flow"] = [f for f in FORMATS["sensor_optical_flow"]
                                    if f[2] not in ("delta_angle_available", "distance_available", "error_count", "mode")]
 FORMATS["vehicle_attitude_groundtruth"] = FORMATS["vehicle_attitude"]
