@@ -20,7 +20,7 @@ from harness.experiment.rundir import Run
 from harness.scenario import Scenario
 
 __all__ = ["Run", "Scenario", "ReplayResult", "TuneResult", "load", "sweep", "run", "read", "report", "replay",
-           "import_ulog", "export_ulog", "diagnose", "tune",
+           "import_log", "export_ulog", "diagnose", "tune",
            "tune_compare"]
 
 
@@ -126,15 +126,15 @@ def replay(logs: str | Path | Sequence[str | Path], *, estimator: str | None = N
     return results
 
 
-def import_ulog(log: str | Path, out: str | Path | None = None, *, allow_sparse: bool = False) -> dict[str, Any]:
-    """A PX4 ULog as a replayable MCAP (docs/flight-logs.md, "PX4 ULog"); out
-    defaults to LOG.mcap beside it.  Returns {"out", "topics": {topic: (messages,
-    PX4 topic)}, "reference", "notes"}; LogError (one line) when it cannot be."""
-    from harness.experiment import ulog
+def import_log(log: str | Path, out: str | Path | None = None, *, allow_sparse: bool = False) -> dict[str, Any]:
+    """A PX4 ULog (.ulg) or ArduPilot DataFlash log (.bin) as a replayable MCAP
+    (docs/flight-logs.md); out defaults to LOG.mcap beside it.  Returns {"out",
+    "topics": {topic: (messages, source)}, "reference", "notes"}; LogError (one
+    line) when it cannot be."""
+    from harness.experiment import imports
     log = Path(log)
     out = Path(out) if out is not None else log.with_suffix(".mcap")
-    res = ulog.to_mcap(log, out, allow_sparse=allow_sparse)
-    return {"out": out, **res}
+    return {"out": out, **imports.to_mcap(log, out, allow_sparse=allow_sparse)}
 
 
 def export_ulog(src: str | Path, out: str | Path) -> list[tuple[Path, Path, dict[str, int]]]:

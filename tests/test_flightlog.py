@@ -206,7 +206,7 @@ def test_ulog_round_trip_reproduces_the_closed_loop(recorded, tmp_path):
     from harness import api
     res = api.replay(ulg)[0].scores                         # a .ulg directly (imported on the fly)
     assert res["metrics"]["vel_err_mps"]["rmse"] == pytest.approx(s["vel_err_mps"]["rmse"], rel=1e-6)
-    assert any("imported from PX4 ULog: /flow from sensor_optical_flow" in n for n in res["notes"]), res["notes"]
+    assert any("imported from .ulg: /flow from sensor_optical_flow" in n for n in res["notes"]), res["notes"]
 
 
 def test_replay_other_variant_differs(recorded):

@@ -99,7 +99,7 @@ def test_vehicle_optical_flow_is_taken_in_the_body_frame(tmp_path):
     """vehicle_optical_flow is published after PX4's rotation: SENS_FLOW_ROT is not applied again."""
     path = px4_log(tmp_path / "vof.ulg", rot=2, flow_topic="vehicle_optical_flow")
     mc = tmp_path / "vof.mcap"
-    res = api.import_ulog(path, mc)
+    res = api.import_log(path, mc)
     assert res["topics"]["/flow"][1] == "vehicle_optical_flow"
     from harness.experiment import flightlog
     log = flightlog.read(mc)
@@ -158,16 +158,16 @@ def test_the_rate_check_refuses_a_default_profile_log_and_accepts_a_high_rate_on
     SDLOG_PROFILE bit that logs it at full rate, and what can still be shown."""
     sparse = px4_log(tmp_path / "default.ulg", flow_hz=1, range_hz=1)
     with pytest.raises(LogError) as e:
-        api.import_ulog(sparse, tmp_path / "default.mcap")
+        api.import_log(sparse, tmp_path / "default.mcap")
     msg = str(e.value)
     print(msg)
     assert "\n" not in msg and "too sparse to replay" in msg
     assert "sensor_optical_flow logged at 1 Hz (replay needs >= 10 Hz" in msg and "bit 11 (high-rate sensors)" in msg
     assert "distance_sensor logged at 1 Hz (replay needs >= 5 Hz" in msg
     assert not (tmp_path / "default.mcap").exists()
-    ok = api.import_ulog(sparse, tmp_path / "viewing.mcap", allow_sparse=True)     # for viewing only, said so
+    ok = api.import_log(sparse, tmp_path / "viewing.mcap", allow_sparse=True)     # for viewing only, said so
     assert (tmp_path / "viewing.mcap").exists() and any("too sparse" in n for n in ok["notes"])
-    dense = api.import_ulog(px4_log(tmp_path / "dense.ulg"), tmp_path / "dense.mcap")
+    dense = api.import_log(px4_log(tmp_path / "dense.ulg"), tmp_path / "dense.mcap")
     assert dense["topics"]["/flow"][0] == 1000 and dense["topics"]["/range"][0] == 400
 
 
@@ -190,7 +190,7 @@ def test_bad_logs_are_one_line_errors(tmp_path):
     cases["not a ULog file (no ULog header at byte 0)"] = garbage
     for want, path in cases.items():
         with pytest.raises(LogError) as e:
-            api.import_ulog(path, tmp_path / "x.mcap")
+            api.import_log(path, tmp_path / "x.mcap")
         assert want in str(e.value) and "\n" not in str(e.value), (want, str(e.value))
     # a byte offset in the truncation's line
     with pytest.raises(LogError, match=r"at byte \d+ \(\d+ bytes\) runs past the end \(\d+ bytes\)"):
@@ -213,7 +213,7 @@ def test_no_flow_topic(tmp_path):
                     {}, {"sys_name": "PX4"})
     with pytest.raises(LogError, match=r"no flow topic \(sensor_optical_flow, vehicle_optical_flow or optical_flow\); "
                                        r"topics found: sensor_combined"):
-        api.import_ulog(path, tmp_path / "x.mcap")
+        api.import_log(path, tmp_path / "x.mcap")
 
 
 def test_a_px4_estimate_is_the_reference_when_there_is_no_truth(tmp_path):
@@ -242,7 +242,7 @@ def test_a_px4_estimate_is_the_reference_when_there_is_no_truth(tmp_path):
     topics.append(("vehicle_attitude", {"timestamp": t, "q": np.tile([1.0, 0, 0, 0], (len(t), 1))}))
     ulog.write_ulog(path, topics, {"SENS_FLOW_ROT": 0}, {"sys_name": "PX4"})
     mc = tmp_path / "ref.mcap"
-    res = api.import_ulog(path, mc)
+    res = api.import_log(path, mc)
     assert res["reference"] == "PX4's estimate (vehicle_local_position, vehicle_attitude)"
     from harness.experiment import flightlog
     import jsonschema
@@ -375,7 +375,7 @@ def test_ekf2_flow_fields_are_read_with_their_sign_reversed(tmp_path):
            "vel_body": np.zeros((len(tf), 2))}
     _with(path, [("estimator_optical_flow_vel", ekf)])
     mc = tmp_path / "ekf2.mcap"
-    res = api.import_ulog(path, mc)
+    res = api.import_log(path, mc)
     assert res["topics"]["/reference/flow"][1] == "estimator_optical_flow_vel"
     from harness.experiment import flightlog
     log = flightlog.read(mc, ("/reference/flow",))
@@ -400,7 +400,7 @@ def test_motion_capture_and_gnss_references_come_before_px4s_estimate(tmp_path):
              "position": np.column_stack([north, east, np.full(len(t), -H_CAM_M)]), "q": np.tile([1.0, 0, 0, 0], (len(t), 1)),
              "velocity_frame": np.ones(len(t)), "velocity": np.tile([V_BODY_FRD[0], V_BODY_FRD[1], 0.0], (len(t), 1))}
     p1 = _with(px4_log(tmp_path / "mocap.ulg"), [("vehicle_local_position", lpos), ("vehicle_visual_odometry", mocap)])
-    r1 = api.import_ulog(p1, tmp_path / "mocap.mcap")
+    r1 = api.import_log(p1, tmp_path / "mocap.mcap")
     assert r1["reference"] == "motion capture (vehicle_visual_odometry)"
     from harness.experiment import flightlog
     log = flightlog.read(tmp_path / "mocap.mcap")
@@ -412,7 +412,7 @@ def test_motion_capture_and_gnss_references_come_before_px4s_estimate(tmp_path):
            "altitude_msl_m": np.full(len(t), 488.0), "vel_n_m_s": np.full(len(t), V_BODY_FRD[0]),
            "vel_e_m_s": np.full(len(t), V_BODY_FRD[1]), "vel_d_m_s": np.zeros(len(t)), "fix_type": np.full(len(t), 3)}
     p2 = _with(px4_log(tmp_path / "gps.ulg"), [("vehicle_local_position", lpos), ("vehicle_gps_position", gps)])
-    r2 = api.import_ulog(p2, tmp_path / "gps.mcap")
+    r2 = api.import_log(p2, tmp_path / "gps.mcap")
     assert r2["reference"].startswith("GNSS (vehicle_gps_position")
     log = flightlog.read(tmp_path / "gps.mcap")
     pos = np.array([[m["pose"]["position"][k] for k in "xyz"] for m in log.messages["/reference/pose"]])

@@ -40,19 +40,12 @@ HIGHPASS_S = 1.0
 
 
 def _read(path: Path) -> flightlog.Log:
-    """The log (a .ulg imported on the fly)."""
-    path = Path(path)
-    if path.suffix.lower() == ".ulg":
-        import tempfile
-
-        from harness.experiment import ulog
-        with tempfile.TemporaryDirectory(prefix="harness-diagnose-") as tmp:
-            mc = Path(tmp) / (path.stem + ".mcap")
-            ulog.to_mcap(path, mc)
-            log = flightlog.read(mc)
-        log.path = path
-        return log
-    return flightlog.read(path)
+    """The log (a .ulg or .bin imported on the fly)."""
+    from harness.experiment import imports
+    with imports.as_mcap(Path(path)) as (mc, _):
+        log = flightlog.read(mc)
+    log.path = Path(path)
+    return log
 
 
 def _moving_mean(x: np.ndarray, t_s: np.ndarray, width_s: float) -> np.ndarray:

@@ -396,14 +396,14 @@ def write_mcap(path: Path, rp: Prepared, est: dict[str, np.ndarray], info: dict[
 
 
 def logs_in(paths: list[Path]) -> list[Path]:
-    """The .mcap (and PX4 .ulg) files named, a folder's in name order."""
+    """The .mcap (and PX4 .ulg, ArduPilot .bin) files named, a folder's in name order."""
     out = []
     for p in paths:
         p = Path(p)
         if p.is_dir():
-            found = sorted([*p.rglob("*.mcap"), *p.rglob("*.ulg")])
+            found = sorted([*p.rglob("*.mcap"), *p.rglob("*.ulg"), *p.rglob("*.bin")])
             if not found:
-                raise LogError(f"{p}: folder holds no .mcap or .ulg file")
+                raise LogError(f"{p}: folder holds no .mcap, .ulg or .bin file")
             out += found
         elif not p.exists():
             raise LogError(f"{p}: no such file")
@@ -418,21 +418,13 @@ def replay_log(path: Path, overrides: list[str] = (), estimator: str | None = No
     """One log, read, replayed, scored and written (CSV and MCAP where asked):
     `harness replay`'s row for it (the keys its --json lists).  LogError or
     scenario.ScenarioError when it cannot be replayed; nothing is written then."""
-    imported = None
-    if Path(path).suffix.lower() == ".ulg":      # a PX4 log: imported onto the contract first (harness import)
-        import tempfile
-
-        from harness.experiment import ulog
-        with tempfile.TemporaryDirectory(prefix="harness-ulog-") as tmp:
-            mc = Path(tmp) / (Path(path).stem + ".mcap")
-            imported = ulog.to_mcap(Path(path), mc)
-            log = flightlog.read(mc, READ_TOPICS)
-        log.path = Path(path)
-    else:
-        log = flightlog.read(path, READ_TOPICS)
+    from harness.experiment import imports
+    with imports.as_mcap(Path(path)) as (mc, imported):     # a PX4 .ulg or ArduPilot .bin: imported first
+        log = flightlog.read(mc, READ_TOPICS)
+    log.path = Path(path)
     rp = prepare(log, overrides, estimator, scenario_path, flow_source)
     if imported is not None:
-        rp.notes[:0] = [f"imported from PX4 ULog: {k} from {src} ({n} messages)" for k, (n, src) in
+        rp.notes[:0] = [f"imported from {Path(path).suffix}: {k} from {src} ({n} messages)" for k, (n, src) in
                         imported["topics"].items() if src] + imported["notes"]
     est = run(rp)
     res = {"log": str(path), "estimator": rp.scenario.estimator.variant, "scenario": rp.scenario_source,

@@ -86,13 +86,14 @@ def _parser() -> argparse.ArgumentParser:
                     help="write the estimates as MCAP (a folder when several logs are given)")
     rl.add_argument("--csv", type=Path, default=None, metavar="FILE", help="write the estimates as CSV (a folder for several logs)")
     rl.add_argument("--json", action="store_true", help="print one JSON object to stdout")
-    im = sub.add_parser("import", help="convert a PX4 ULog (.ulg) into a replayable MCAP flight log (docs/flight-logs.md)")
-    im.add_argument("log", type=Path, metavar="LOG.ulg")
+    im = sub.add_parser("import", help="convert a PX4 ULog (.ulg) or ArduPilot DataFlash log (.bin) into a replayable "
+                                       "MCAP flight log (docs/flight-logs.md)")
+    im.add_argument("log", type=Path, metavar="LOG.ulg|LOG.bin")
     im.add_argument("--out", type=Path, default=None, metavar="OUT.mcap", help="default: LOG.mcap beside the log")
     im.add_argument("--allow-sparse", action="store_true",
                     help="write it even when its topics are logged too sparsely to replay (for viewing)")
     dg = sub.add_parser("diagnose", help="the flow sensor's axes, sign, scale and time offset, from a log's rotation")
-    dg.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="flight logs (.ulg or .mcap)")
+    dg.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="flight logs (.mcap, .ulg or .bin)")
     dg.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     ex = sub.add_parser("export", help="write a flight log (a recording, or a run directory's) as a PX4 ULog")
     ex.add_argument("src", type=Path, metavar="RUN_DIR|LOG.mcap")
@@ -223,7 +224,7 @@ def cmd_replay(a) -> int:
 
 def cmd_import(a) -> int:
     from harness import api
-    res = api.import_ulog(a.log, a.out, allow_sparse=a.allow_sparse)
+    res = api.import_log(a.log, a.out, allow_sparse=a.allow_sparse)
     print(f"{a.log} -> {res['out']}")
     for topic, (n, src) in res["topics"].items():
         print(f"  {topic:<20} {n:>7} messages from {src}")

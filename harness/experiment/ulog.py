@@ -404,13 +404,63 @@ def rates_problem(px: Px4Log) -> str | None:
     return "; ".join(out) or None
 
 
+# ------------------------------------------------------------------ the contract's streams (ULog and DataFlash imports)
+
+def imu_stream(t_us, gyro_flu, accel_flu) -> list:
+    return [(int(t), 1, "/imu", {"gyro": g.tolist(), "accel": a.tolist()}) for t, g, a in zip(t_us, gyro_flu, accel_flu)]
+
+
+def range_stream(t_us, dist_m, valid) -> list:
+    return [(int(t), 0, "/range", {"distance": float(d), "valid": bool(v)}) for t, d, v in zip(t_us, dist_m, valid)]
+
+
+def flow_stream(t_us, flow_px, dt_s, quality) -> list:
+    return [(int(t), 0, "/flow", {"dt": float(dt), "flow_px": [float(p[0]), float(p[1])], "quality": float(q)})
+            for t, p, dt, q in zip(t_us, flow_px, dt_s, quality)]
+
+
+def pose_stream(prefix: str, t_us, pos_enu, vel_enu, quat_wxyz) -> list:
+    """{prefix}/pose and {prefix}/velocity ("/reference" or "/truth"), world ENU."""
+    from harness.experiment import flightlog
+    return ([(int(a), 2, f"{prefix}/pose", flightlog.pose_msg(int(a) * 1000, p, q)) for a, p, q in zip(t_us, pos_enu, quat_wxyz)]
+            + [(int(a), 2, f"{prefix}/velocity", {"v": v.tolist()}) for a, v in zip(t_us, vel_enu)])
+
+
+def camera_record(f_px: float, offset_flu) -> dict[str, str]:
+    """The contract's `camera` record for a flow given in rad: the default camera's
+    size with focal length f_px (any gives the same velocity) at offset_flu (m)."""
+    c = _default_camera()
+    c["fx"] = c["fy"] = float(f_px)
+    c["offset_xyz"] = [float(v) for v in offset_flu]
+    return {k: json.dumps(v) for k, v in c.items()}
+
+
+def write_contract(out: Path, streams: list, metadata: dict[str, dict[str, str]]) -> dict[str, int]:
+    """An MCAP of the replay contract at `out` (through a temporary name): streams of
+    (t_us, order at one time, topic, message), written in time order (at one time
+    the sensors, /imu, then the rest, as a recording has them), and metadata records.
+    Returns the messages per topic."""
+    from harness.experiment import flightlog
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    w = flightlog.Writer(tmp)
+    counts: dict[str, int] = {}
+    for t_us, _, topic, msg in sorted(streams, key=lambda s: (s[0], s[1])):
+        w.write(topic, int(t_us) * 1000, msg)
+        counts[topic] = counts.get(topic, 0) + 1
+    for name, rec in metadata.items():
+        w.metadata(name, rec)
+    w.close()
+    tmp.replace(out)
+    return counts
+
+
 def to_mcap(path: Path, out: Path, allow_sparse: bool = False, f_px: float | None = None) -> dict[str, Any]:
     """Write the ULog at `path` as an MCAP of the replay contract at `out`.
     Returns {"topics": {contract topic: (messages, source topic)}, "notes": [...]}.
     LogError (one line) on a log that cannot be imported: damaged, a required
     topic missing (naming those found), an unknown SENS_FLOW_ROT, a flow
     without gyro and no IMU, or (unless allow_sparse) too sparse to replay."""
-    from harness.experiment import flightlog
     px = read(path)
     found = ", ".join(sorted(k for k in px.topics if px.has(k))) or "none"
     imu = _imu(px)
@@ -437,21 +487,9 @@ def to_mcap(path: Path, out: Path, allow_sparse: bool = False, f_px: float | Non
         still = (f"; still shown with --allow-sparse: PX4's own estimate ({', '.join(f'{n} at {px.rate_hz(n):.3g} Hz' for n in what)}) "
                  "for viewing, not for replay") if what else ""
         raise LogError(f"{path}: too sparse to replay: {sparse}{still}")
-    out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
-    w = flightlog.Writer(tmp)
-    written: dict[str, list] = {}
-
-    def put(topic, t_us, msg):
-        w.write(topic, int(t_us) * 1000, msg)
-        written.setdefault(topic, [0, ""])[0] += 1
-
     it, gyro, acc, imu_src = imu
-    streams = [(int(t), 1, "/imu", {"gyro": g.tolist(), "accel": a.tolist()}) for t, g, a in zip(it, gyro, acc)]
     rt, rd, rv, rng_src = rng
-    streams += [(int(t), 0, "/range", {"distance": float(d), "valid": bool(v)}) for t, d, v in zip(rt, rd, rv)]
-    streams += [(int(t), 0, "/flow", {"dt": float(dt), "flow_px": [float(p[0]), float(p[1])], "quality": float(q)})
-                for t, p, dt, q in zip(ft, fpx, fdt, fq)]
+    streams = imu_stream(it, gyro, acc) + range_stream(rt, rd, rv) + flow_stream(ft, fpx, fdt, fq)
     srcs = {"/imu": imu_src, "/range": rng_src, "/flow": flow_name}
     if px.has("vehicle_magnetometer"):
         t = px.topics["vehicle_magnetometer"]
@@ -461,7 +499,7 @@ def to_mcap(path: Path, out: Path, allow_sparse: bool = False, f_px: float | Non
     if px.has("vehicle_air_data"):
         t = px.topics["vehicle_air_data"]
         alt = t["baro_alt_meter"].astype(np.float64)
-        zero = float(json.loads(meta.get("baro_zero_m", "null")) or alt[0]) if "baro_zero_m" in meta else float(alt[0])
+        zero = float(alt[0])
         streams += [(int(a), 0, "/baro", {"altitude": float(b - zero)}) for a, b in zip(t["timestamp"].astype(np.int64), alt)]
         srcs["/baro"] = "vehicle_air_data"
         notes.append(f"/baro: vehicle_air_data.baro_alt_meter less {zero:.3f} m (its first sample: the take-off point)")
@@ -469,9 +507,7 @@ def to_mcap(path: Path, out: Path, allow_sparse: bool = False, f_px: float | Non
     ref = _reference(px)
     if ref is not None:
         lt, p_enu, v_enu, q, reference, src = ref
-        streams += [(int(a), 2, "/reference/pose", flightlog.pose_msg(int(a) * 1000, p, qq))
-                    for a, p, qq in zip(lt, p_enu, q)]
-        streams += [(int(a), 2, "/reference/velocity", {"v": v.tolist()}) for a, v in zip(lt, v_enu)]
+        streams += pose_stream("/reference", lt, p_enu, v_enu, q)
         srcs["/reference/pose"] = srcs["/reference/velocity"] = src
     if px.has("estimator_optical_flow_vel") and "flow_rate_uncompensated[0]" not in px.topics["estimator_optical_flow_vel"]:
         notes.append("estimator_optical_flow_vel: a pre-v1.14 layout (integrals without their interval), not read")
@@ -485,35 +521,23 @@ def to_mcap(path: Path, out: Path, allow_sparse: bool = False, f_px: float | Non
     if px.has("vehicle_local_position_groundtruth"):      # PX4 SITL's truth (and a harness export's)
         t = px.topics["vehicle_local_position_groundtruth"]
         lt = t["timestamp"].astype(np.int64)
-        p_enu = world_enu_of_ned(np.stack([t["x"], t["y"], t["z"]], -1).astype(np.float64))
-        v_enu = world_enu_of_ned(np.stack([t["vx"], t["vy"], t["vz"]], -1).astype(np.float64))
-        q = _attitude_at(px, "vehicle_attitude_groundtruth", lt)
-        streams += [(int(a), 2, "/truth/pose", flightlog.pose_msg(int(a) * 1000, p, qq)) for a, p, qq in zip(lt, p_enu, q)]
-        streams += [(int(a), 2, "/truth/velocity", {"v": v.tolist()}) for a, v in zip(lt, v_enu)]
+        streams += pose_stream("/truth", lt, world_enu_of_ned(np.stack([t["x"], t["y"], t["z"]], -1).astype(np.float64)),
+                               world_enu_of_ned(np.stack([t["vx"], t["vy"], t["vz"]], -1).astype(np.float64)),
+                               _attitude_at(px, "vehicle_attitude_groundtruth", lt))
         srcs["/truth/pose"] = srcs["/truth/velocity"] = "vehicle_local_position_groundtruth"
-    streams.sort(key=lambda s: (s[0], s[1]))       # in time; at one time the sensors, /imu, then the rest (as recorded)
-    for t_us, _, topic, msg in streams:
-        put(topic, t_us, msg)
-    for name, rec in meta.items():
-        if name != "baro_zero_m":
-            w.metadata(name, json.loads(rec))
-    if "camera" not in meta:
-        c = _default_camera()
-        c["fx"] = c["fy"] = float(f_px)
-        off = [float(px.params.get(f"EKF2_OF_POS_{a}", 0.0)) for a in "XYZ"]
-        c["offset_xyz"] = body_flu_of_frd(off).tolist()
-        w.metadata("camera", {k: json.dumps(v) for k, v in c.items()})
+    records = {name: json.loads(rec) for name, rec in meta.items()}
+    if "camera" not in records:
+        off = body_flu_of_frd([float(px.params.get(f"EKF2_OF_POS_{a}", 0.0)) for a in "XYZ"])
+        records["camera"] = camera_record(f_px, off)
         notes.append(f"camera: focal length {f_px:g} px assumed (the flow is in rad; any focal length gives the same "
-                     f"velocity), offset from EKF2_OF_POS_X/Y/Z {c['offset_xyz']} m body FLU")
-    w.metadata("px4", {"source": str(path), "reference": reference or "none",
-                       "topics": json.dumps(srcs), "sys_name": str(px.info.get("sys_name", "")),
-                       "ver_sw": str(px.info.get("ver_sw", "")), "sparse": sparse or ""})
-    w.close()
-    tmp.replace(out)
+                     f"velocity), offset from EKF2_OF_POS_X/Y/Z {off.tolist()} m body FLU")
+    records["px4"] = {"source": str(path), "reference": reference or "none", "topics": json.dumps(srcs),
+                      "sys_name": str(px.info.get("sys_name", "")), "ver_sw": str(px.info.get("ver_sw", "")),
+                      "sparse": sparse or ""}
+    counts = write_contract(out, streams, records)
     if sparse:
         notes.append(f"imported although too sparse to replay: {sparse}")
-    return {"topics": {k: (v[0], srcs.get(k, "")) for k, v in written.items()}, "notes": notes,
-            "reference": reference}
+    return {"topics": {k: (n, srcs.get(k, "")) for k, n in counts.items()}, "notes": notes, "reference": reference}
 
 
 def _default_camera() -> dict[str, Any]:
