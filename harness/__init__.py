@@ -15,7 +15,7 @@ run directories, the rollout row, flight logs), then ``reports/`` (outside
 this package), ``apps`` (tune, replay, the gate) and the front: ``cli`` and
 ``api``."""
 
-_API = ("load", "sweep", "run", "read", "report", "replay", "import_log", "export_ulog", "diagnose", "tune", "tune_compare", "Run",
+_API = ("load", "sweep", "run", "read", "report", "replay", "import_log", "export_log", "diagnose", "tune", "tune_compare", "Run",
         "Scenario", "ReplayResult", "TuneResult")
 _ERRORS = ("HarnessError", "ScenarioError")
 

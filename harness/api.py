@@ -20,7 +20,7 @@ from harness.experiment.rundir import Run
 from harness.scenario import Scenario
 
 __all__ = ["Run", "Scenario", "ReplayResult", "TuneResult", "load", "sweep", "run", "read", "report", "replay",
-           "import_log", "export_ulog", "diagnose", "tune",
+           "import_log", "export_log", "diagnose", "tune",
            "tune_compare"]
 
 
@@ -137,22 +137,24 @@ def import_log(log: str | Path, out: str | Path | None = None, *, allow_sparse: 
     return {"out": out, **imports.to_mcap(log, out, allow_sparse=allow_sparse)}
 
 
-def export_ulog(src: str | Path, out: str | Path) -> list[tuple[Path, Path, dict[str, int]]]:
+def export_log(src: str | Path, out: str | Path, fmt: str = "ulog") -> list[tuple[Path, Path, dict[str, int]]]:
     """Flight logs (an MCAP, or a folder such as a run directory holding several)
-    as PX4 ULogs: one file for one log, else a folder of NAME.ulg.  Returns
-    (source, written, samples per ULog topic) per log."""
+    as PX4 ULogs (fmt "ulog") or ArduPilot DataFlash logs ("dataflash"): one file
+    for one log, else a folder of NAME.ulg / NAME.bin.  Returns (source, written,
+    messages per topic) per log."""
     from harness.apps import replay as _replay
-    from harness.experiment import ulog
+    from harness.errors import ScenarioError
+    from harness.experiment import dataflash, ulog
+    if fmt not in ("ulog", "dataflash"):
+        raise ScenarioError(f"export: format {fmt!r} is not one of ulog, dataflash")
+    write, ext = (ulog.from_mcap, ".ulg") if fmt == "ulog" else (dataflash.from_mcap, ".bin")
     paths = [p for p in _replay.logs_in([Path(src)]) if p.suffix == ".mcap"]
     out = Path(out)
     many = len(paths) > 1 or Path(src).is_dir()
     if many:
         out.mkdir(parents=True, exist_ok=True)
-    done = []
-    for p in paths:
-        dest = out / f"{p.stem}.ulg" if many else out
-        done.append((p, dest, ulog.from_mcap(p, dest)))
-    return done
+    return [(p, out / f"{p.stem}{ext}" if many else out, write(p, out / f"{p.stem}{ext}" if many else out))
+            for p in paths]
 
 
 def diagnose(log: str | Path) -> dict[str, Any]:

@@ -170,6 +170,19 @@ def test_replay_reproduces_closed_loop(recorded, flow):
         assert np.abs(rec["vel_xy_mps"]).max() > 0.02                # the test sees motion, not zeros
 
 
+def _reproduces(rp, rec_log, what: str) -> dict:
+    """Replay rp and check it gives the recording's closed-loop estimates within REPRO_ATOL
+    at every recorded step; returns the replayed estimates."""
+    est = replay.run(rp)
+    rec = replay.recorded_estimates(rec_log)
+    idx = np.searchsorted(rp.t_ns, rec["t_ns"])
+    assert np.array_equal(rp.t_ns[idx], rec["t_ns"])
+    for k in ("vel_xy_mps", "pos_xy_m", "h_m", "h_dot_mps", "rpy_rad"):
+        print(f"{k}: max |{what} round trip - closed loop| = {np.abs(est[k][idx] - rec[k]).max():.2e}")
+        np.testing.assert_allclose(est[k][idx], rec[k], rtol=0, atol=REPRO_ATOL, err_msg=k)
+    return est
+
+
 def test_ulog_round_trip_reproduces_the_closed_loop(recorded, tmp_path):
     """A recording exported as a PX4 ULog (`harness export`, pyulog's writer: PX4's
     topics, FRD/NED, pixel_flow in rad), imported back (`harness import`) and
@@ -193,20 +206,37 @@ def test_ulog_round_trip_reproduces_the_closed_loop(recorded, tmp_path):
     assert "reference: PX4's estimate (vehicle_local_position, vehicle_attitude)" in r.stdout, r.stdout
     log = flightlog.read(back, replay.READ_TOPICS)
     rp = replay.prepare(log, [], None, None, "flow")
-    est = replay.run(rp)
-    rec = replay.recorded_estimates(flightlog.read(recorded[0], replay.READ_TOPICS))
-    idx = np.searchsorted(rp.t_ns, rec["t_ns"])
-    assert np.array_equal(rp.t_ns[idx], rec["t_ns"])
-    for k in ("vel_xy_mps", "pos_xy_m", "h_m", "h_dot_mps", "rpy_rad"):
-        err = np.abs(est[k][idx] - rec[k]).max()
-        print(f"{k}: max |ULog round trip - closed loop| = {err:.2e}")
-        np.testing.assert_allclose(est[k][idx], rec[k], rtol=0, atol=REPRO_ATOL, err_msg=k)
+    est = _reproduces(rp, flightlog.read(recorded[0], replay.READ_TOPICS), "ULog")
     s = replay.score(rp, est)
     assert s["reference"] == "truth" and s["n_steps"] > 400
     from harness import api
     res = api.replay(ulg)[0].scores                         # a .ulg directly (imported on the fly)
     assert res["metrics"]["vel_err_mps"]["rmse"] == pytest.approx(s["vel_err_mps"]["rmse"], rel=1e-6)
     assert any("imported from .ulg: /flow from sensor_optical_flow" in n for n in res["notes"]), res["notes"]
+
+
+def test_dataflash_round_trip_reproduces_the_closed_loop(recorded, tmp_path):
+    """The same through ArduPilot DataFlash (`harness export --bin`: IMU, OF as rad/s,
+    RFND, MAG, BARO, XKF1, the camera as HRN_CAM_* parameters; the scenario given to
+    replay with --scenario, as a DataFlash log carries none): within REPRO_ATOL."""
+    from harness import api
+    from harness.experiment import dataflash
+    binp = tmp_path / "r0.bin"
+    r = _harness("export", str(recorded[0]), "--bin", str(binp))
+    assert r.returncode == 0, r.stderr
+    back = tmp_path / "r0.mcap"
+    res = api.import_log(binp, back)
+    assert res["reference"] == "ArduPilot's estimate (EKF3 XKF1, core 0)"
+    rec_log = flightlog.read(recorded[0], replay.READ_TOPICS)
+    sc_file = tmp_path / "scenario.toml"
+    sc_file.write_text(rec_log.metadata["scenario"]["toml"])
+    rp = replay.prepare(flightlog.read(back, replay.READ_TOPICS), [], None, sc_file, "flow")
+    est = _reproduces(rp, rec_log, "DataFlash")
+    # the reference (XKF1) is the closed loop's estimate at the camera rate: replay against it is
+    # zero at its own samples (the median step), the interpolation between them elsewhere
+    s = replay.score(rp, est)
+    assert s["reference"] == res["reference"] and s["vel_err_mps"]["median"] < 1e-6, s["vel_err_mps"]
+    assert dataflash.read(binp)["PARM"]["HRN_CAM_FX"] == pytest.approx(flightlog.camera_metadata(rec_log)["fx"], rel=1e-6)
 
 
 def test_replay_other_variant_differs(recorded):

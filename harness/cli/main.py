@@ -95,10 +95,12 @@ def _parser() -> argparse.ArgumentParser:
     dg = sub.add_parser("diagnose", help="the flow sensor's axes, sign, scale and time offset, from a log's rotation")
     dg.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="flight logs (.mcap, .ulg or .bin)")
     dg.add_argument("--json", action="store_true", help="print one JSON object to stdout")
-    ex = sub.add_parser("export", help="write a flight log (a recording, or a run directory's) as a PX4 ULog")
+    ex = sub.add_parser("export", help="write a flight log (a recording, or a run directory's) as a PX4 ULog or an "
+                                       "ArduPilot DataFlash log")
     ex.add_argument("src", type=Path, metavar="RUN_DIR|LOG.mcap")
-    ex.add_argument("--ulog", type=Path, required=True, metavar="OUT.ulg",
-                    help="the ULog to write (a folder when the source holds several logs)")
+    fmt = ex.add_mutually_exclusive_group(required=True)
+    fmt.add_argument("--ulog", type=Path, metavar="OUT.ulg", help="the ULog to write (a folder when the source holds several logs)")
+    fmt.add_argument("--bin", type=Path, metavar="OUT.bin", help="the DataFlash log to write (a folder for several)")
     ref = sub.add_parser("reference", help="print the scenario reference page (Markdown)")
     ref.add_argument("--out", type=Path, default=None, help="write it to this file instead")
     return ap
@@ -250,7 +252,7 @@ def cmd_diagnose(a) -> int:
 
 def cmd_export(a) -> int:
     from harness import api
-    for src, out, counts in api.export_ulog(a.src, a.ulog):
+    for src, out, counts in api.export_log(a.src, a.ulog or a.bin, "ulog" if a.ulog else "dataflash"):
         print(f"{src} -> {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return 0
 
