@@ -105,13 +105,11 @@ def fit(t_flow_s, theta, dt_s, t_imu_s, gyro_frd) -> dict[str, Any]:
     th_hp = theta - _moving_mean(theta, t_flow_s, HIGHPASS_S)
     taus = np.arange(-TAU_MAX_S, TAU_MAX_S + 1e-9, 0.001)
     res = np.empty(len(taus))
-    Ms = []
     for i, tau in enumerate(taus):
         G = g_of(tau)
         G = G - _moving_mean(G, t_flow_s, HIGHPASS_S)
         X, Y = G[use], th_hp[use]
         M = np.linalg.lstsq(X, Y, rcond=None)[0].T                 # theta = M g
-        Ms.append(M)
         res[i] = float(np.sum((Y - X @ M.T) ** 2))
     k = int(np.argmin(res))
     tau = taus[k]

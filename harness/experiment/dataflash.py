@@ -199,7 +199,7 @@ def _quat_wxyz_of_euler(rpy: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ export: a harness recording -> DataFlash
 
-EXPORT_FMTS = {  # type id: (name, struct format, DataFlash format, columns)
+EXPORT_FMTS = {  # type id: (name, DataFlash format (also the struct format, N as 16s), columns)
     129: ("IMU", "QBffffff", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ"),
     130: ("OF", "QBffff", "TimeUS,Qual,flowX,flowY,bodyX,bodyY"),
     131: ("RFND", "QBfBB", "TimeUS,Instance,Dist,Stat,Orient"),
