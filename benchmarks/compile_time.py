@@ -7,6 +7,9 @@ costs), and a checksum of the rollouts (to check that a change of how the
 program compiles left what it computes alone):
 
     python benchmarks/compile_time.py --batch 32 --duration 4 --camera-hz 100
+
+``--threefry rolled`` puts JAX's own CPU lowering of the threefry hash back (a ``while`` loop per
+draw) in place of the engine's straight-line one (harness/engine/sim.py), for a side-by-side run.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--camera-hz", type=int, default=100)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--threefry", choices=("straight", "rolled"), default="straight")
     a = ap.parse_args(argv)
     import jax
     import jax.numpy as jnp
@@ -36,6 +40,10 @@ def main(argv=None) -> int:
     jax.config.update("jax_numpy_dtype_promotion", "strict")
     import bench
     from harness.engine import sim
+    if a.threefry == "rolled":     # JAX's own CPU rule back in place of the engine's
+        from jax._src.random import threefry2x32 as tf
+        from jax.interpreters import mlir
+        mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_cpu_lowering_rule, platform="cpu")
     sc = bench._load([f"rollouts={a.batch}", f"sim.duration_s={a.duration}", "flight.hold_start_s=1.0",
                       f"camera.rate_hz={a.camera_hz}"]).spec
     eng, p, bank = bench._inputs(sc, a.batch)
@@ -52,7 +60,7 @@ def main(argv=None) -> int:
         jax.block_until_ready(out)
         runs.append(time.perf_counter() - t)
     st = out[0]
-    print(json.dumps({"batch": a.batch,
+    print(json.dumps({"threefry": a.threefry, "batch": a.batch,
                       "duration_s": a.duration, "camera_hz": a.camera_hz, "lower_s": round(t1 - t0, 2),
                       "compile_s": round(t2 - t1, 2), "runs_s": [round(r, 3) for r in runs],
                       "flight_s_per_s": [round(a.batch * a.duration / r, 2) for r in runs],

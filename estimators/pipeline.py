@@ -116,6 +116,20 @@ def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorStat
     )
 
 
+def initial_estimate(s: EstimatorState, p: EstimatorParams) -> Estimate:
+    """The estimate an :func:`init` state holds before its first step: the TRIAD attitude, each
+    height source's initial height at rest, no rate, no velocity, the initial position, not aided.
+    (The closed loop starts from it; tick 0's step replaces it before anything reads it, so the
+    engine compiles no estimator step outside its loop.)"""
+    v = p.variant
+    h = jnp.stack([s.altitude.x[0], s.baro.x[0], s.ekf.x[2]])        # by HEIGHT_SOURCES
+    h_dot = jnp.stack([s.altitude.x[1], s.baro.x[1], s.ekf.x[5]])
+    q = s.attitude.quat_wxyz
+    return Estimate(quat_wxyz=q, rpy_rad=frames.quat_wxyz_to_euler(q), rate_rps=jnp.zeros(3, q.dtype),
+                    h_m=h[v.hold_source], h_dot_mps=h_dot[v.hold_source], scale_h_m=h[v.scale_source],
+                    aided_xy=jnp.array(False), vel_xy_mps=s.horizontal.vel_xy_mps, pos_xy_m=s.horizontal.pos_xy_m)
+
+
 def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     """One IMU period. Returns (state, Estimate)."""
     att, rate = attitude.step(s.attitude, m.gyro_rps, m.accel_mps2, m.mag, m.mag_valid, p.dt_s, p.attitude)

@@ -174,6 +174,22 @@ def test_threefry_is_jax_threefry_bit_for_bit():
         np.testing.assert_array_equal(np.concatenate([np.asarray(y0), np.asarray(y1)]), ref)
 
 
+def test_engine_lowers_jax_threefry_straight_line_with_the_same_bits():
+    """The engine lowers jax.random's hash on the CPU without JAX's rolled loop
+    (sim._threefry_straight_line_on_cpu): no while op is left, and the bits are
+    this module's independent threefry's."""
+    from jax.extend import random as jxr
+    from harness.engine import sim
+    assert sim.THREEFRY_STRAIGHT_LINE
+    kd = jax.random.key_data(jax.random.key(11))
+    c = jnp.arange(2 * 777, dtype=jnp.uint32) * jnp.uint32(40503)
+    f = jax.jit(jxr.threefry_2x32)
+    if jax.default_backend() == "cpu":
+        assert " while(" not in f.lower(kd, c).compile().as_text()
+    y0, y1 = camera.threefry2x32(kd[0], kd[1], c[:777], c[777:])
+    np.testing.assert_array_equal(np.asarray(f(kd, c)), np.concatenate([np.asarray(y0), np.asarray(y1)]))
+
+
 def test_pixel_noise_is_standard_normal_and_independent():
     from scipy import stats
     z = np.stack([np.asarray(camera.pixel_normals(jax.random.key(k), (H, W))) for k in range(20)])  # 451,200 draws

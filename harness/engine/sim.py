@@ -28,6 +28,34 @@ from harness.world import camera, control, metrics, sensors, vehicle, wind
 from harness.world.vehicle import mjx
 
 
+def _threefry_straight_line_on_cpu() -> bool:
+    """Lower jax.random's threefry hash on the CPU as straight-line code, as JAX does on GPUs.
+
+    JAX's CPU lowering rolls the hash's five rounds into a ``while`` loop, so every draw of a
+    tick (about 25: one fold-in per sensor stream, then the draws) is a loop of five iterations
+    of 16 small kernels, each iteration a round trip through XLA's CPU runtime.  The same bits
+    either way (tests/test_camera.py; the rollouts' checksum identical).  Measured side by side on
+    the paper table's indoor program at batch 8 x 2 s, 50 Hz camera, a fresh cache each, six
+    alternations on the 2-core AMD EPYC, 2026-12-21 (the last three `benchmarks/compile_time.py
+    --batch 8 --duration 2 --camera-hz 50 --threefry rolled|straight`): compile 28.3 s against 31.7 s on average,
+    lower in 5 of 6 pairs; the best of three runs 12.9 to 16.8 against 10.9 to 13.9 flight-s/s,
+    faster in 5 of 6.  A modest gain, inside this machine's spread for a single pair.  Returns
+    whether it was applied (a JAX without this private rule keeps its own).
+    """
+    try:
+        from jax._src.random import threefry2x32 as tf
+        from jax.interpreters import mlir
+        rule = mlir.lower_fun(functools.partial(tf._threefry2x32_lowering, use_rolled_loops=False),
+                              multiple_results=True)
+        mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
+        return True
+    except (ImportError, AttributeError, TypeError):
+        return False
+
+
+THREEFRY_STRAIGHT_LINE = _threefry_straight_line_on_cpu()
+
+
 @dataclasses.dataclass(frozen=True)
 class Static:
     """Compile-time configuration (a change recompiles)."""
@@ -221,7 +249,7 @@ class Engine:
         data = self.data0.replace(qpos=qpos, qvel=jnp.zeros(6), act=jnp.zeros(4), ctrl=jnp.zeros(4))
         mag, rng, valid = m0.mag, m0.sonar_range_m, m0.sonar_valid
         est = est_pipeline.init(m0, est_pipeline.initial_height(m0, p.est), p.flight.pos_xy_sp_m * 0.0, p.est)
-        _, estimate = est_pipeline.step(est, m0, p.est)
+        estimate = est_pipeline.initial_estimate(est, p.est)
         wx = wind.init_state(k_w, p.wind)
         z = jnp.zeros((), jnp.float32)
         return SimState(
