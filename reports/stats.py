@@ -354,8 +354,8 @@ def condition_table(per_condition: list[dict[str, Any]], metric: str = "avg_pos_
         if v not in variants:
             variants.append(v)
         key_vals = {k: x for k, x in c["values"].items() if k not in ("estimator.variant",)}
-        if "case" in key_vals and key_vals["case"] == v:
-            key_vals.pop("case")   # a case that only names the variant
+        if key_vals.get("case") == v and len(key_vals) > 1:
+            key_vals.pop("case")   # a case that only names the variant, beside what else the row varies
         key = tuple(sorted((k, repr(x)) for k, x in key_vals.items()))
         row = rows.setdefault(key, {"condition": key_vals, "cells": {}})
         row["cells"][v] = dict(c["metrics"][metric], n=c["n"], n_failed=c["n_failed"], outcomes=c["outcomes"])

@@ -138,6 +138,19 @@ def test_condition_table_groups_variants_by_condition():
     assert stats.swept_keys(conds) == ["wind.mean_speed_mps"]
 
 
+def test_condition_table_names_a_case_that_is_its_variant():
+    """paper_table's cases: `flow_only` names its variant and varies nothing else; its row is
+    "case=flow_only", not an unnamed row (shown as "all"); a case named after its variant beside
+    another swept key drops the case."""
+    conds = [{"case": "flow_only", "estimator.variant": "flow_only"}, {"case": "indoor", "estimator.variant": "paper"}]
+    rows = rows_of([0.2] * 3, cond=0, variant="flow_only") + rows_of([0.05] * 3, cond=1, variant="paper")
+    t = stats.condition_table(stats.condition_stats(rows, conds))
+    assert [r["condition"] for r in t["rows"]] == [{"case": "flow_only"}, {"case": "indoor"}]
+    conds = [{"case": "ekf", "wind.mean_speed_mps": 3.0, "estimator.variant": "ekf"}]
+    t = stats.condition_table(stats.condition_stats(rows_of([0.1] * 3, cond=0, variant="ekf"), conds))
+    assert t["rows"][0]["condition"] == {"wind.mean_speed_mps": 3.0}
+
+
 def test_variance_law_recovers_known_exponents():
     """Synthetic rollouts that obey sigma_u^2 = c (R/F)^2 sigma_dphi^2 exactly
     (lognormal scatter): the pixel fit finds b = 1 and c (pixels from the
