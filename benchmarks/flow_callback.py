@@ -8,7 +8,10 @@ frame pair:
   (``cv2.calcOpticalFlowPyrLK`` at the region centres and its per-region minimum eigenvalue in
   numpy), one rollout after another on one thread;
 * ``opencv_lk_only``: the callback with OpenCV's LK alone (no texture test): what the LK itself
-  costs through a callback, a bound for a complete one.
+  costs through a callback;
+* ``opencv_fast``: a complete one: OpenCV's LK and the same texture test in OpenCV's float32
+  (``cv2.filter2D`` central differences, ``cv2.integral`` window sums, four reads per region),
+  the batch spread over the cores by a thread pool (OpenCV releases the GIL).
 
 It also prints how far the two routes' region vectors are apart on the frame pair flown.
 
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -62,11 +66,39 @@ def main(argv=None) -> int:
                                               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, fp.iters, 1e-3))
         return (nxt - centres).reshape(-1, 2), st.ravel() == 1
 
-    def batched(one):
+    r = fp.region_px
+    h = (r - 1) / 2.0
+    x0 = np.round(centres[:, 0, 0] - h).astype(int)
+    y0 = np.round(centres[:, 0, 1] - h).astype(int)
+
+    def box(S):   # each region's window sum from an integral image S (H + 1, W + 1)
+        return S[y0 + r, x0 + r] - S[y0, x0 + r] - S[y0 + r, x0] + S[y0, x0]
+
+    KX = np.array([[-0.5, 0.0, 0.5]], np.float32)
+
+    def fast(x, y):
+        d, ok = lk_only(x, y)
+        img = np.asarray(x, np.float32)
+        gx = cv2.filter2D(img, -1, KX, borderType=cv2.BORDER_CONSTANT)
+        gy = cv2.filter2D(img, -1, KX.T, borderType=cv2.BORDER_CONSTANT)
+        gx[:, 0] = gx[:, -1] = 0.0
+        gy[0, :] = gy[-1, :] = 0.0
+        sa, sb, sc = (box(cv2.integral(g, sdepth=cv2.CV_64F)) for g in (cv2.multiply(gx, gx), cv2.multiply(gx, gy),
+                                                                       cv2.multiply(gy, gy)))
+        min_eig = 0.5 * (sa + sc - np.sqrt(np.maximum((sa - sc) ** 2 + 4 * sb * sb, 0.0))) / (r * r)
+        finite = np.all(np.isfinite(d), -1)
+        d = np.where(finite[:, None], d, 0.0).astype(np.float32)
+        return d, ok & finite & (min_eig > float(fp.min_eig)) & (np.linalg.norm(d, axis=-1) <= float(fp.max_flow_px))
+
+    from concurrent.futures import ThreadPoolExecutor
+    pool = ThreadPoolExecutor(len(os.sched_getaffinity(0)))
+
+    def batched(one, threads=False):
         def f(x, y):
             x, y = np.asarray(x), np.asarray(y)
             lead = x.shape[:-2]
-            out = [one(u, v) for u, v in zip(x.reshape((-1, H, W)), y.reshape((-1, H, W)))]
+            pairs = list(zip(x.reshape((-1, H, W)), y.reshape((-1, H, W))))
+            out = list(pool.map(lambda uv: one(*uv), pairs)) if threads else [one(u, v) for u, v in pairs]
             return (np.stack([o[0] for o in out]).reshape(lead + (n, 2)).astype(np.float32),
                     np.stack([o[1] for o in out]).reshape(lead + (n,)))
         shapes = (jax.ShapeDtypeStruct((n, 2), jnp.float32), jax.ShapeDtypeStruct((n,), jnp.bool_))
@@ -74,7 +106,7 @@ def main(argv=None) -> int:
 
     routes = {"xla": lambda x, y: est_flow.region_flow(x, y, fp),
               "opencv": batched(lambda x, y: ref.region_flow(x, y, p1)),
-              "opencv_lk_only": batched(lk_only)}
+              "opencv_lk_only": batched(lk_only), "opencv_fast": batched(fast, threads=True)}
     res = {"batch": B, "pairs": N, "image": [H, W], "regions": n}
     for name, f in routes.items():
         vf = jax.vmap(f)
@@ -96,8 +128,11 @@ def main(argv=None) -> int:
         res[name] = {"compile_s": round(t1 - t0, 2), "ms_per_pair": round(min(runs) / (N * B) * 1e3, 3)}
     d1, v1 = jax.jit(jax.vmap(routes["xla"]))(prev, cur)
     d2, v2 = jax.jit(jax.vmap(routes["opencv"]))(prev, cur)
+    d3, v3 = jax.jit(jax.vmap(routes["opencv_fast"]))(prev, cur)
     res["max_abs_region_diff_px"] = float(jnp.max(jnp.abs(d1 - d2)))
     res["valid_agree"] = float(jnp.mean(v1 == v2))
+    res["fast_vectors_equal_opencv"] = bool(jnp.all(d3 == d2))
+    res["fast_valid_agree_opencv"] = float(jnp.mean(v3 == v2))
     print(json.dumps(res))
     return 0
 
