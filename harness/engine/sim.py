@@ -37,10 +37,10 @@ def _threefry_straight_line_on_cpu() -> bool:
     either way (tests/test_camera.py; the rollouts' checksum identical).  Measured side by side on
     the paper table's indoor program at batch 8 x 2 s, 50 Hz camera, a fresh cache each, six
     alternations on the 2-core AMD EPYC, 2026-12-21 (the last three `benchmarks/compile_time.py
-    --batch 8 --duration 2 --camera-hz 50 --threefry rolled|straight`): compile 28.3 s against 31.7 s on average,
-    lower in 5 of 6 pairs; the best of three runs 12.9 to 16.8 against 10.9 to 13.9 flight-s/s,
-    faster in 5 of 6.  A modest gain, inside this machine's spread for a single pair.  Returns
-    whether it was applied (a JAX without this private rule keeps its own).
+    --batch 8 --duration 2 --camera-hz 50 --threefry rolled|straight`): compile 28.3 s against
+    31.7 s on average, lower in 5 of 6 pairs; the best of three runs 12.9 to 16.8 against 10.9 to
+    13.9 flight-s/s, faster in 5 of 6.  A modest gain, inside this machine's spread for a single
+    pair.  Returns whether it was applied (a JAX without this private rule keeps its own).
     """
     try:
         from jax._src.random import threefry2x32 as tf
