@@ -41,9 +41,7 @@ def main(argv=None) -> int:
     import bench
     from harness.engine import sim
     if a.threefry == "rolled":     # JAX's own CPU rule back in place of the engine's
-        from jax._src.random import threefry2x32 as tf
-        from jax.interpreters import mlir
-        mlir.register_lowering(tf.threefry2x32_p, tf._threefry2x32_cpu_lowering_rule, platform="cpu")
+        assert sim.threefry_straight_line_on_cpu(straight=False)
     sc = bench._load([f"rollouts={a.batch}", f"sim.duration_s={a.duration}", "flight.hold_start_s=1.0",
                       f"camera.rate_hz={a.camera_hz}"]).spec
     eng, p, bank = bench._inputs(sc, a.batch)

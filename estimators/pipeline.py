@@ -116,14 +116,18 @@ def init(m0: Measurements, h0_m, pos_xy0_m, p: EstimatorParams) -> EstimatorStat
     )
 
 
+def _heights(alt: altitude.AltitudeState, baro: altitude.AltitudeState, kf: ekf.EkfState):
+    """Each height source's (height (3,) m, its rate (3,) m/s), indexed by HEIGHT_SOURCES."""
+    return jnp.stack([alt.x[0], baro.x[0], kf.x[2]]), jnp.stack([alt.x[1], baro.x[1], kf.x[5]])
+
+
 def initial_estimate(s: EstimatorState, p: EstimatorParams) -> Estimate:
     """The estimate an :func:`init` state holds before its first step: the TRIAD attitude, each
     height source's initial height at rest, no rate, no velocity, the initial position, not aided.
     (The closed loop starts from it; tick 0's step replaces it before anything reads it, so the
     engine compiles no estimator step outside its loop.)"""
     v = p.variant
-    h = jnp.stack([s.altitude.x[0], s.baro.x[0], s.ekf.x[2]])        # by HEIGHT_SOURCES
-    h_dot = jnp.stack([s.altitude.x[1], s.baro.x[1], s.ekf.x[5]])
+    h, h_dot = _heights(s.altitude, s.baro, s.ekf)
     q = s.attitude.quat_wxyz
     return Estimate(quat_wxyz=q, rpy_rad=frames.quat_wxyz_to_euler(q), rate_rps=jnp.zeros(3, q.dtype),
                     h_m=h[v.hold_source], h_dot_mps=h_dot[v.hold_source], scale_h_m=h[v.scale_source],
@@ -147,8 +151,7 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     kf = ekf.update_flow(kf, m.flow_px, m.flow_quality, m.flow_valid, att.quat_wxyz, rate, p.flow, p.ekf)
     use_ekf = v.horizontal == HORIZONTAL.index("ekf")
     kf = tree_where(use_ekf, kf, s.ekf)
-    h = jnp.stack([alt.x[0], baro.x[0], kf.x[2]])        # by HEIGHT_SOURCES
-    h_dot = jnp.stack([alt.x[1], baro.x[1], kf.x[5]])
+    h, h_dot = _heights(alt, baro, kf)
     hold_h, hold_hdot = h[v.hold_source], h_dot[v.hold_source]
     scale_h = h[v.scale_source]
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)

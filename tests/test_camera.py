@@ -176,7 +176,7 @@ def test_threefry_is_jax_threefry_bit_for_bit():
 
 def test_engine_lowers_jax_threefry_straight_line_with_the_same_bits():
     """The engine lowers jax.random's hash on the CPU without JAX's rolled loop
-    (sim._threefry_straight_line_on_cpu): no while op is left, and the bits are
+    (sim.threefry_straight_line_on_cpu): no while op is left, and the bits are
     this module's independent threefry's."""
     from jax.extend import random as jxr
     from harness.engine import sim

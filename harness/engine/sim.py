@@ -28,7 +28,7 @@ from harness.world import camera, control, metrics, sensors, vehicle, wind
 from harness.world.vehicle import mjx
 
 
-def _threefry_straight_line_on_cpu() -> bool:
+def threefry_straight_line_on_cpu(straight: bool = True) -> bool:
     """Lower jax.random's threefry hash on the CPU as straight-line code, as JAX does on GPUs.
 
     JAX's CPU lowering rolls the hash's five rounds into a ``while`` loop, so every draw of a
@@ -40,20 +40,21 @@ def _threefry_straight_line_on_cpu() -> bool:
     --batch 8 --duration 2 --camera-hz 50 --threefry rolled|straight`): compile 28.3 s against
     31.7 s on average, lower in 5 of 6 pairs; the best of three runs 12.9 to 16.8 against 10.9 to
     13.9 flight-s/s, faster in 5 of 6.  A modest gain, inside this machine's spread for a single
-    pair.  Returns whether it was applied (a JAX without this private rule keeps its own).
+    pair.  ``straight=False`` puts JAX's own rolled rule back (benchmarks/compile_time.py's
+    side-by-side).  Returns whether it was applied (a JAX without these private rules keeps its own).
     """
     try:
         from jax._src.random import threefry2x32 as tf
         from jax.interpreters import mlir
-        rule = mlir.lower_fun(functools.partial(tf._threefry2x32_lowering, use_rolled_loops=False),
-                              multiple_results=True)
+        rule = (mlir.lower_fun(functools.partial(tf._threefry2x32_lowering, use_rolled_loops=False),
+                               multiple_results=True) if straight else tf._threefry2x32_cpu_lowering_rule)
         mlir.register_lowering(tf.threefry2x32_p, rule, platform="cpu")
         return True
     except (ImportError, AttributeError, TypeError):
         return False
 
 
-THREEFRY_STRAIGHT_LINE = _threefry_straight_line_on_cpu()
+THREEFRY_STRAIGHT_LINE = threefry_straight_line_on_cpu()
 
 
 @dataclasses.dataclass(frozen=True)
