@@ -307,19 +307,16 @@ def test_variant_factors_are_the_ratio_of_the_paired_means(variants):
 
 
 def test_run_reports_the_factor_between_variants(tmp_path, flights, root):
-    """`harness run --json` (the console script, another process) on the
-    flights scenario prints paper_corrected's factor to paper on gravel,
-    equal to the one recomputed from this process's rows of the same
-    flights (so the subprocess also flew them bit for bit)."""
+    """`harness run --json` (the command line's entry point, tests/scenario_cli.cli) on
+    the flights scenario prints paper_corrected's factor to paper on gravel, equal to
+    the one recomputed from the fixture's rows of the same flights (so the command
+    flew them again bit for bit)."""
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
+    from tests.scenario_cli import cli
     per, rows, _ = flights
     p = tmp_path / "t.toml"
     p.write_text(BODY)
-    exe = Path(sys.executable).with_name("harness")
-    r = subprocess.run([str(exe), "run", str(p), "--json"], capture_output=True, text=True, cwd=root, timeout=900)
+    r = cli("run", str(p), "--json", cwd=root)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
     fs = [f for f in out["variant_factors"] if f["variant"] == "paper_corrected"]

@@ -7,8 +7,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from harness.experiment import flightlog
+from tests.scenario_cli import cli
 from harness.apps import replay
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,9 +31,9 @@ ROOT = Path(__file__).resolve().parent.parent
 REPRO_ATOL = 1e-4
 
 
-def _harness(*args, timeout=900):
-    return subprocess.run([sys.executable, "-m", "harness", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=timeout)
+def _harness(*args):
+    """`harness ARGS` from the repository root, in this process (tests/scenario_cli.cli)."""
+    return cli(*args, cwd=ROOT)
 
 
 # 3.012 s at 500 Hz with traces at 20 Hz: 1506 ticks, 301 camera frames, 60 trace samples of 5 frames and

@@ -10,13 +10,13 @@ estimate must recover that velocity within 0.05 m/s once converged.
 """
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
+
+from tests.scenario_cli import cli
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -149,9 +149,8 @@ def _read_csv(path: Path):
 @pytest.mark.parametrize("variant", ["paper", "ekf"])
 def test_replay_recovers_constant_velocity(handmade_log, tmp_path, variant):
     out_csv = tmp_path / f"{variant}.csv"
-    r = subprocess.run([sys.executable, "-m", "harness", "replay", str(handmade_log), "--estimator", variant,
-                        "--set", "sonar.mount_offset_m=0", "--csv", str(out_csv), "--json"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    r = cli("replay", str(handmade_log), "--estimator", variant, "--set", "sonar.mount_offset_m=0",
+            "--csv", str(out_csv), "--json", cwd=ROOT)
     assert r.returncode == 0, f"exit {r.returncode}\nstdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
 
     # ---- the JSON summary
@@ -191,9 +190,8 @@ def test_a_log_whose_flow_is_invalid_throughout_replays(tmp_path):
     path = tmp_path / "no_flow.mcap"
     write_log(path, flow_invalid=True)
     out_csv = tmp_path / "no_flow.csv"
-    r = subprocess.run([sys.executable, "-m", "harness", "replay", str(path), "--estimator", "paper",
-                        "--set", "sonar.mount_offset_m=0", "--csv", str(out_csv), "--json"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    r = cli("replay", str(path), "--estimator", "paper", "--set", "sonar.mount_offset_m=0",
+            "--csv", str(out_csv), "--json", cwd=ROOT)
     assert r.returncode == 0, f"exit {r.returncode}\nstdout:\n{r.stdout[-3000:]}\nstderr:\n{r.stderr[-3000:]}"
     entry = json.loads(r.stdout)["logs"][0]
     n_flow = int(round(DURATION_S * FLOW_HZ))

@@ -10,11 +10,13 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from harness import scenario
 from harness.experiment import rundir, sweep
+from tests.scenario_cli import cli
 
 GAINS = str(scenario.SCENARIO_DIR / "gains" / "default.toml")
 # Oracle hover (no camera): four batches of two 10 s rollouts, about a second each on a CPU.  Batches
@@ -92,7 +94,7 @@ def test_kill_9_mid_sweep_then_resume_gives_identical_rows(scen, reference, tmp_
     assert proc.returncode == -signal.SIGKILL, "the sweep ended before it could be killed"
     finished = [i for i in range(4) if rundir.batch_path(out, i).exists()]
     assert 0 in finished and len(finished) < 4
-    r = harness_cli("sweep", str(scen), "--out", str(out), "--batch-rollouts", str(BATCH))
+    r = cli("sweep", str(scen), "--out", str(out), "--batch-rollouts", str(BATCH), cwd=Path.cwd())   # the resume, in this process
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"batches: {4 - len(finished)} flown, {len(finished)} reused" in r.stdout
     assert f"results: {out / 'results'}" in r.stdout
@@ -117,7 +119,7 @@ def test_a_run_dir_of_another_sweep_is_refused(scen, reference, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(reference[0], out)
     before = sorted((p.name, p.stat().st_mtime_ns) for p in out.rglob("*"))
-    r = harness_cli("sweep", str(scen), "--out", str(out), "--set", "seed=6")
+    r = cli("sweep", str(scen), "--out", str(out), "--set", "seed=6", cwd=Path.cwd())
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert "holds another sweep" in r.stderr and "--out" in r.stderr
     assert sorted((p.name, p.stat().st_mtime_ns) for p in out.rglob("*")) == before
@@ -127,7 +129,7 @@ def test_a_run_dir_of_another_sweep_is_refused(scen, reference, tmp_path):
                                      ("design.grid={\"sim.duration_s\"=[1.0,-2.0]}", "sim.duration_s")])
 def test_scenario_errors_write_nothing(scen, tmp_path, bad, msg):
     out = tmp_path / "run"
-    r = harness_cli("sweep", str(scen), "--out", str(out), "--set", bad)
+    r = cli("sweep", str(scen), "--out", str(out), "--set", bad, cwd=Path.cwd())
     assert r.returncode == 2 and r.stderr.startswith("harness: error: ") and msg in r.stderr, r.stderr
     assert r.stderr.count("\n") == 1 and not out.exists()
 
@@ -135,7 +137,7 @@ def test_scenario_errors_write_nothing(scen, tmp_path, bad, msg):
 def test_an_unwritable_output_folder_is_one_line(scen, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    r = harness_cli("sweep", str(scen), "--out", str(blocker / "run"))
+    r = cli("sweep", str(scen), "--out", str(blocker / "run"), cwd=Path.cwd())
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot write" in r.stderr, r.stderr
 
 

@@ -17,7 +17,7 @@ from harness.world import control
 from harness.experiment import runner
 from harness.apps import tune
 from reports import stats
-from tests.scenario_cli import harness, write
+from tests.scenario_cli import cli, write
 from tests.shapes import TUNE_ID_SETS
 
 # A hover on the oracle velocity (no camera: seconds on a CPU) that tune can identify.
@@ -89,7 +89,7 @@ def tuned(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune")
     p = write(d, ORACLE)
     out = d / "gains" / "tuned.toml"
-    r = harness("tune", str(p), "--out", str(out), "--work", str(d / "work"), cwd=d, timeout=600)
+    r = cli("tune", str(p), "--out", str(out), "--work", str(d / "work"), cwd=d)
     return d, p, out, r
 
 
@@ -252,7 +252,7 @@ def test_tune_refuses_with_one_line_and_writes_no_gains(tmp_path, sets, needle):
     args = ["tune", str(p), "--out", str(out), "--work", str(tmp_path / "w")]
     for s in sets:
         args += ["--set", s]
-    r = harness(*args, cwd=tmp_path, timeout=600)
+    r = cli(*args, cwd=tmp_path)
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     err = [ln for ln in r.stderr.splitlines() if ln.startswith("harness: error:")]
     assert len(err) == 1 and needle in err[0], r.stderr[-2000:]
@@ -262,7 +262,7 @@ def test_tune_refuses_with_one_line_and_writes_no_gains(tmp_path, sets, needle):
 
 def test_bad_loops_flag_is_one_line(tmp_path):
     p = write(tmp_path, ORACLE)
-    r = harness("tune", str(p), "--loops", "altitude,yaw", cwd=tmp_path)
+    r = cli("tune", str(p), "--loops", "altitude,yaw", cwd=tmp_path)
     assert r.returncode == 2 and "--loops: 'yaw' is not a loop" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -274,7 +274,7 @@ def test_tune_never_writes_gains_worse_than_its_start(tmp_path):
     p = write(tmp_path, ORACLE.replace("rollouts = 2\nconfirm", "rollouts = 6\nconfirm")
               .replace("refine_rounds = 1", "refine_rounds = 0") + "ms_grid = [1.3]\n")
     out = tmp_path / "g.toml"
-    r = harness("tune", str(p), "--out", str(out), "--work", str(tmp_path / "w"), cwd=tmp_path, timeout=600)
+    r = cli("tune", str(p), "--out", str(out), "--work", str(tmp_path / "w"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     info = json.loads((tmp_path / "w" / "tune.json").read_text())
     j = info["judge"]

@@ -1,5 +1,7 @@
-"""The per-rollout reference engine (``--engine reference``): one rollout at
-a time on the CPU, as a Python loop around MuJoCo's C engine and OpenCV.
+"""The per-rollout reference engine (``--engine reference``): on the CPU, a
+Python loop around MuJoCo's C engine and OpenCV, each rollout with its own
+MjData, frames and flow (a batch's rollouts in lockstep, so the jitted loop
+code below is one call per tick for all of them):
 
 * physics: the same MJCF stepped by ``mujoco.mj_step`` (float64), with this
   rollout's mass, inertia, motor lag and thrust limit set on its MjModel;
@@ -138,58 +140,78 @@ class ReferenceEngine:
         return s.replace(data=Body(qpos=d.qpos, qvel=d.qvel, act=d.act, ctrl=d.ctrl, xfrc_applied=d.xfrc_applied))
 
     def _compile(self, p: sim.Params) -> None:
-        """Build the two jitted calls for this Params structure:
-        start(P) -> (C, cmd, xfrc): init and tick 0's sensors/estimation/control;
-        tick(C, P, qpos, qvel, act, cmd, xfrc, k, d, valid, frame) -> (C, cmd, xfrc, failed):
-        tick k's failure check and metrics on the C engine's body, frame
-        k // every_cam's flow when `frame`, then tick k+1's
-        sensors/estimation/control.  C packs (state, mid-tick state), P the Params."""
+        """Build the two jitted calls for this Params structure, each over a batch of
+        rollouts flown in lockstep (a leading axis on every argument but k, frame and first):
+        start(P) -> C: the initial state;
+        tick(C, P, qpos, qvel, act, cmd, xfrc, k, d, valid, frame, first) -> (C, cmd, xfrc, failed):
+        unless `first`, tick k's failure check and metrics on the C engine's body and frame
+        k // every_cam's flow when `frame`; then tick k+1's sensors/estimation/control (tick 0's
+        when `first`, with k = -1).  C packs (state, mid-tick state), P the Params.  The
+        initial state's layout comes from its shapes alone (jax.eval_shape: no compile), and
+        tick 0's sensors, estimation and control are the tick's own program, so a batch
+        compiles the initial state and the tick, nothing else."""
         eng, st = self.eng, self.static
         pp = Packer(p)
-        # The packed state's layout, from one concrete (state, mid-tick state).
-        s0, mid0 = jax.jit(lambda p: (lambda s: (s, eng.before_physics(s, jnp.int32(0), p)[0]))(self._init_fn(p)))(p)
-        ps = Packer((s0, mid0))
+        s0 = jax.eval_shape(self._init_fn, p)
+        ps = Packer((s0, s0))      # the mid-tick state is a SimState of the same structure
 
         def start(P):
-            p = pp.unpack(P)
-            s = self._init_fn(p)
-            mid, cmd, xfrc = eng.before_physics(s, jnp.int32(0), p)
-            return ps.pack((s, mid)), cmd, xfrc
+            s = self._init_fn(pp.unpack(P))
+            return ps.pack((s, s))
 
-        def tick(C, P, qpos, qvel, act, cmd, xfrc, k, d, valid, frame):
+        def tick(C, P, qpos, qvel, act, cmd, xfrc, k, d, valid, frame, first):
             p = pp.unpack(P)
             s, mid = ps.unpack(C)
-            body = Body(qpos=qpos, qvel=qvel, act=act, ctrl=cmd, xfrc_applied=xfrc)
-            s = eng.after_physics(s, mid, body, k, p)
-            kf = (k + 1) // st.every_cam - 1
-            s = jax.lax.cond(frame, lambda s: eng.take_flow(s, *est_flow.sensor_output(d, valid, p.flow)[:2], kf, p),
-                             lambda s: s, s)
+
+            def advance(s):
+                body = Body(qpos=qpos, qvel=qvel, act=act, ctrl=cmd, xfrc_applied=xfrc)
+                s = eng.after_physics(s, mid, body, k, p)
+                kf = (k + 1) // st.every_cam - 1
+                return jax.lax.cond(frame, lambda s: eng.take_flow(s, *est_flow.sensor_output(d, valid, p.flow)[:2], kf, p),
+                                    lambda s: s, s)
+
+            s = jax.lax.cond(first, lambda s: s, advance, s)
             mid, cmd, xfrc = eng.before_physics(s, k + 1, p)
             return ps.pack((s, mid)), cmd, xfrc, s.status.failed
 
         self._packers = (pp, ps)
-        self._start = jax.jit(start)
-        self._tick = jax.jit(tick)
+        self._start = jax.jit(jax.vmap(start))
+        self._tick = jax.jit(jax.vmap(tick, in_axes=(0, 0, 0, 0, 0, 0, 0, None, 0, 0, None, None)))
         if st.camera:
             self.n_regions = len(est_flow.region_centres(*st.cam_shape, p.flow.region_px))
 
-    def warm(self, p: sim.Params) -> float:
-        """Compile for this Params structure (one call of each piece; nothing
-        to do when the last warm was for the same structure); returns the
-        seconds it took."""
+    def warm(self, p: sim.Params, batch: int = 1) -> float:
+        """Compile for this Params structure (p: one rollout's) and a batch of `batch`
+        rollouts (one call of each piece; nothing to do when the last warm was for the same
+        structure and batch); returns the seconds it took."""
         t0 = time.perf_counter()
-        key = (jax.tree_util.tree_structure(p), tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)))
+        key = (jax.tree_util.tree_structure(p), tuple(np.shape(x) for x in jax.tree_util.tree_leaves(p)), batch)
         if key == self._compiled_for:
             return 0.0
         self._compile(p)
         self._compiled_for = key
-        P = self._packers[0].pack(p)
-        C, cmd, xfrc = self._start(P)
+        P = self._stack([self._packers[0].pack(p)] * batch)
+        C = self._start(P)
+        C, cmd, xfrc, _ = self._first(C, P)
         n = max(self.n_regions, 1)
-        out = self._tick(C, P, np.zeros(7, np.float32), np.zeros(6, np.float32), np.zeros(4, np.float32), cmd, xfrc,
-                         np.int32(0), np.zeros((n, 2), np.float32), np.zeros(n, bool), np.bool_(False))
+        z = lambda *shape: np.zeros((batch, *shape), np.float32)
+        out = self._tick(C, P, z(7), z(6), z(4), cmd, xfrc, np.int32(0), z(n, 2), np.zeros((batch, n), bool),
+                         np.bool_(False), np.bool_(False))
         jax.block_until_ready(out)
         return time.perf_counter() - t0
+
+    @staticmethod
+    def _stack(packed: list[tuple]) -> tuple:
+        """Per-rollout packed arrays stacked into one (B, n) array per dtype group."""
+        return tuple(np.stack([np.asarray(a[g]) for a in packed]) for g in range(len(packed[0])))
+
+    def _first(self, C, P):
+        """Tick 0's sensors, estimation and control from the initial state: (C, cmd, xfrc, failed)."""
+        B = P[0].shape[0]
+        n = max(self.n_regions, 1)
+        z = lambda *shape: np.zeros((B, *shape), np.float32)
+        return self._tick(C, P, z(7), z(6), z(4), z(4), z(*self.eng.data0.xfrc_applied.shape), np.int32(-1),
+                          z(n, 2), np.zeros((B, n), bool), np.bool_(False), np.bool_(True))
 
     # ------------------------------------------------------------ pieces
     def model(self, p: sim.Params):
@@ -254,57 +276,86 @@ class ReferenceEngine:
             & (np.linalg.norm(d, axis=-1) <= float(fp.max_flow_px))
         return d, valid
 
-    # ------------------------------------------------------------ one rollout
+    # ------------------------------------------------------------ rollouts
     def fly(self, p: sim.Params, levels: list[np.ndarray] | None, camera_seed: int) -> Rollout:
-        """Fly one rollout (p: unbatched Params, after :meth:`warm` on one of
-        the same structure; levels: the floor's mip levels, float32 (n, n)
-        each, or None without a camera)."""
+        """Fly one rollout (p: unbatched Params, after :meth:`warm` on one of the same
+        structure; levels: the floor's mip levels, float32 (n, n) each, or None without a
+        camera)."""
+        return self.fly_batch([p], [levels], [camera_seed])[0]
+
+    def fly_batch(self, ps: list[sim.Params], levels: list[list[np.ndarray] | None],
+                  camera_seeds: list[int]) -> list[Rollout]:
+        """Fly rollouts in lockstep (ps: unbatched Params of one structure, after
+        :meth:`warm` on it with batch=len(ps)): each has its own MjData stepped by
+        ``mujoco.mj_step``, its own frames and OpenCV flow, and its own numpy camera noise
+        (seeded by camera_seeds); the jitted loop code runs once per tick for all of them.  A
+        rollout that fails is left where it failed (neither stepped nor updated again), as the
+        MJX engine freezes it.  Each Rollout's wall_s and stage_s are the batch's, divided
+        equally among its rollouts."""
         import mujoco
         st = self.static
+        B = len(ps)
         t_start = time.perf_counter()
         stage = {"physics": 0.0, "render": 0.0, "flow": 0.0, "loop": 0.0}
-        m = self.model(p)
-        d = mujoco.MjData(m)
-        P = self._packers[0].pack(p)
-        C, cmd, xfrc = self._start(P)
-        s0, _ = self._packers[1].unpack(C)
-        d.qpos[:] = np.asarray(s0.data.qpos, np.float64)
-        rng = np.random.default_rng(camera_seed)
+        models = [self.model(p) for p in ps]
+        datas = [mujoco.MjData(m) for m in models]
+        P = self._stack([self._packers[0].pack(p) for p in ps])
+        C = self._start(P)
+        C0 = [np.asarray(c) for c in C]
+        for i, d in enumerate(datas):
+            d.qpos[:] = np.asarray(self._packers[1].unpack(tuple(c[i] for c in C0))[0].data.qpos, np.float64)
+        C, cmd, xfrc, _ = self._first(C, P)
+        rngs = [np.random.default_rng(sd) for sd in camera_seeds]
         n = max(self.n_regions, 1)
-        no_d, no_valid = np.zeros((n, 2), np.float32), np.zeros(n, bool)
-        prev = self.render(np.asarray(d.qpos), 0.0, rng, p, levels) if st.camera else None
+        no_d, no_valid = np.zeros((B, n, 2), np.float32), np.zeros((B, n), bool)
+        prev = [self.render(np.asarray(d.qpos), 0.0, rng, p, lv) for d, rng, p, lv in zip(datas, rngs, ps, levels)] \
+            if st.camera else None
+        done = np.zeros(B, bool)
         n_frames = st.n_steps // st.every_cam
         for k in range(st.n_steps):
             t0 = time.perf_counter()
             cmd, xfrc = np.asarray(cmd), np.asarray(xfrc)
-            d.ctrl[:] = cmd
-            d.xfrc_applied[:] = xfrc
-            mujoco.mj_step(m, d)
+            for i, (m, d) in enumerate(zip(models, datas)):
+                if not done[i]:
+                    d.ctrl[:] = cmd[i]
+                    d.xfrc_applied[:] = xfrc[i]
+                    mujoco.mj_step(m, d)
             t1 = time.perf_counter()
             stage["physics"] += t1 - t0
             frame = st.camera and (k + 1) % st.every_cam == 0 and (k + 1) // st.every_cam <= n_frames
             dvec, valid = no_d, no_valid
             if frame:
                 kf = (k + 1) // st.every_cam - 1
-                cur = self.render(np.asarray(d.qpos), (kf + 1) * st.every_cam * st.dt_s, rng, p, levels)
-                t2 = time.perf_counter()
-                dvec, valid = self.region_flow(prev, cur, p)
-                prev = cur
-                t3 = time.perf_counter()
-                stage["render"] += t2 - t1
-                stage["flow"] += t3 - t2
-                t1 = t3
-            C, cmd, xfrc, failed = self._tick(C, P, d.qpos.astype(np.float32), d.qvel.astype(np.float32),
-                                              d.act.astype(np.float32), cmd, xfrc, np.int32(k), dvec, valid,
-                                              np.bool_(frame))
-            failed = bool(failed)
+                dvec, valid = no_d.copy(), no_valid.copy()
+                for i in range(B):
+                    if done[i]:
+                        continue
+                    ta = time.perf_counter()
+                    cur = self.render(np.asarray(datas[i].qpos), (kf + 1) * st.every_cam * st.dt_s, rngs[i], ps[i], levels[i])
+                    tb = time.perf_counter()
+                    dvec[i], valid[i] = self.region_flow(prev[i], cur, ps[i])
+                    prev[i] = cur
+                    stage["render"] += tb - ta
+                    stage["flow"] += time.perf_counter() - tb
+                t1 = time.perf_counter()
+            qpos = np.stack([d.qpos for d in datas]).astype(np.float32)
+            qvel = np.stack([d.qvel for d in datas]).astype(np.float32)
+            act = np.stack([d.act for d in datas]).astype(np.float32)
+            C_new, cmd, xfrc, failed = self._tick(C, P, qpos, qvel, act, cmd, xfrc, np.int32(k), dvec, valid,
+                                                  np.bool_(frame), np.bool_(False))
+            # a rollout done before this tick keeps its state: frozen where it failed
+            C = tuple(np.where(done[:, None], np.asarray(c), np.asarray(cn)) for c, cn in zip(C, C_new)) \
+                if done.any() else C_new
+            done |= np.asarray(failed)
             t4 = time.perf_counter()
             stage["loop"] += t4 - t1
-            if failed:
-                break      # frozen where it failed, as in the MJX engine
-        s, _ = self._packers[1].unpack(C)
-        s = jax.block_until_ready(s)
-        return Rollout(state=s, wall_s=time.perf_counter() - t_start, stage_s=stage)
+            if done.all():
+                break
+        C = [np.asarray(c) for c in C]
+        wall = time.perf_counter() - t_start
+        share = {k: v / B for k, v in stage.items()}
+        return [Rollout(state=jax.block_until_ready(self._packers[1].unpack(tuple(c[i] for c in C))[0]),
+                        wall_s=wall / B, stage_s=dict(share)) for i in range(B)]
 
 
 def _min_eig(img: np.ndarray, centres: np.ndarray, region: int) -> np.ndarray:

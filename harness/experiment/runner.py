@@ -334,7 +334,7 @@ def _rows(pl: Plan, where: list[tuple[int, int]], cols: dict[str, np.ndarray], c
 
 
 def _run_batch_reference(pl: Plan, b: Batch) -> BatchResult:
-    """The batch's rollouts one at a time on the reference engine (no traces)."""
+    """The batch's rollouts on the reference engine, in lockstep (no traces)."""
     from harness.engine import reference
     for s in b.slices:
         reference.check_supported(pl.conditions[s.cond][1])
@@ -346,13 +346,11 @@ def _run_batch_reference(pl: Plan, b: Batch) -> BatchResult:
     bank = np.asarray(bank)
     where = [(s.cond, r) for s in b.slices for r in range(s.r0, s.r1)]
     one = lambda i: jax.tree_util.tree_map(lambda x: x[i], p)
-    compile_s = ref.warm(one(0))
+    compile_s = ref.warm(one(0), batch=len(where))
     t1 = time.perf_counter()
-    finals = []
-    for i in range(len(where)):
-        pi = one(i)
-        levels = reference.mip_levels(bank, int(pi.camera.tex_id)) if static.camera else None
-        finals.append(ref.fly(pi, levels, reference.camera_seed(pi)).state)
+    ps = [one(i) for i in range(len(where))]
+    levels = [reference.mip_levels(bank, int(pi.camera.tex_id)) if static.camera else None for pi in ps]
+    finals = [r.state for r in ref.fly_batch(ps, levels, [reference.camera_seed(pi) for pi in ps])]
     state = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *finals)
     t2 = time.perf_counter()
     return BatchResult(rows=_rows(pl, where, _columns(state, p, static), static.camera), traces={}, compile_s=compile_s, run_s=t2 - t1)
