@@ -44,11 +44,16 @@ set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.
 FAILSAFE_MODES = ("none", "level", "land")
 
 
+# Both fixtures fly batches of this size (the flights' 12 rollouts; the variants' 33 in three,
+# the last padded): one compiled program for the file instead of one per fixture.
+BATCH = 12
+
+
 def fly(path, body):
     """Run a scenario text; (summary per case, rows per case, the RunResult)."""
     path.write_text(body)
     scn = scenario.load(path)
-    res = runner.run(scn)
+    res = runner.run(scn, batch_rollouts=BATCH)
     per = {c["values"]["case"]: c for c in summary.by_condition(res.rows, res.conditions)}
     rows = {name: [r for r in res.rows if res.conditions[r["condition"]]["case"] == name] for name in per}
     return per, rows, res
@@ -141,7 +146,13 @@ name = "ekf_outage"
 set = { "estimator.variant" = "ekf", "sonar.outage_start_s" = 6.0, "sonar.outage_duration_s" = 3.0 }
 ''' + "".join(f'[[design.cases]]\nname = "{v}"\nset = {{ "estimator.variant" = "{v}" }}\n'
                 for v in ("paper_gyro", "paper_no_flow_kf", "flow_only_sonar_scale", "flow_only_sonar_hold",
-                          "flow_only_no_divergence"))
+                          "flow_only_no_divergence")) + '''
+[[design.cases]]
+name = "paper_white"
+set = { "floor.texture" = "white" }
+'''
+# paper_white (the flights' white floor, so this run's texture bank is theirs) makes 12 cases x 3
+# rollouts: three batches of BATCH at the flights' shape, so the file compiles one program.
 
 
 @pytest.fixture(scope="module")
@@ -152,13 +163,14 @@ def variants(tmp_path_factory):
 def test_variants_fly_in_one_run_without_nan(variants):
     per, rows, _ = variants
     for name, rs in rows.items():
-        assert {r["estimator"] for r in rs} == {name.replace("_blind", "").replace("_outage", "")}
+        assert {r["estimator"] for r in rs} == {name.replace("_blind", "").replace("_outage", "").replace("_white", "")}
         for r in rs:
             assert r["failed"] or all(math.isfinite(r[k]) for k in ("avg_pos_err_m", "alt_std_m", "vel_est_rmse_mps"))
             assert 0.0 <= r["flow_quality_mean"] <= 1.0 and 0.0 <= r["camera_on_frac"] <= 1.0
     for name in ("paper", "ekf", "flow_only", "ekf_outage", "paper_gyro", "paper_no_flow_kf",
                  "flow_only_sonar_scale", "flow_only_sonar_hold", "flow_only_no_divergence"):
         assert per[name]["n_failed"] == 0, (name, per[name]["failure_causes"])
+    assert all(r["flow_quality_mean"] < 0.05 for r in rows["paper_white"])      # nothing to track
 
 
 def _paired(rows, a, b, key):
