@@ -176,11 +176,13 @@ def test_comparison_pairs_default_and_tuned_on_the_same_rollouts(tuned, tmp_path
     from harness.experiment import rundir, sweep
     from reports import html
     src = d / "work" / "compare.toml"
-    scn = scenario.load(src, ["rollouts=3", "sim.duration_s=5.0", "flight.hold_start_s=3.0"])
+    # at the judge's shape (batches of 2 rollouts of 6 s, no traces: tune.judge_batch), whose
+    # program the tune run compiled
+    scn = scenario.load(src, ["rollouts=3", "sim.duration_s=6.0", "flight.hold_start_s=3.0", "output.trace_rollouts=[]"])
     conds = scn.conditions
     assert [c[0]["gains.label"] for c in conds] == ["default", "tuned"]
     assert len(set(params.noise_groups([c[0] for c in conds]))) == 1
-    res = sweep.sweep(scn, tmp_path / "run", display=False)
+    res = sweep.sweep(scn, tmp_path / "run", tune.judge_batch(2), display=False)
     fs = stats.gains_factors(res.run.rows, res.run.conditions)
     assert len(fs) == 1 and fs[0]["paired"] and fs[0]["variant"] == "tuned"
     x = np.array([rw["avg_pos_err_m"] for rw in res.run.rows if rw["condition"] == 1])
