@@ -20,6 +20,20 @@ jax.config.update("jax_compilation_cache_dir", os.environ.get("JAX_COMPILATION_C
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+# The files that take longest on the 2-core CI machine with a cold cache (each a few minutes of
+# worker time: their closed-loop compiles and flights; docs/testing.md#time), collected first:
+# `--dist loadfile` hands each xdist worker the next file in collection order as it frees, so the
+# long ones start at once and the many short files fill in around them, and neither worker sits
+# idle at the end waiting on the other's last long file.  The rest keep pytest's order.
+LONGEST_FIRST = ("test_closed_loop.py", "test_report.py", "test_sweep.py", "test_flightlog.py",
+                 "test_closed_loop_flow.py", "test_tune.py", "test_reference.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))     # stable: each file's own order kept
+
+
 @pytest.fixture(scope="session")
 def root() -> Path:
     return ROOT
