@@ -197,7 +197,8 @@ class Engine:
     """The MJX closed loop for one static configuration."""
 
     # Backend choices that change how, not what, run computes (tests/test_closed_loop.py: bit for
-    # bit); None = the backend's default.
+    # bit at its shape; at another, one recorded pixel in 13.6 million read 1 DN apart with the
+    # states identical, docs/testing.md); None = the backend's default.
     # Draw each frame's pixel noise a period ahead (see run): on the CPU by default.
     noise_ahead: bool | None = None
     # Carry frames as uint8 where exact (Static.frame_u8): on a GPU by default, for the flow's window
