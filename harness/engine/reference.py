@@ -191,13 +191,7 @@ class ReferenceEngine:
         self._compile(p)
         self._compiled_for = key
         P = self._stack([self._packers[0].pack(p)] * batch)
-        C = self._start(P)
-        C, cmd, xfrc, _ = self._first(C, P)
-        n = max(self.n_regions, 1)
-        z = lambda *shape: np.zeros((batch, *shape), np.float32)
-        out = self._tick(C, P, z(7), z(6), z(4), cmd, xfrc, np.int32(0), z(n, 2), np.zeros((batch, n), bool),
-                         np.bool_(False), np.bool_(False))
-        jax.block_until_ready(out)
+        jax.block_until_ready(self._first(self._start(P), P))    # the tick's one program, whatever k, frame, first
         return time.perf_counter() - t0
 
     @staticmethod
