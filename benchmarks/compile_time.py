@@ -26,6 +26,16 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
+def _digest(tree) -> str:
+    import hashlib
+    import jax
+    import numpy as np
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:16]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=32)
@@ -58,12 +68,14 @@ def main(argv=None) -> int:
         jax.block_until_ready(out)
         runs.append(time.perf_counter() - t)
     st = out[0]
-    print(json.dumps({"threefry": a.threefry, "batch": a.batch,
+    print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""), "threefry": a.threefry, "batch": a.batch,
                       "duration_s": a.duration, "camera_hz": a.camera_hz, "lower_s": round(t1 - t0, 2),
                       "compile_s": round(t2 - t1, 2), "runs_s": [round(r, 3) for r in runs],
                       "flight_s_per_s": [round(a.batch * a.duration / r, 2) for r in runs],
                       # the same rollouts either way: a checksum of every rollout's summed position error
                       "pos_err_sum_m": float(jnp.sum(st.metrics.pos_err_sum)),
+                      # and a digest of every output leaf's bytes (bit-for-bit the same program result)
+                      "digest": _digest(out),
                       "cores": len(os.sched_getaffinity(0))}))
     return 0
 

@@ -455,7 +455,7 @@ def engine_pair(tmp_path_factory):
         eng = sim.Engine(st)
         eng.noise_ahead, eng.frames_u8 = ahead, u8
         p = params.batch_params([(0, sc, 0, 3)], 3, sc.seed, eng.geo)
-        run = jax.jit(eng.run)
+        run = eng.run        # the product's own top-level program (its compiler options: sim.COMPILER_OPTIONS)
         state, _, rec = run(p, bank, idx, ridx)
         out[name] = (state, rec)
         if name == "a":
@@ -488,11 +488,28 @@ def test_engine_backend_switches_give_the_same_numbers(engine_pair):
     (harness/engine/sim.py): the CPU draws each frame's pixel noise a period ahead
     (noise_ahead), a GPU carries the frames as uint8 (frames_u8, exact with an
     8-bit ADC).  The CPU's setting (ahead, float32) and the other one (noise in
-    the render, uint8) fly the same paper flight, every state leaf and record
-    to the bit (one comparison for both switches)."""
+    the render, uint8) fly the same paper flight (one comparison for both switches).
+
+    Not to the bit: compiled with the engine's XLA options (sim.COMPILER_OPTIONS, the CPU's
+    elemental fusion emitter) the two programs fuse the render differently and round a pixel's
+    value differently in the last place now and then, so a pixel on a DN's rounding edge can
+    read 1 DN apart (measured: the first at frame 67, then 78 of 3.4 million recorded pixels;
+    qpos 4e-8 m and qvel 1e-6 m/s apart after 1.5 s).  A wrong key, frame index, noise scale or
+    a uint8 clip moves most pixels by many DN."""
     import jax
-    for x, y in zip(jax.tree_util.tree_leaves(engine_pair["a"]), jax.tree_util.tree_leaves(engine_pair["b"])):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    ia, ib = (np.asarray(engine_pair[k][1]["image"]).astype(np.int16) for k in ("a", "b"))
+    d = np.abs(ia - ib)
+    assert d.max() <= 1 and (d > 0).mean() < 1e-4, (int(d.max()), float((d > 0).mean()))
+    sa, sb = engine_pair["a"][0], engine_pair["b"][0]
+    for x, y in zip(jax.tree_util.tree_leaves(sa), jax.tree_util.tree_leaves(sb)):
+        if np.asarray(x).dtype.kind != "f":
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))   # counts, flags, failure causes
+    # the body, what the estimator believes and the row's metrics, within float32 noise
+    for get, atol in ((lambda s: s.data.qpos, 1e-6), (lambda s: s.data.qvel, 1e-5), (lambda s: s.estimate, 1e-5),
+                      (lambda s: s.metrics, 1e-5)):
+        for x, y in zip(jax.tree_util.tree_leaves(get(sa)), jax.tree_util.tree_leaves(get(sb))):
+            if np.asarray(x).dtype.kind == "f":
+                np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=atol)
     rec = engine_pair["a"][1]
     assert np.asarray(rec["image"]).std() > 5.0                               # a textured floor was rendered
     assert np.asarray(rec["frame"]["frame_quality"])[-10:].mean() > 0.5     # and the flow saw it (airborne)

@@ -56,6 +56,16 @@ def threefry_straight_line_on_cpu(straight: bool = True) -> bool:
 
 THREEFRY_STRAIGHT_LINE = threefry_straight_line_on_cpu()
 
+# XLA options of every compiled closed-loop program (the engine's, the reference engine's loop code,
+# replay's).  ``xla_cpu_use_fusion_emitters=False``: XLA's CPU backend emits its fusions with the
+# elemental IR emitter instead of the MLIR fusion emitters.  The paper table's indoor program (batch
+# 8 x 2 s, 50 Hz camera, `benchmarks/compile_time.py`, three alternations on the 2-core Intel Xeon,
+# 2026-12-21) compiled in 11.4 to 14.5 s against 18.3 to 23.4 s and flew as fast (12 to 19 against
+# 12 to 19 flight-s/s).  The rollouts are not bit-identical to the other emitters': transcendental
+# functions round differently in the last place (at 8 x 2 s, 90 of 218 output leaves differ, by at
+# most 1.3e-7 relative in the metrics).  The option is read by XLA's CPU backend only.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
 
 @dataclasses.dataclass(frozen=True)
 class Static:
@@ -196,9 +206,10 @@ def _keys(p: "Params"):
 class Engine:
     """The MJX closed loop for one static configuration."""
 
-    # Backend choices that change how, not what, run computes (tests/test_closed_loop.py: bit for
-    # bit at its shape; at another, one recorded pixel in 13.6 million read 1 DN apart with the
-    # states identical, docs/testing.md); None = the backend's default.
+    # Backend choices that change how, not what, run computes (tests/test_closed_loop.py; not bit
+    # for bit under COMPILER_OPTIONS: the two programs fuse the render differently and a pixel on a
+    # DN's rounding edge now and then reads 1 DN apart, 78 of 3.4 million in the test's flight, the
+    # states then within float32 noise); None = the backend's default.
     # Draw each frame's pixel noise a period ahead (see run): on the CPU by default.
     noise_ahead: bool | None = None
     # Carry frames as uint8 where exact (Static.frame_u8): on a GPU by default, for the flow's window
@@ -478,7 +489,7 @@ class Engine:
         return _freeze(s.status.failed | ~finite, s, new).replace(status=tree_where(s.status.failed, s.status, status))
 
     # ------------------------------------------------------------ the batch
-    @functools.partial(jax.jit, static_argnums=(0,))
+    @functools.partial(jax.jit, static_argnums=(0,), compiler_options=COMPILER_OPTIONS)
     def run(self, params: Params, bank, trace_idx, record_idx=None):
         """Fly a batch. params leaves have a leading axis B; bank is the flat
         texture atlas bank shared by all rollouts (not batched); trace_idx:
@@ -493,7 +504,11 @@ class Engine:
         ...); "frame": per camera period, the state as :func:`_trace` samples
         it and the flow sensor's internals, (n_frames, m, ...); "image":
         frames as uint8 DN, (n_frames + 1, m, H, W), the first the one before
-        take-off, frame -1}."""
+        take-off, frame -1}.
+
+        A top-level program, compiled with COMPILER_OPTIONS (JAX refuses compiler options on a
+        jit nested in another): inside a program of one's own, call ``Engine.run.__wrapped__(engine,
+        ...)``, the same function, traced into the caller's program and compiled with its options."""
         st = self.static
         state = jax.vmap(self.init)(params)
         bank = camera.quad_bank(bank) if st.camera else bank   # once per run, not per frame
