@@ -43,8 +43,12 @@ def main(argv=None) -> int:
     ap.add_argument("--camera-hz", type=int, default=100)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threefry", choices=("straight", "rolled"), default="straight")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="CPU devices (jax_num_cpu_devices); the rollout axis is sharded over them as a sweep does")
     a = ap.parse_args(argv)
     import jax
+    if a.devices > 1:
+        jax.config.update("jax_num_cpu_devices", a.devices)
     import jax.numpy as jnp
     jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="compile-time-"))
     jax.config.update("jax_numpy_dtype_promotion", "strict")
@@ -55,6 +59,8 @@ def main(argv=None) -> int:
     sc = bench._load([f"rollouts={a.batch}", f"sim.duration_s={a.duration}", "flight.hold_start_s=1.0",
                       f"camera.rate_hz={a.camera_hz}"]).spec
     eng, p, bank = bench._inputs(sc, a.batch)
+    from harness.experiment import runner
+    p, bank = runner._shard(p, bank)          # over the CPU devices (a no-op on one), as a sweep's batch
     idx = jnp.zeros(0, jnp.int32)
     t0 = time.perf_counter()
     lowered = sim.Engine.run.lower(eng, p, bank, idx)
@@ -68,7 +74,7 @@ def main(argv=None) -> int:
         jax.block_until_ready(out)
         runs.append(time.perf_counter() - t)
     st = out[0]
-    print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""), "threefry": a.threefry, "batch": a.batch,
+    print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""), "threefry": a.threefry, "devices": jax.local_device_count(), "batch": a.batch,
                       "duration_s": a.duration, "camera_hz": a.camera_hz, "lower_s": round(t1 - t0, 2),
                       "compile_s": round(t2 - t1, 2), "runs_s": [round(r, 3) for r in runs],
                       "flight_s_per_s": [round(a.batch * a.duration / r, 2) for r in runs],
