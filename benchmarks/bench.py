@@ -445,8 +445,12 @@ def section(res: dict) -> str:
         for r in res["naive"]:
             e, n = r["engine"], r["naive"]
             ns = n["stage_s_per_flight_s"]
+            comp = f"{e['compile_s']:.1f}"
+            same = [b for b in res.get("batches", []) if b["batch"] == e["batch"] and b["duration_s"] == e["duration_s"]]
+            if e["compile_s"] < 1.0 and same:    # the run's persistent cache held it: the batches row's program
+                comp = f"{same[0]['compile_s']:.1f} (the batch-{e['batch']} row's program, cached here)"
             L.append(f"| {r['camera_hz']} | {e['batch']} x {e['duration_s']:g} | {_fmt(e['flight_s_per_s'])} | "
-                     f"{e['compile_s']:.1f} | {_fmt(n['flight_s_per_s'])} ("
+                     f"{comp} | {_fmt(n['flight_s_per_s'])} ("
                      + ", ".join(_fmt(x) for x in r["naive_runs_flight_s_per_s"]) + f") | "
                      f"{ns['render']:.3f}, {ns['flow']:.3f}, {ns['physics']:.4f}, {ns['control']:.4f} | "
                      f"{e['flight_s_per_s'] / n['flight_s_per_s']:.2f} |")
