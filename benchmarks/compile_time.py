@@ -8,6 +8,10 @@ program compiles left what it computes alone):
 
     python benchmarks/compile_time.py --batch 32 --duration 4 --camera-hz 100
 
+``--devices N`` shards the batch over N CPU devices, as a sweep does on a host of N devices; the
+printed ``digest`` covers every output leaf's bytes (two programs computing the same bits print
+the same digest).
+
 ``--threefry rolled`` puts JAX's own CPU lowering of the threefry hash back (a ``while`` loop per
 draw) in place of the engine's straight-line one (harness/engine/sim.py), for a side-by-side run.
 """
@@ -74,7 +78,8 @@ def main(argv=None) -> int:
         jax.block_until_ready(out)
         runs.append(time.perf_counter() - t)
     st = out[0]
-    print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""), "threefry": a.threefry, "devices": jax.local_device_count(), "batch": a.batch,
+    print(json.dumps({"xla_flags": os.environ.get("XLA_FLAGS", ""), "threefry": a.threefry,
+                      "devices": jax.local_device_count(), "batch": a.batch,
                       "duration_s": a.duration, "camera_hz": a.camera_hz, "lower_s": round(t1 - t0, 2),
                       "compile_s": round(t2 - t1, 2), "runs_s": [round(r, 3) for r in runs],
                       "flight_s_per_s": [round(a.batch * a.duration / r, 2) for r in runs],

@@ -494,8 +494,8 @@ def test_engine_backend_switches_give_the_same_numbers(engine_pair):
     elemental fusion emitter) the two programs fuse the render differently and round a pixel's
     value differently in the last place now and then, so a pixel on a DN's rounding edge can
     read 1 DN apart (measured: the first at frame 67, then 78 of 3.4 million recorded pixels;
-    qpos 4e-8 m and qvel 1e-6 m/s apart after 1.5 s).  A wrong key, frame index, noise scale or
-    a uint8 clip moves most pixels by many DN."""
+    qpos 4e-8 m and qvel 1e-6 m/s apart after 1.5 s).  The in-render noise drawn from the next
+    frame's key moves most pixels by many DN (measured: 10 DN, on 73% of them)."""
     import jax
     ia, ib = (np.asarray(engine_pair[k][1]["image"]).astype(np.int16) for k in ("a", "b"))
     d = np.abs(ia - ib)

@@ -57,14 +57,15 @@ def threefry_straight_line_on_cpu(straight: bool = True) -> bool:
 THREEFRY_STRAIGHT_LINE = threefry_straight_line_on_cpu()
 
 # XLA options of every compiled closed-loop program (the engine's, the reference engine's loop code,
-# replay's).  ``xla_cpu_use_fusion_emitters=False``: XLA's CPU backend emits its fusions with the
-# elemental IR emitter instead of the MLIR fusion emitters.  The paper table's indoor program (batch
-# 8 x 2 s, 50 Hz camera, `benchmarks/compile_time.py`, three alternations on the 2-core Intel Xeon,
-# 2026-12-21) compiled in 11.4 to 14.5 s against 18.3 to 23.4 s and flew as fast (12 to 19 against
-# 12 to 19 flight-s/s); at the bench's 32 x 4 s, 100 Hz, compile 10.9 to 13.4 s against 16.7 to
-# 18.7 s, flown about 7% slower (four alternations, 0.86 to 1.01 per pair; BENCHMARKS.md).  The rollouts are not bit-identical to the other emitters': transcendental
-# functions round differently in the last place (at 8 x 2 s, 90 of 218 output leaves differ, by at
-# most 1.3e-7 relative in the metrics).  The option is read by XLA's CPU backend only.
+# replay's, the report's example frame pair).  ``xla_cpu_use_fusion_emitters=False``: XLA's CPU
+# backend emits its fusions with the elemental IR emitter instead of the MLIR fusion emitters.  The
+# paper table's indoor program (batch 8 x 2 s, 50 Hz camera, `benchmarks/compile_time.py`, three
+# alternations on the 2-core Intel Xeon, 2026-12-21) compiled in 11.4 to 14.5 s against 18.3 to
+# 23.4 s and flew as fast (12 to 19 flight-s/s either way); at the bench's 32 x 4 s, 100 Hz, it
+# compiled in 10.9 to 13.4 s against 16.7 to 18.7 s and flew about 7% slower (four alternations,
+# 0.86 to 1.01 per pair; BENCHMARKS.md).  The rollouts are not bit-identical to the other
+# emitters': transcendental functions round differently in the last place (at 8 x 2 s, 90 of 218
+# output leaves differ, by at most 1.3e-7 relative in the metrics).  Read by XLA's CPU backend only.
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
