@@ -41,7 +41,10 @@ SIZES = {
 
 def _load(sets):
     from harness import scenario
-    return scenario.load(SCENARIO, ["design.cases=[]", "estimator.variant=paper", "output.trace_rollouts=[]"] + sets)
+    # The bench flies its camera at 100 Hz whatever the schema's default (250 Hz since issue 28), so
+    # its rows compare across commits; closed_loop's camera_hz (a later override) picks another.
+    return scenario.load(SCENARIO, ["design.cases=[]", "estimator.variant=paper", "output.trace_rollouts=[]",
+                                    "camera.rate_hz=100"] + sets)
 
 
 def _inputs(sc, batch):
@@ -54,16 +57,18 @@ def _inputs(sc, batch):
     return eng, p, bank
 
 
-def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int | None = None) -> dict:
+def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int | None = None,
+                sets: tuple[str, ...] = ()) -> dict:
     """One full closed-loop batch: compile (AOT, timed), then run n_runs times
     (the best run after the first is the figure); camera_hz: the camera and flow
-    rate (default: the scenario's, 100 Hz)."""
+    rate (default: the scenario's, 100 Hz); sets: further scenario overrides
+    ("flow.levels=3", ...), recorded in the result."""
     import jax
     import jax.numpy as jnp
     from harness.engine import sim
     rate = [f"camera.rate_hz={camera_hz}"] if camera_hz else []
     sc = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
-               + rate).spec
+               + rate + list(sets)).spec
     eng, p, bank = _inputs(sc, batch)
     idx = jnp.zeros(0, jnp.int32)
     t0 = time.perf_counter()
@@ -82,7 +87,8 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int |
         runs.append(time.perf_counter() - t1)
     failed = int(jax.device_get(st.status.failed).sum())
     best = min(runs[1:])     # the first call may still pay one-time costs; the best of the runs after it
-    return {"batch": batch, "duration_s": duration_s, "camera_hz": int(sc.camera.rate_hz), "compile_s": compile_s,
+    return {"batch": batch, "duration_s": duration_s, "camera_hz": int(sc.camera.rate_hz), "sets": list(sets),
+            "compile_s": compile_s,
             "run_s": best, "runs_s": runs,
             "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / best,
             "bytes_per_rollout": per_rollout, "failed": failed}

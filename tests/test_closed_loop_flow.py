@@ -17,6 +17,8 @@ seed = 5
 rollouts = 2
 [sim]
 duration_s = 10.0
+[camera]
+rate_hz = 100          # below the 250 Hz default: the flights' cost, not the rate, is what is chosen here
 [flight]
 takeoff_at_s = 0.5
 climb_rate_mps = 0.8
@@ -79,7 +81,7 @@ def test_flow_closes_the_loop_over_texture(flights):
         # them (a sign or scale error in the truth, or the frames' order, would lose them)
         n, ok = np.asarray(r["flow_track_n"]), np.asarray(r["flow_track_ok"])
         assert np.all(ok <= np.asarray(r["flow_track_used"])) and np.all(np.asarray(r["flow_track_used"]) <= n)
-        assert n.sum() == pytest.approx(r["camera_on_frac"] * 100 * 10.0, abs=2)   # 100 Hz x 10 s
+        assert n.sum() == pytest.approx(r["camera_on_frac"] * 10.0 / r["frame_dt_s"], abs=2)   # frames in 10 s
         assert n[int(2.0 / r["flow_track_bin_px"]):].sum() == 0
         assert ok.sum() / n.sum() > 0.97, (ok.sum(), n.sum())
 

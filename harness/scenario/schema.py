@@ -219,7 +219,9 @@ class Blob(Section):
 
 class Camera(Section):
     # PX4Flow-class module: MT9V034 global shutter, 752x480, 6 um pixels, 16 mm lens.
-    rate_hz: int = Field(100, ge=1, le=1000, description="frame rate [Hz]")
+    # 250 Hz: the seed's module computes flow "at rates up to 250 Hz"; the rate that holds 4 m/s of
+    # wind at 1 m (docs/findings.md#the-defaults-decided-at-gpu-size).
+    rate_hz: int = Field(250, ge=1, le=1000, description="frame rate [Hz]")
     sensor_width_px: int = Field(752, ge=16, le=4096)
     sensor_height_px: int = Field(480, ge=16, le=4096)
     binning: int = Field(4, ge=1, le=16, description="pixels binned per axis")
