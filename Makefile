@@ -40,14 +40,20 @@ PYTEST_ARGS ?= -n 2 --dist loadfile
 test: $(STAMP) browser
 	$(PY) -m pytest -q --durations=12 $(PYTEST_ARGS)
 
-# The report's browser test drives Debian's Chromium (tests/test_report.py): installed here when
-# this is root on Debian (as CI is), otherwise one line says how to get it.
+# The report's browser test drives Debian's Chromium (tests/test_report.py), and the CPU's vision
+# kernels need g++ (estimators/native): installed here when this is root on Debian (as CI is),
+# otherwise one line says how to get them.
 browser:
 	@command -v chromium >/dev/null 2>&1 || { \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
 	    echo "make: installing Debian's chromium for the report's browser test" >&2; \
 	    apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null; }; \
 	  else echo "make test: the report's browser test needs Chromium on PATH: sudo apt-get install chromium" >&2; exit 2; fi; }
+	@command -v g++ >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "make: installing Debian's g++ for the CPU's vision kernels (estimators/native)" >&2; \
+	    apt-get install -y -q g++ >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q g++ >/dev/null; }; \
+	  else echo "make: no g++: the CPU takes XLA's vision path (estimators/native; sudo apt-get install g++)" >&2; fi; }
 
 # Throughput of the closed loop, MJX against the per-rollout reference engine; writes BENCHMARKS.md.
 # Then what recording two flight logs per condition adds to a sweep (benchmarks/record_overhead.py).

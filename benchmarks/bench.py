@@ -57,12 +57,23 @@ def _inputs(sc, batch):
     return eng, p, bank
 
 
+def _kernels(p) -> str:
+    """Which vision kernels a batch's program takes ("native", "xla" or "pallas"), as
+    estimators.flow.region_flow and harness.world.camera.render resolve "auto"."""
+    from estimators import flow_pallas, native
+    k = p.flow.lk_kernel
+    if k == "auto":
+        k = "pallas" if flow_pallas.available() else "native" if native.available() else "xla"
+    return k
+
+
 def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int | None = None,
-                sets: tuple[str, ...] = ()) -> dict:
+                sets: tuple[str, ...] = (), xla_kernels: bool = False) -> dict:
     """One full closed-loop batch: compile (AOT, timed), then run n_runs times
     (the best run after the first is the figure); camera_hz: the camera and flow
     rate (default: the scenario's, 100 Hz); sets: further scenario overrides
-    ("flow.levels=3", ...), recorded in the result."""
+    ("flow.levels=3", ...), recorded in the result; xla_kernels: the LK and the texture taps
+    on XLA's path where "auto" would take the CPU's C++ kernels (estimators/native)."""
     import jax
     import jax.numpy as jnp
     from harness.engine import sim
@@ -70,6 +81,8 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int |
     sc = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
                + rate + list(sets)).spec
     eng, p, bank = _inputs(sc, batch)
+    if xla_kernels:
+        p = p.replace(flow=p.flow.replace(lk_kernel="xla"), camera=p.camera.replace(sample_kernel="xla"))
     idx = jnp.zeros(0, jnp.int32)
     t0 = time.perf_counter()
     lowered = sim.Engine.run.lower(eng, p, bank, idx)
@@ -88,6 +101,7 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int |
     failed = int(jax.device_get(st.status.failed).sum())
     best = min(runs[1:])     # the first call may still pay one-time costs; the best of the runs after it
     return {"batch": batch, "duration_s": duration_s, "camera_hz": int(sc.camera.rate_hz), "sets": list(sets),
+            "kernels": _kernels(p),
             "compile_s": compile_s,
             "run_s": best, "runs_s": runs,
             "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / best,
@@ -271,11 +285,14 @@ def naive(batch: int, duration_s: float, rates=(50, 100), n_runs: int = 3) -> li
     core) on the same number of rollouts, interleaved in the same run."""
     import naive_loop
     out = []
+    from estimators import native
     for hz in rates:
         eng = closed_loop(batch, duration_s, n_runs, camera_hz=hz)
+        # the same program on XLA's LK and texture taps, where the C++ kernels took them above
+        eng_xla = closed_loop(batch, duration_s, n_runs, camera_hz=hz, xla_kernels=True) if native.available() else None
         loops = [naive_loop.run(hz, batch, duration_s) for _ in range(2)]
         best = max(loops, key=lambda r: r["flight_s_per_s"])
-        out.append({"camera_hz": hz, "engine": eng, "naive": best,
+        out.append({"camera_hz": hz, "engine": eng, "engine_xla_kernels": eng_xla, "naive": best,
                     "naive_runs_flight_s_per_s": [r["flight_s_per_s"] for r in loops]})
     return out
 
@@ -446,8 +463,10 @@ def section(res: dict) -> str:
                  "MuJoCo's C `mj_step`, OpenCV's `warpPerspective` render with the same photometry and "
                  "`calcOpticalFlowPyrLK` at the region centres, a PD cascade on the true state and no estimators, "
                  "so a floor on such a loop's work; one process per core), the same rollouts, interleaved in this run:\n")
-        L.append("| camera Hz | rollouts x s | engine flight-s/s | engine compile s | naive flight-s/s (runs) | naive s per flight-s: render, flow, physics, control | engine / naive |")
-        L.append("|---|---|---|---|---|---|---|")
+        L.append("The engine's LK and texture taps are the CPU's C++ kernels (`estimators/native`) where its kernels "
+                 "column says native; the XLA column is the same program on XLA's path, in the same run.\n")
+        L.append("| camera Hz | rollouts x s | engine flight-s/s (kernels) | engine compile s | engine, XLA kernels | naive flight-s/s (runs) | naive s per flight-s: render, flow, physics, control | engine / naive |")
+        L.append("|---|---|---|---|---|---|---|---|")
         for r in res["naive"]:
             e, n = r["engine"], r["naive"]
             ns = n["stage_s_per_flight_s"]
@@ -455,8 +474,11 @@ def section(res: dict) -> str:
             same = [b for b in res.get("batches", []) if b["batch"] == e["batch"] and b["duration_s"] == e["duration_s"]]
             if e["compile_s"] < 1.0 and same:    # the run's persistent cache held it: the batches row's program
                 comp = f"{same[0]['compile_s']:.1f} (the batch-{e['batch']} row's program, cached here)"
-            L.append(f"| {r['camera_hz']} | {e['batch']} x {e['duration_s']:g} | {_fmt(e['flight_s_per_s'])} | "
-                     f"{comp} | {_fmt(n['flight_s_per_s'])} ("
+            ex = r.get("engine_xla_kernels")
+            L.append(f"| {r['camera_hz']} | {e['batch']} x {e['duration_s']:g} | {_fmt(e['flight_s_per_s'])} "
+                     f"({e.get('kernels', 'xla')}) | {comp} | "
+                     + (f"{_fmt(ex['flight_s_per_s'])} (compile {ex['compile_s']:.1f} s)" if ex else "-")
+                     + f" | {_fmt(n['flight_s_per_s'])} ("
                      + ", ".join(_fmt(x) for x in r["naive_runs_flight_s_per_s"]) + f") | "
                      f"{ns['render']:.3f}, {ns['flow']:.3f}, {ns['physics']:.4f}, {ns['control']:.4f} | "
                      f"{e['flight_s_per_s'] / n['flight_s_per_s']:.2f} |")

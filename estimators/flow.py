@@ -38,11 +38,13 @@ class FlowParams:
     iters: int = static(8)
     levels: int = static(1)
     search_px: int = static(4)
-    # "auto", "xla" or "pallas": the single-level LK as the Pallas kernel of estimators/flow_pallas.py
-    # (Triton on a GPU; the same numbers to 2e-5 px in tests/test_flow_pallas.py, and on an H200 to
-    # 2.0e-5 px of XLA's on the gravel photograph, 2.0 to 2.8x its speed alone and the full loop
-    # 9,573 against 6,786 flight-s/s at batch 16,384, BENCHMARKS.md).  "auto": the kernel where
-    # flow_pallas.available() (a GPU), XLA elsewhere.
+    # "auto", "xla", "pallas" or "native": the single-level LK as the Pallas kernel of
+    # estimators/flow_pallas.py (Triton on a GPU; the same numbers to 2e-5 px in
+    # tests/test_flow_pallas.py, and on an H200 to 2.0e-5 px of XLA's on the gravel photograph, 2.0
+    # to 2.8x its speed alone and the full loop 9,573 against 6,786 flight-s/s at batch 16,384,
+    # BENCHMARKS.md), or as the C++ kernel of estimators/native (the CPU; tests/test_native.py).
+    # "auto": Pallas where flow_pallas.available() (a GPU), native where native.available() (the
+    # CPU with a C++ compiler), XLA elsewhere.  Levels > 1 and SAD take the XLA path.
     lk_kernel: str = static("auto")
     lb_mode: jnp.ndarray = np.int32(1)   # () int32 code, LB_MODES index (data, so the modes share one compile)
     lb_bounds: jnp.ndarray = np.int32(0)  # () int32 code, LB_BOUNDS index
@@ -313,11 +315,14 @@ def region_flow(prev, cur, p: FlowParams):
     centres = region_centres(H, W, p.region_px)     # numpy: static (estimators.flow._grid_tiles)
     kernel = p.lk_kernel
     if kernel == "auto":
-        from estimators import flow_pallas
-        kernel = "pallas" if flow_pallas.available() else "xla"
+        from estimators import flow_pallas, native
+        kernel = "pallas" if flow_pallas.available() else "native" if native.available() else "xla"
     if p.method == "lk" and kernel == "pallas" and p.levels == 1:
         from estimators import flow_pallas
         d, min_eig = flow_pallas.lk_level_pallas(prev, cur, jnp.asarray(centres), p.region_px, p.iters)
+    elif p.method == "lk" and kernel == "native" and p.levels == 1:
+        from estimators import native
+        d, min_eig = native.region_lk(prev, cur, centres, p.region_px, p.iters)
     elif p.method == "lk":
         d, min_eig = lucas_kanade(prev, cur, centres, p.region_px, p.iters, p.levels)
     else:

@@ -568,7 +568,9 @@ class Engine:
         ...)``, the same function, traced into the caller's program and compiled with its options."""
         st = self.static
         state = jax.vmap(self.init)(params)
-        bank = camera.quad_bank(bank) if st.camera else bank   # once per run, not per frame
+        # once per run, not per frame; the CPU's C++ taps read the flat bank (a quarter of the bytes)
+        if st.camera and not camera.native_floor(params.camera, params.boxes):
+            bank = camera.quad_bank(bank)
         vstep = jax.vmap(self.step_measured, in_axes=(0, None, 0))
         vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None, 0))
         # On the CPU each frame's pixel noise is drawn one period ahead and

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimators import frames
-from estimators.struct import pytree
+from estimators.struct import pytree, static
 from harness.world import textures
 from harness.world.vehicle import Boxes
 
@@ -43,6 +43,10 @@ class CameraParams:
     flicker_hz: jnp.ndarray      # ()
     blackout: jnp.ndarray        # () 1.0 = lens covered (tests degradation)
     blobs: jnp.ndarray           # (n_blob, 6) x0, y0 m, vx, vy m/s, radius m, darkness 0..1
+    # "auto", "xla" or "native": the texture taps of a frame without box tops by the C++ kernel of
+    # estimators/native (the same arithmetic and texels, read from the flat bank; tests/test_native.py).  "auto": native where
+    # native.available() (the CPU with a C++ compiler), XLA elsewhere.
+    sample_kernel: str = static("auto")
 
 
 def frame_lod(height_m, down, f_px, texel_m):
@@ -107,6 +111,18 @@ def _sample(bank4, base, p_xy, lod, texel_m):
         return top + fy * (bot - top)
 
     return (1 - w1) * bilinear(l0) + w1 * bilinear(l1)
+
+
+def native_floor(cp: CameraParams, boxes: Boxes) -> bool:
+    """Whether :func:`render` draws with the CPU's C++ kernel (estimators/native): a frame of the
+    floor alone (no box tops, no blobs) where cp.sample_kernel is "native", or "auto" and the
+    kernels are available.  Static (shapes and metadata only)."""
+    if boxes.top_z_m.shape[-1] or cp.blobs.shape[-2]:
+        return False
+    if cp.sample_kernel == "auto":
+        from estimators import native
+        return native.available()
+    return cp.sample_kernel == "native"
 
 
 _ROT = ((13, 15, 26, 6), (17, 29, 16, 24))
@@ -174,7 +190,6 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
     every box top; each plane has one level of detail per frame
     (:func:`frame_lod`)."""
     height, width = shape
-    bank4 = quad_bank(bank_flat) if bank_flat.ndim == 1 else bank_flat
     R = frames.quat_wxyz_to_rotmat(qpos[3:7])
     c_w = qpos[:3] + R @ cp.pos_b_m
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
@@ -182,6 +197,17 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
                       jnp.stack([0.0, 1.0 / cp.f_px, -cy / cp.f_px]),
                       jnp.asarray([0.0, 0.0, 1.0], jnp.float32)])
     M = (R * jnp.asarray([1.0, -1.0, -1.0], jnp.float32)) @ Kinv      # pixel (col, row, 1) -> world ray
+    base = cp.tex_id * _atlas_len()
+    axis_down = -M[2, 2] - M[2, 0] * cx - M[2, 1] * cy                  # the optical axis' down component
+    if native_floor(cp, boxes):
+        # the floor alone, every pixel's floor point and taps in the CPU's C++ kernel (the same arithmetic)
+        from estimators import native
+        offsets, sizes = textures.atlas_layout()
+        flat = bank_flat if bank_flat.ndim == 1 else bank_flat[:, 0]      # the quad form's first column
+        grey = native.floor_render(flat, base, M, c_w, frame_lod(c_w[2], axis_down, cp.f_px, cp.texel_m),
+                                   cp.texel_m, offsets, sizes, shape)
+        return _photometry(grey, t_s, key, cp, normals)
+    bank4 = quad_bank(bank_flat) if bank_flat.ndim == 1 else bank_flat
     u = jnp.arange(width, dtype=jnp.float32)[None, :]
     v = jnp.arange(height, dtype=jnp.float32)[:, None]
     ray = lambda i: M[i, 0] * u + (M[i, 1] * v + M[i, 2])            # (H, W), separable in u and v
@@ -189,8 +215,6 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
     ok = down > 1e-6
     inv_down = 1.0 / jnp.where(ok, down, 1.0)
     slope = jnp.stack([ray(0) * inv_down, ray(1) * inv_down], -1)     # (H, W, 2) m per m of height
-    axis_down = -M[2, 2] - M[2, 0] * cx - M[2, 1] * cy                  # the optical axis' down component
-    base = cp.tex_id * _atlas_len()
     h_floor = c_w[2]
     visible = ok & (h_floor > 0)
     p = c_w[:2] + h_floor * slope
@@ -219,6 +243,11 @@ def render(qpos, t_s, key, cp: CameraParams, bank_flat, boxes: Boxes, shape: tup
         centre = cp.blobs[:, :2] + t_s * cp.blobs[:, 2:4]
         r2 = jnp.sum((p[..., None, :] - centre) ** 2, -1) / (cp.blobs[:, 4] ** 2)
         grey = grey * jnp.prod(1.0 - cp.blobs[:, 5] * jnp.exp(-0.5 * r2), -1)
+    return _photometry(grey, t_s, key, cp, normals)
+
+
+def _photometry(grey, t_s, key, cp: CameraParams, normals=None):
+    """Grey levels (H, W) to the frame in DN: flicker, shot and read noise, the ADC."""
     illum = 1.0 + cp.flicker_amp * jnp.sin(2 * jnp.pi * cp.flicker_hz * t_s)
     electrons = grey * illum * cp.exposure * cp.full_well_e * (1.0 - cp.blackout)
     # Shot noise (Gaussian, variance = electrons) plus read noise (variance
