@@ -57,16 +57,6 @@ def _inputs(sc, batch):
     return eng, p, bank
 
 
-def _kernels(p) -> str:
-    """Which vision kernels a batch's program takes ("native", "xla" or "pallas"), as
-    estimators.flow.region_flow and harness.world.camera.render resolve "auto"."""
-    from estimators import flow_pallas, native
-    k = p.flow.lk_kernel
-    if k == "auto":
-        k = "pallas" if flow_pallas.available() else "native" if native.available() else "xla"
-    return k
-
-
 def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int | None = None,
                 sets: tuple[str, ...] = (), xla_kernels: bool = False) -> dict:
     """One full closed-loop batch: compile (AOT, timed), then run n_runs times
@@ -76,6 +66,7 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int |
     on XLA's path where "auto" would take the CPU's C++ kernels (estimators/native)."""
     import jax
     import jax.numpy as jnp
+    from estimators import flow as est_flow
     from harness.engine import sim
     rate = [f"camera.rate_hz={camera_hz}"] if camera_hz else []
     sc = _load([f"rollouts={batch}", f"sim.duration_s={duration_s}", f"flight.hold_start_s={min(1.0, duration_s / 2)}"]
@@ -101,7 +92,7 @@ def closed_loop(batch: int, duration_s: float, n_runs: int = 3, camera_hz: int |
     failed = int(jax.device_get(st.status.failed).sum())
     best = min(runs[1:])     # the first call may still pay one-time costs; the best of the runs after it
     return {"batch": batch, "duration_s": duration_s, "camera_hz": int(sc.camera.rate_hz), "sets": list(sets),
-            "kernels": _kernels(p),
+            "kernels": est_flow.lk_kernel_of(p.flow),
             "compile_s": compile_s,
             "run_s": best, "runs_s": runs,
             "first_run_s": runs[0], "flight_s_per_s": batch * duration_s / best,

@@ -307,16 +307,22 @@ def lb_filter(d, valid, p: FlowParams):
     return vec, kept
 
 
+def lk_kernel_of(p: FlowParams) -> str:
+    """p.lk_kernel with "auto" resolved: "pallas" where flow_pallas.available() (a GPU), "native"
+    where native.available() (the CPU with a C++ compiler), else "xla"."""
+    if p.lk_kernel != "auto":
+        return p.lk_kernel
+    from estimators import flow_pallas, native
+    return "pallas" if flow_pallas.available() else "native" if native.available() else "xla"
+
+
 def region_flow(prev, cur, p: FlowParams):
     """Each region's dominant vector and whether it is usable before the
     Liang-Barsky filter: (d (n, 2) px/frame, valid (n,): finite, textured
     (min eigenvalue above p.min_eig) and within p.max_flow_px)."""
     H, W = prev.shape
     centres = region_centres(H, W, p.region_px)     # numpy: static (estimators.flow._grid_tiles)
-    kernel = p.lk_kernel
-    if kernel == "auto":
-        from estimators import flow_pallas, native
-        kernel = "pallas" if flow_pallas.available() else "native" if native.available() else "xla"
+    kernel = lk_kernel_of(p)
     if p.method == "lk" and kernel == "pallas" and p.levels == 1:
         from estimators import flow_pallas
         d, min_eig = flow_pallas.lk_level_pallas(prev, cur, jnp.asarray(centres), p.region_px, p.iters)

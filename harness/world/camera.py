@@ -43,9 +43,10 @@ class CameraParams:
     flicker_hz: jnp.ndarray      # ()
     blackout: jnp.ndarray        # () 1.0 = lens covered (tests degradation)
     blobs: jnp.ndarray           # (n_blob, 6) x0, y0 m, vx, vy m/s, radius m, darkness 0..1
-    # "auto", "xla" or "native": the texture taps of a frame without box tops by the C++ kernel of
-    # estimators/native (the same arithmetic and texels, read from the flat bank; tests/test_native.py).  "auto": native where
-    # native.available() (the CPU with a C++ compiler), XLA elsewhere.
+    # "auto", "xla" or "native": a frame of the floor alone (no box tops, no blobs) drawn by the C++
+    # kernel of estimators/native (the same arithmetic and texels, from the flat bank;
+    # tests/test_native.py).  "auto": native where native.available() (the CPU with a C++
+    # compiler), XLA elsewhere (native_floor).
     sample_kernel: str = static("auto")
 
 
