@@ -52,13 +52,16 @@ class EkfState:
     n_reject: jnp.ndarray  # () int32 consecutive consistent range rejections
     last_reject_m: jnp.ndarray  # () the last rejected range + offset, m
     n_flow_fused: jnp.ndarray  # () int32 flow updates taken
+    flow_nis: jnp.ndarray      # () the last frame's flow NIS (2 dof), the flow gate's statistic
+    n_flow_gated: jnp.ndarray  # () int32 frames the flow gate rejected (of frames it would fuse)
 
 
 def init(h0_m, dtype=jnp.float32) -> EkfState:
     x = jnp.zeros(6, dtype).at[2].set(h0_m)
     P = jnp.diag(jnp.asarray([1e-4, 1e-4, 1e-2, 1e-2, 1e-2, 1e-2], dtype))
     return EkfState(x=x, P=P, gyro_int=jnp.zeros(3, dtype), n_reject=jnp.zeros((), jnp.int32),
-                    last_reject_m=jnp.zeros((), dtype), n_flow_fused=jnp.zeros((), jnp.int32))
+                    last_reject_m=jnp.zeros((), dtype), n_flow_fused=jnp.zeros((), jnp.int32),
+                    flow_nis=jnp.zeros((), dtype), n_flow_gated=jnp.zeros((), jnp.int32))
 
 
 def predict(s: EkfState, quat_wxyz, accel_b, rate_b, dt_s, p: EkfParams, g=9.81) -> EkfState:
@@ -113,7 +116,10 @@ def update_flow(s: EkfState, flow_px, quality, frame, quat_wxyz, rate_b, nav: Fl
     H = jax.jacfwd(predicted_flow)(s.x, quat_wxyz, rate_b, s.gyro_int, nav)
     sigma = p.flow_noise_px / jnp.maximum(quality, 0.1)
     x, P, nis = _update(s.x, s.P, flow_px - z_hat, H, jnp.eye(2, dtype=s.x.dtype) * sigma ** 2)
-    take = flow_used(s.x[2], quality, frame, nav) & (nis <= p.gate_chi2_flow)
+    offered = flow_used(s.x[2], quality, frame, nav)
+    take = offered & (nis <= p.gate_chi2_flow)
     out = s.replace(x=jnp.where(take, x, s.x), P=jnp.where(take, P, s.P),
-                    n_flow_fused=s.n_flow_fused + take.astype(jnp.int32))
+                    n_flow_fused=s.n_flow_fused + take.astype(jnp.int32),
+                    flow_nis=jnp.where(frame, nis, s.flow_nis),
+                    n_flow_gated=s.n_flow_gated + (offered & ~take).astype(jnp.int32))
     return out.replace(gyro_int=jnp.where(frame, jnp.zeros_like(s.gyro_int), s.gyro_int))

@@ -16,6 +16,18 @@ each gets one flow vector d (px per frame, image axes: +u right along columns,
 
 A region is valid when its gradient structure tensor's smaller eigenvalue per
 pixel exceeds ``min_eig`` (DN^2/px^2) and its flow stays within ``max_flow``.
+
+A guard (``guard``, not in the seed's pipeline; issue 22) can also flag a region whose
+vector is wrong though the region is textured, as past the single-level LK's speed
+ceiling, where it under-reads with every region valid:
+
+* ``ncc``: the match score of the region's template in the previous frame against the
+  current frame at the found shift, their normalised cross-correlation (PX4Flow's quality
+  is a match score of the same kind); flagged below ``guard_ncc_min``;
+* ``fb``: the forward-backward check (Kalal et al. 2010, the use of OpenCV's LK in
+  tracking): the region is tracked back from where it was found in the current frame, by
+  the same LK with the same settings, to the previous one; flagged where the round trip
+  misses the start by more than ``guard_fb_max_px``.
 """
 from __future__ import annotations
 
@@ -49,6 +61,13 @@ class FlowParams:
     lb_mode: jnp.ndarray = np.int32(1)   # () int32 code, LB_MODES index (data, so the modes share one compile)
     lb_bounds: jnp.ndarray = np.int32(0)  # () int32 code, LB_BOUNDS index
     lb_origin: jnp.ndarray = np.int32(0)  # () int32 code, LB_ORIGINS index
+    # The region guard (GUARDS; compile-time: "fb" costs a second LK, "ncc" one more window read)
+    guard: str = static("none")
+    guard_ncc_min: jnp.ndarray = np.float32(0.7)     # () "ncc": a region matching worse than this is flagged
+    guard_fb_max_px: jnp.ndarray = np.float32(0.5)   # () "fb": a round trip missing by more is flagged
+
+
+GUARDS = ("none", "ncc", "fb")
 
 
 LB_MODES = ("off", "reject", "clip")
@@ -307,6 +326,45 @@ def lb_filter(d, valid, p: FlowParams):
     return vec, kept
 
 
+def match_ncc(prev, cur, centres, region: int, d):
+    """Each region's match score (n,) in [-1, 1]: the normalised cross-correlation of its
+    template (prev at its own pixels) with cur at those pixels shifted by its vector d (n, 2)
+    px (bilinear, as the LK samples it).  1 for a perfect match up to gain and offset; about
+    0 for an unrelated patch of a random texture; 0 where either window is flat."""
+    c = jnp.asarray(centres, jnp.float32)
+    T = _region_windows(jnp.pad(prev, region, mode="edge"), region, c, region, jnp.zeros_like(d))
+    J = _region_windows(jnp.pad(cur, region, mode="edge"), region, c, region, d)
+    T = T - T.mean(1, keepdims=True)
+    J = J - J.mean(1, keepdims=True)
+    den = jnp.sqrt((T * T).sum(1) * (J * J).sum(1))
+    return jnp.where(den > 1e-6, (T * J).sum(1) / jnp.maximum(den, 1e-6), 0.0)
+
+
+def forward_backward_px(prev, cur, centres, d, region: int, iters: int, levels: int):
+    """Each region's forward-backward error (n,) px: its template tracked back from where the
+    forward LK found it in cur (centres + d) to prev, by :func:`lucas_kanade` with the same
+    settings, starting from a zero flow (as OpenCV's LK starts without an initial guess);
+    the distance by which the round trip misses the start, |d + d_back|."""
+    back, _ = lucas_kanade(cur, prev, jnp.asarray(centres, jnp.float32) + d, region, iters, levels)
+    return jnp.linalg.norm(d + back, axis=-1)
+
+
+def guard_ok(prev, cur, centres, d, p: FlowParams):
+    """(statistic (n,), ok (n,) bool) of p.guard for region vectors d (n, 2): the match score
+    (``ncc``, ok at or above p.guard_ncc_min), the forward-backward error in px (``fb``, ok at
+    or below p.guard_fb_max_px), or zeros and all ok (``none``)."""
+    if p.guard == "ncc":
+        s = match_ncc(prev, cur, centres, p.region_px, d)
+        return s, s >= p.guard_ncc_min
+    if p.guard == "fb":
+        s = forward_backward_px(prev, cur, centres, d, p.region_px, p.iters, p.levels)
+        return s, s <= p.guard_fb_max_px
+    if p.guard != "none":
+        raise ValueError(f"flow.guard {p.guard!r}: not one of {GUARDS}")
+    z = jnp.zeros(d.shape[0], jnp.float32)
+    return z, z == 0
+
+
 def lk_kernel_of(p: FlowParams) -> str:
     """p.lk_kernel with "auto" resolved: "pallas" where flow_pallas.available() (a GPU), "native"
     where native.available() (the CPU with a C++ compiler), else "xla"."""
@@ -319,7 +377,8 @@ def lk_kernel_of(p: FlowParams) -> str:
 def region_flow(prev, cur, p: FlowParams):
     """Each region's dominant vector and whether it is usable before the
     Liang-Barsky filter: (d (n, 2) px/frame, valid (n,): finite, textured
-    (min eigenvalue above p.min_eig) and within p.max_flow_px)."""
+    (min eigenvalue above p.min_eig), within p.max_flow_px and, with a guard
+    (p.guard), passing it: :func:`guard_ok`)."""
     H, W = prev.shape
     centres = region_centres(H, W, p.region_px)     # numpy: static (estimators.flow._grid_tiles)
     kernel = lk_kernel_of(p)
@@ -336,6 +395,8 @@ def region_flow(prev, cur, p: FlowParams):
     finite = jnp.all(jnp.isfinite(d), -1)
     d = jnp.where(finite[:, None], d, 0.0)
     valid = finite & (min_eig > p.min_eig) & (jnp.linalg.norm(d, axis=-1) <= p.max_flow_px)
+    if p.guard != "none":
+        valid = valid & guard_ok(prev, cur, centres, d, p)[1]
     return d, valid
 
 

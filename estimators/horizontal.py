@@ -38,6 +38,7 @@ class FlowNavParams:
     q_px: jnp.ndarray          # () flow KF process noise std per frame
     r_px: jnp.ndarray          # () flow KF measurement noise std
     quality_min: jnp.ndarray   # ()
+    gate_chi2: jnp.ndarray     # () innovation gate on the flow KF's 2-dof NIS, where the variant gates (flow_gate)
     gate_h_min_m: jnp.ndarray  # ()
     gate_h_max_m: jnp.ndarray  # ()
     f_px: jnp.ndarray          # () focal length, px
@@ -53,12 +54,15 @@ class FlowNavState:
     flow_P: jnp.ndarray     # (2, 2)
     rpy_prev: jnp.ndarray   # (3,) attitude estimate at the last frame
     gyro_int: jnp.ndarray   # (3,) body rate integrated since the last frame, rad
+    nis: jnp.ndarray        # () the last frame's normalised innovation squared (2 dof), the gate's statistic
+    n_gated: jnp.ndarray    # () int32 frames the innovation gate rejected (of frames the chain would take)
 
 
 def flow_nav_init(rpy0, p: FlowNavParams) -> FlowNavState:
     z2 = jnp.zeros(2, rpy0.dtype)
     return FlowNavState(flow_x=z2, flow_P=jnp.eye(2, dtype=rpy0.dtype) * p.r_px ** 2, rpy_prev=rpy0,
-                        gyro_int=jnp.zeros(3, rpy0.dtype))
+                        gyro_int=jnp.zeros(3, rpy0.dtype), nis=jnp.zeros((), rpy0.dtype),
+                        n_gated=jnp.zeros((), jnp.int32))
 
 
 COMPENSATIONS = ("seed", "corrected", "gyro", "none")
@@ -115,20 +119,33 @@ def flow_used(h_m, quality, frame, p: FlowNavParams):
     return frame & in_gate(h_m, p) & (quality >= p.quality_min)
 
 
+def flow_innovation(fs: FlowNavState, flow_px, p: FlowNavParams):
+    """The flow KF's prediction for a new frame: (P_pred (2, 2), K (2, 2), innovation (2,) px,
+    its normalised square NIS ()): nu = flow_px - x, S = P + (q^2 + r^2) I, NIS = nu' S^-1 nu,
+    chi^2 with 2 dof where the model holds."""
+    eye = jnp.eye(2, dtype=fs.flow_P.dtype)
+    P_pred = fs.flow_P + eye * p.q_px ** 2
+    S = P_pred + eye * p.r_px ** 2
+    nu = flow_px - fs.flow_x
+    return P_pred, P_pred @ jnp.linalg.inv(S), nu, nu @ jnp.linalg.solve(S, nu)
+
+
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
-               p: FlowNavParams, compensation, flow_kf, vz_for_divergence, divergence_removed):
+               p: FlowNavParams, compensation, flow_kf, vz_for_divergence, divergence_removed, flow_gate=False):
     """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
     h_m is the height that scales the flow (and gates it).  Outside the
     altitude gate, or on a poor frame, the velocity is taken as zero (the
     seed's camera is off there) and the position is held.  The ablations are
     data: compensation (see rotation_flow_px); flow_kf () bool, False takes the
     raw flow; divergence_removed () bool, True removes the divergence term of
-    vertical motion under tilt using vz_for_divergence (m/s, up)."""
+    vertical motion under tilt using vz_for_divergence (m/s, up); flow_gate () bool (not the
+    seed's): a frame whose NIS (:func:`flow_innovation`) exceeds p.gate_chi2 is rejected as a
+    poor frame is (the KF predicts over it), and counted."""
     gyro_int = fs.gyro_int + rate_rps * dt_s
-    use = quality >= p.quality_min
-    P_pred = fs.flow_P + jnp.eye(2, dtype=fs.flow_P.dtype) * p.q_px ** 2
-    K = P_pred @ jnp.linalg.inv(P_pred + jnp.eye(2, dtype=P_pred.dtype) * p.r_px ** 2)
-    x_upd = fs.flow_x + K @ (flow_px - fs.flow_x)
+    P_pred, K, nu, nis = flow_innovation(fs, flow_px, p)
+    gated = flow_gate & (nis > p.gate_chi2) & flow_used(h_m, quality, True, p)
+    use = (quality >= p.quality_min) & ~gated
+    x_upd = fs.flow_x + K @ nu
     P_upd = (jnp.eye(2, dtype=K.dtype) - K) @ P_pred
     x = jnp.where(use, jnp.where(flow_kf, x_upd, flow_px), fs.flow_x)
     P = jnp.where(use, P_upd, P_pred)
@@ -139,11 +156,12 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     div = divergence_flow_px(rpy, vz_for_divergence, jnp.maximum(h_cam, 0.05), p)
     comp = comp + jnp.where(divergence_removed, div, 0.0)
     v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
-    good = flow_used(h_m, quality, True, p)
+    good = flow_used(h_m, quality, True, p) & ~gated
     c, sn = jnp.cos(rpy[2]), jnp.sin(rpy[2])
     v_w = jnp.stack([c * v_b[0] - sn * v_b[1], sn * v_b[0] + c * v_b[1]])
     vel_frame = jnp.where(good, v_w, 0.0)
-    fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int))
+    fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int), nis=nis,
+                          n_gated=fs.n_gated + gated.astype(jnp.int32))
     fs = tree_where(frame, fs_new, fs.replace(gyro_int=gyro_int))
     vel = jnp.where(frame, vel_frame, s.vel_xy_mps)
-    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s), fs
+    return HorizontalState(vel_xy_mps=vel, pos_xy_m=s.pos_xy_m + vel * dt_s), fs, frame & good

@@ -35,6 +35,7 @@ class VariantCode:
     hold_source: jnp.ndarray    # () HEIGHT_SOURCES index
     scale_source: jnp.ndarray   # () HEIGHT_SOURCES index
     divergence_removed: jnp.ndarray  # () bool (Variant.divergence == "oracle")
+    flow_gate: jnp.ndarray      # () bool (Variant.flow_gate)
 
 
 def variant_code(name: str) -> VariantCode:
@@ -45,7 +46,7 @@ def variant_code(name: str) -> VariantCode:
         compensation=np.int32(horizontal.COMPENSATIONS.index(v.compensation)),
         flow_kf=np.bool_(v.flow_kf), hold_source=np.int32(HEIGHT_SOURCES.index(v.hold_source)),
         scale_source=np.int32(HEIGHT_SOURCES.index(v.scale_source)),
-        divergence_removed=np.bool_(v.divergence == "oracle"))
+        divergence_removed=np.bool_(v.divergence == "oracle"), flow_gate=np.bool_(v.flow_gate))
 
 
 
@@ -100,6 +101,8 @@ class Estimate:
                              #   (a flow frame the chain or the EKF took; the oracle's velocity)
     vel_xy_mps: jnp.ndarray  # (2,) world ENU
     pos_xy_m: jnp.ndarray    # (2,) world ENU, dead-reckoned
+    flow_nis: jnp.ndarray    # () the last flow frame's normalised innovation squared (2 dof) in the variant's
+                             #   horizontal estimator (the chain's flow KF, or the EKF): the flow gate's statistic
 
 
 def initial_height(m0: Measurements, p: EstimatorParams):
@@ -140,7 +143,8 @@ def initial_estimate(s: EstimatorState, p: EstimatorParams) -> Estimate:
     q = s.attitude.quat_wxyz
     return Estimate(quat_wxyz=q, rpy_rad=frames.quat_wxyz_to_euler(q), rate_rps=jnp.zeros(3, q.dtype),
                     h_m=h[v.hold_source], h_dot_mps=h_dot[v.hold_source], scale_h_m=h[v.scale_source],
-                    aided_xy=jnp.array(False), vel_xy_mps=s.horizontal.vel_xy_mps, pos_xy_m=s.horizontal.pos_xy_m)
+                    aided_xy=jnp.array(False), vel_xy_mps=s.horizontal.vel_xy_mps, pos_xy_m=s.horizontal.pos_xy_m,
+                    flow_nis=jnp.zeros((), q.dtype))
 
 
 def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
@@ -166,16 +170,17 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
     hor_oracle = horizontal.oracle_step(s.horizontal, m.vel_mps[:2], m.vel_valid, p.dt_s)
     hor_ekf = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2])
-    hor_flow, fs = horizontal.paper_step(
+    hor_flow, fs, flow_taken = horizontal.paper_step(
         s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate, scale_h, p.dt_s, p.flow,
         compensation=v.compensation, flow_kf=v.flow_kf, vz_for_divergence=m.vel_mps[2],
-        divergence_removed=v.divergence_removed)
+        divergence_removed=v.divergence_removed, flow_gate=v.flow_gate)
     use_oracle = v.horizontal == HORIZONTAL.index("oracle")
     hor = tree_where(use_ekf, hor_ekf, tree_where(use_oracle, hor_oracle, hor_flow))
     aided = jnp.where(use_ekf, kf.n_flow_fused > s.ekf.n_flow_fused,
-                      jnp.where(use_oracle, m.vel_valid, horizontal.flow_used(scale_h, m.flow_quality, m.flow_valid, p.flow)))
+                      jnp.where(use_oracle, m.vel_valid, flow_taken))
     est = Estimate(
         quat_wxyz=att.quat_wxyz, rpy_rad=rpy, rate_rps=rate,
         h_m=hold_h, h_dot_mps=hold_hdot, scale_h_m=scale_h, aided_xy=aided, vel_xy_mps=hor.vel_xy_mps, pos_xy_m=hor.pos_xy_m,
+        flow_nis=jnp.where(use_ekf, kf.flow_nis, fs.nis),
     )
     return EstimatorState(attitude=att, altitude=alt, baro=baro, horizontal=hor, flow=fs, ekf=kf), est

@@ -18,6 +18,7 @@ class Variant:
                                     # (the altitude setpoint, nothing measured)
     divergence: str = "kept"        # "oracle": remove the divergence of vertical motion under tilt,
                                     # using the true vertical velocity (an ablation, not an estimator)
+    flow_gate: bool = False         # an innovation gate on the flow KF (gains.flow.gate_chi2; not the seed's)
 
 
 VARIANTS: dict[str, Variant] = {
@@ -29,6 +30,9 @@ VARIANTS: dict[str, Variant] = {
     "paper_no_comp": Variant(compensation="none"),
     "paper_corrected": Variant(compensation="corrected"),
     "paper_gyro": Variant(compensation="gyro"),
+    # the seed's pipeline with an innovation gate on its flow KF (issue 22; with flow.guard, a
+    # guarded flow sensor beside it)
+    "paper_guarded": Variant(flow_gate=True),
     # the seed's baseline row: no sonar, a barometer for the hold and the scale
     "flow_only": Variant(hold_source="baro", scale_source="baro"),
     # flow_only with one mechanism removed at a time

@@ -55,7 +55,7 @@ def shape_key(sc: Spec) -> tuple:
     """Conditions with equal keys share a compiled batch (and one Params treedef)."""
     f = sc.flow
     return (static_of(sc), len(sc.world.boxes), len(sc.disturbance.pulses), len(sc.camera.people),
-            (f.method, f.region_px, f.iters, f.levels, f.search_px))
+            (f.method, f.region_px, f.iters, f.levels, f.search_px, f.guard))
 
 
 def lb_mode(sc: Spec) -> str:

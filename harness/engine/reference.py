@@ -268,6 +268,14 @@ class ReferenceEngine:
         d = np.where(finite[:, None], d, 0.0).astype(np.float32)
         valid = (status.ravel() == 1) & finite & (_min_eig(prev, centres, r) > float(fp.min_eig)) \
             & (np.linalg.norm(d, axis=-1) <= float(fp.max_flow_px))
+        if fp.guard == "fb":      # OpenCV's own forward-backward check: track back from where it was found
+            back, st_b, _ = cv2.calcOpticalFlowPyrLK(
+                b8, a8, nxt, None, winSize=(r, r), maxLevel=fp.levels - 1,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, fp.iters, 1e-3))
+            fb = np.linalg.norm(back.reshape(-1, 2) - centres, axis=-1)
+            valid &= (st_b.ravel() == 1) & (fb <= float(fp.guard_fb_max_px))
+        elif fp.guard == "ncc":   # the match score, with OpenCV's sub-pixel window read
+            valid &= _ncc(prev, cur, centres, d, r) >= float(fp.guard_ncc_min)
         return d, valid
 
     # ------------------------------------------------------------ rollouts
@@ -376,3 +384,19 @@ def mip_levels(bank: np.ndarray, tex_id: int) -> list[np.ndarray]:
     n = int(offsets[-1]) + int(sizes[-1]) ** 2
     atlas = np.asarray(bank[tex_id * n:(tex_id + 1) * n], np.float32)
     return [np.ascontiguousarray(atlas[o:o + s * s].reshape(s, s)) for o, s in zip(offsets, sizes)]
+
+
+def _ncc(prev: np.ndarray, cur: np.ndarray, centres: np.ndarray, d: np.ndarray, region: int) -> np.ndarray:
+    """Each region's match score (n,): the normalised cross-correlation of prev's window at its
+    centre with cur's at centre + d, both read by OpenCV's getRectSubPix (bilinear;
+    estimators/flow.match_ncc computes the same score in JAX)."""
+    import cv2
+    a, b = np.asarray(prev, np.float32), np.asarray(cur, np.float32)
+    out = np.zeros(len(centres))
+    for i, (c, v) in enumerate(zip(centres, d)):
+        t = cv2.getRectSubPix(a, (region, region), (float(c[0]), float(c[1]))).astype(np.float64)
+        j = cv2.getRectSubPix(b, (region, region), (float(c[0] + v[0]), float(c[1] + v[1]))).astype(np.float64)
+        t, j = t - t.mean(), j - j.mean()
+        den = np.sqrt((t * t).sum() * (j * j).sum())
+        out[i] = (t * j).sum() / den if den > 1e-6 else 0.0
+    return out

@@ -217,6 +217,8 @@ class SimState:
     flow_quality_sum: jnp.ndarray  # () over frames
     n_frames: jnp.ndarray          # () frames taken
     n_camera_on: jnp.ndarray       # () frames with the flow-scaling height estimate inside the flow gate
+    flow_nis_sum: jnp.ndarray      # () the flow gate's statistic (Estimate.flow_nis) summed over offered frames
+    n_flow_offered: jnp.ndarray    # () frames offered to the horizontal estimator (in its gate, quality enough)
     rp_last_frame_rad: jnp.ndarray  # (2,) true roll, pitch at the last frame
     dframe_rp: metrics.Welford      # (2,) true roll, pitch change between frames in the hold, rad
     axis_pt_w: jnp.ndarray          # (3,) m world, the floor point under the optical axis at the last frame
@@ -328,7 +330,7 @@ class Engine:
                           ever_aided=jnp.array(False), unaided_s=z, failsafe=jnp.array(False), t_failsafe_s=z, h_failsafe_m=z,
                           landed=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
-            flow_quality_sum=z, n_frames=z, n_camera_on=z,
+            flow_quality_sum=z, n_frames=z, n_camera_on=z, flow_nis_sum=z, n_flow_offered=z,
             rp_last_frame_rad=jnp.zeros(2), dframe_rp=metrics.welford0((2,)),
             axis_pt_w=jnp.zeros(3), axis_ok=jnp.array(False), flow_track=jnp.zeros((3, metrics.FLOW_BINS), jnp.float32),
             thrust_gain=1.0 + p.vehicle.thrust_spread * jax.random.normal(jax.random.fold_in(_keys(p)["init"], THRUST_DRAW)),
@@ -444,6 +446,7 @@ class Engine:
 
         # ---- estimation
         est_state, e = est_pipeline.step(s.est, meas, p.est)
+        offered = horizontal.flow_used(e.scale_h_m, meas.flow_quality, meas.flow_valid, p.est.flow)
 
         # ---- loss-of-position failsafe (flight.failsafe): time with no measurement updating the
         # horizontal estimate, counted once the estimate has been aided in the air (a position that
@@ -489,7 +492,9 @@ class Engine:
                                             vel_mps=vel_meas, flow_new=jnp.array(False),
                                             baro_alt_m=baro_alt, baro_drift_m=baro_drift),
                         n_sonar_valid=s.n_sonar_valid + (son_ok & do_son).astype(jnp.int32),
-                        n_sonar=s.n_sonar + do_son.astype(jnp.int32))
+                        n_sonar=s.n_sonar + do_son.astype(jnp.int32),
+                        flow_nis_sum=s.flow_nis_sum + jnp.where(offered, e.flow_nis, 0.0),
+                        n_flow_offered=s.n_flow_offered + offered.astype(jnp.float32))
         return mid, vehicle.thrust_delivered(c.motor_cmd_n, s.thrust_gain, t, p.vehicle), xfrc, meas
 
     def after_physics(self, s: SimState, mid: SimState, d_new, k, p: Params) -> SimState:
@@ -661,8 +666,11 @@ def _freeze(cond, old: SimState, new: SimState) -> SimState:
     data = new.data.replace(**{f: w(getattr(old.data, f), getattr(new.data, f)) for f in _MJX_STATE
                                if hasattr(new.data, f)})   # (the reference engine's Body has qpos, qvel, act)
     est = new.est.replace(altitude=new.est.altitude.replace(
-        n_rejected_total=w(old.est.altitude.n_rejected_total, new.est.altitude.n_rejected_total)))
+        n_rejected_total=w(old.est.altitude.n_rejected_total, new.est.altitude.n_rejected_total)),
+        flow=new.est.flow.replace(n_gated=w(old.est.flow.n_gated, new.est.flow.n_gated)),
+        ekf=new.est.ekf.replace(n_flow_gated=w(old.est.ekf.n_flow_gated, new.est.ekf.n_flow_gated)))
     keep = ("metrics", "n_sonar_valid", "n_sonar", "flow_quality_sum", "n_frames", "n_camera_on",
+            "flow_nis_sum", "n_flow_offered",
             "rp_last_frame_rad", "dframe_rp", "axis_pt_w", "axis_ok", "flow_track")
     return new.replace(data=data, est=est, **{f: w(getattr(old, f), getattr(new, f)) for f in keep})
 
@@ -683,7 +691,7 @@ def _trace(s: SimState, idx, t):
         "est_vel_xy_mps": g(s.estimate.vel_xy_mps), "est_pos_xy_m": g(s.estimate.pos_xy_m),
         "h_sp_m": g(s.sp.h_m), "thrust_n": g(s.data.act), "sonar_range_m": g(s.held.sonar_range_m),
         "wind_mps": g(s.wind_w), "failed": g(s.status.failed), "failsafe": g(s.status.failsafe),
-        "flow_px": g(s.held.flow_px), "flow_quality": g(s.held.flow_quality),
+        "flow_px": g(s.held.flow_px), "flow_quality": g(s.held.flow_quality), "flow_nis": g(s.estimate.flow_nis),
         # the loops' own signals, for identification (harness/apps/tune.py)
         "sonar_valid": g(s.held.sonar_valid), "est_h_dot_mps": g(s.estimate.h_dot_mps),
         "thrust_cmd_n": g(s.ctrl.thrust_n), "tilt_sp_rad": g(s.ctrl.tilt_sp), "motor_cmd_n": g(s.ctrl.motor_cmd_n),

@@ -178,9 +178,11 @@ TOPICS: dict[str, Topic] = {t.name: t for t in [
     Topic("/camera/annotations", "foxglove.ImageAnnotations", "as /camera/image", "image", "px",
           "region vectors drawn on the frame (x4): kept green, rejected by Liang-Barsky red, unusable grey"),
     Topic("/flow/filter", "harness.FlowFilter", "camera.rate_hz", "image", "px/frame",
-          "the flow chain: raw sensor output, the flow Kalman filter's state, and whether the altitude gate has the "
-          "camera on", {"raw_px": _vec(2, "px/frame"), "filtered_px": _vec(2, "px/frame"), "quality": _num("0..1"),
-                        "gate_on": _B}),
+          "the flow chain: raw sensor output, the flow Kalman filter's state, whether the altitude gate has the "
+          "camera on, and the flow gate's statistic: the last frame's normalised innovation squared in the horizontal "
+          "estimator (2 dof; the paper_guarded variant's KF and the EKF reject frames above their gate)",
+          {"raw_px": _vec(2, "px/frame"), "filtered_px": _vec(2, "px/frame"), "quality": _num("0..1"),
+           "gate_on": _B, "nis": _num("-")}),
     Topic("/sonar/filter", "harness.SonarFilter", "camera.rate_hz", "world up", "m; m/s",
           "last range, its validity, the altitude Kalman filter's state and its count of rejected ranges",
           {"range": _num("m"), "valid": _B, "h": _num("m"), "hdot": _num("m/s"), "rejected": {"type": "integer"}}),
@@ -429,7 +431,8 @@ def write_rollout(path: Path, rec: dict[str, Any], geo: Geometry, metadata: dict
             put("/flow/filter", t, {"raw_px": _list(fr["frame_flow_px"][f]),
                                     "filtered_px": _list(fr["flow_filtered_px"][f]),
                                     "quality": float(fr["frame_quality"][f]),
-                                    "gate_on": bool(geo.gate_h_m[0] <= fr["est_h_m"][f] <= geo.gate_h_m[1])})
+                                    "gate_on": bool(geo.gate_h_m[0] <= fr["est_h_m"][f] <= geo.gate_h_m[1]),
+                                    "nis": float(fr["flow_nis"][f])})
             put("/flow/regions", t, {"centres": _list(centres), "d": _list(fr["region_d_px"][f]),
                                      "usable": np.asarray(fr["region_valid"][f], bool).tolist(),
                                      "kept": np.asarray(fr["region_kept"][f], bool).tolist(),

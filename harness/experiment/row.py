@@ -67,6 +67,8 @@ COLUMNS: tuple[Column, ...] = (
     C("alt_kf_rejected", "int", "-", "sonar samples the altitude filter's gate rejected"),
     C("camera_on_frac", "float", "-", "fraction of camera frames with the flow enabled (airborne, inside the height gate)"),
     C("flow_quality_mean", "float", "-", "mean flow quality (fraction of valid regions) over the camera frames"),
+    C("flow_frames_gated", "int", "frames", "flow frames the horizontal estimator's innovation gate rejected (paper_guarded's flow KF, the EKF's flow gate)"),
+    C("flow_nis_mean", "float", "-", "mean normalised innovation squared of the flow frames offered to the estimator (2 where its noise model fits)"),
     C("dframe_att_var_rad2", "float", "rad^2", "variance of the true roll/pitch change between camera frames over the hold"),
     C("f_px", "float", "px", "focal length of the binned image"),
     C("frame_dt_s", "float", "s", "camera frame period"),

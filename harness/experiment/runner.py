@@ -423,6 +423,11 @@ def _columns(state, p: sim.Params, st: sim.Static) -> dict[str, np.ndarray]:
     none = np.full(qpos.shape[0], np.nan)
     cols["camera_on_frac"] = np.asarray(state.n_camera_on) / n_frames if st.camera else none
     cols["flow_quality_mean"] = np.asarray(state.flow_quality_sum) / n_frames if st.camera else none
+    # the flow gate (issue 22): frames the innovation gate rejected (the chain's flow KF where the
+    # variant gates, the EKF's flow gate), and its statistic's mean over the frames offered
+    cols["flow_frames_gated"] = (np.asarray(state.est.flow.n_gated) + np.asarray(state.est.ekf.n_flow_gated)).astype(np.int64)
+    cols["flow_nis_mean"] = np.where(np.asarray(state.n_flow_offered) > 0,
+                                     np.asarray(state.flow_nis_sum) / np.maximum(np.asarray(state.n_flow_offered), 1.0), np.nan)
     # Variance of the true roll/pitch change between camera frames over the hold (rad^2), both axes pooled.
     w = state.dframe_rp
     var = np.asarray(w.m2).sum(-1) / np.maximum(2.0 * (np.asarray(w.n) - 1.0), 1.0)

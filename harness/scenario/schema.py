@@ -261,6 +261,11 @@ class Flow(Section):
     lb_k: float = F(3.0, gt=0, hi=100, doc="robust bounds: median +- k * 1.4826 * MAD")
     lb_min_halfwidth_px: float = F(0.3, 0, 100, unit="px")
     lb_fixed_px: Annotated[list[float], at.Len(4, 4)] = Field([-6.0, 6.0, -6.0, 6.0], description="u_min, u_max, v_min, v_max [px]")
+    guard: Literal["none", "ncc", "fb"] = Field(
+        "none", description="a region guard beyond the seed's pipeline: its match score (ncc) or a forward-backward "
+                            "check (fb) flags a textured region whose vector is wrong (estimators/flow.py)")
+    guard_ncc_min: float = F(0.7, -1, 1, doc="ncc guard: regions matching worse than this are flagged")
+    guard_fb_max_px: float = F(0.5, gt=0, hi=100, unit="px", doc="fb guard: round trips missing by more are flagged")
 
 
 class Control(Section):
@@ -320,6 +325,8 @@ class FlowEstimatorGains(Section):
     q_px: float = F(..., gt=0, hi=100, unit="px/frame", doc="flow KF process noise std per frame")
     r_px: float = F(..., gt=0, hi=100, unit="px/frame", doc="flow KF measurement noise std")
     quality_min: float = F(..., 0, 1, doc="flow below this quality is ignored")
+    gate_chi2: float = F(..., gt=0, hi=1e6, doc="innovation gate on the flow KF's 2-dof NIS, where the variant "
+                                                  "gates (estimator.variant = paper_guarded)")
     gate_h_min_m: float = F(..., 0, 20, unit="m", doc="flow used only above this height")
     gate_h_max_m: float = F(..., 0, 20, unit="m", doc="and below this height")
 
