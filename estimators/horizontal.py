@@ -131,7 +131,8 @@ def flow_innovation(fs: FlowNavState, flow_px, p: FlowNavParams):
 
 
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
-               p: FlowNavParams, compensation, flow_kf, vz_for_divergence, divergence_removed, flow_gate=False):
+               p: FlowNavParams, compensation, flow_kf, vz_for_divergence, divergence_removed, flow_gate=False,
+               reject_hold=False):
     """One IMU tick of the seed pipeline; the flow parts run on frame ticks.
     h_m is the height that scales the flow (and gates it).  Outside the
     altitude gate, or on a poor frame, the velocity is taken as zero (the
@@ -140,7 +141,9 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     raw flow; divergence_removed () bool, True removes the divergence term of
     vertical motion under tilt using vz_for_divergence (m/s, up); flow_gate () bool (not the
     seed's): a frame whose NIS (:func:`flow_innovation`) exceeds p.gate_chi2 is rejected as a
-    poor frame is (the KF predicts over it), and counted."""
+    poor frame is (the KF predicts over it), and counted; reject_hold () bool (not the seed's): a
+    frame the chain rejects inside the altitude gate (quality below quality_min, or gated) keeps
+    the last velocity, dead-reckoning on it, where the seed takes zero."""
     gyro_int = fs.gyro_int + rate_rps * dt_s
     P_pred, K, nu, nis = flow_innovation(fs, flow_px, p)
     gated = flow_gate & (nis > p.gate_chi2) & flow_used(h_m, quality, True, p)
@@ -159,7 +162,8 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     good = flow_used(h_m, quality, True, p) & ~gated
     c, sn = jnp.cos(rpy[2]), jnp.sin(rpy[2])
     v_w = jnp.stack([c * v_b[0] - sn * v_b[1], sn * v_b[0] + c * v_b[1]])
-    vel_frame = jnp.where(good, v_w, 0.0)
+    held = reject_hold & in_gate(h_m, p)
+    vel_frame = jnp.where(good, v_w, jnp.where(held, s.vel_xy_mps, 0.0))
     fs_new = FlowNavState(flow_x=x, flow_P=P, rpy_prev=rpy, gyro_int=jnp.zeros_like(gyro_int), nis=nis,
                           n_gated=fs.n_gated + gated.astype(jnp.int32))
     fs = tree_where(frame, fs_new, fs.replace(gyro_int=gyro_int))

@@ -36,6 +36,7 @@ class VariantCode:
     scale_source: jnp.ndarray   # () HEIGHT_SOURCES index
     divergence_removed: jnp.ndarray  # () bool (Variant.divergence == "oracle")
     flow_gate: jnp.ndarray      # () bool (Variant.flow_gate)
+    reject_hold: jnp.ndarray    # () bool (Variant.reject_hold)
 
 
 def variant_code(name: str) -> VariantCode:
@@ -46,7 +47,8 @@ def variant_code(name: str) -> VariantCode:
         compensation=np.int32(horizontal.COMPENSATIONS.index(v.compensation)),
         flow_kf=np.bool_(v.flow_kf), hold_source=np.int32(HEIGHT_SOURCES.index(v.hold_source)),
         scale_source=np.int32(HEIGHT_SOURCES.index(v.scale_source)),
-        divergence_removed=np.bool_(v.divergence == "oracle"), flow_gate=np.bool_(v.flow_gate))
+        divergence_removed=np.bool_(v.divergence == "oracle"), flow_gate=np.bool_(v.flow_gate),
+        reject_hold=np.bool_(v.reject_hold))
 
 
 
@@ -173,7 +175,7 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     hor_flow, fs, flow_taken = horizontal.paper_step(
         s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate, scale_h, p.dt_s, p.flow,
         compensation=v.compensation, flow_kf=v.flow_kf, vz_for_divergence=m.vel_mps[2],
-        divergence_removed=v.divergence_removed, flow_gate=v.flow_gate)
+        divergence_removed=v.divergence_removed, flow_gate=v.flow_gate, reject_hold=v.reject_hold)
     use_oracle = v.horizontal == HORIZONTAL.index("oracle")
     hor = tree_where(use_ekf, hor_ekf, tree_where(use_oracle, hor_oracle, hor_flow))
     aided = jnp.where(use_ekf, kf.n_flow_fused > s.ekf.n_flow_fused,

@@ -19,6 +19,7 @@ class Variant:
     divergence: str = "kept"        # "oracle": remove the divergence of vertical motion under tilt,
                                     # using the true vertical velocity (an ablation, not an estimator)
     flow_gate: bool = False         # an innovation gate on the flow KF (gains.flow.gate_chi2; not the seed's)
+    reject_hold: bool = False       # a frame rejected inside the altitude gate keeps the last velocity (the seed: zero)
 
 
 VARIANTS: dict[str, Variant] = {
@@ -33,6 +34,8 @@ VARIANTS: dict[str, Variant] = {
     # the seed's pipeline with an innovation gate on its flow KF (issue 22; with flow.guard, a
     # guarded flow sensor beside it)
     "paper_guarded": Variant(flow_gate=True),
+    # and dead-reckoning on the last velocity over the frames it rejects (the seed takes zero there)
+    "paper_guarded_hold": Variant(flow_gate=True, reject_hold=True),
     # the seed's baseline row: no sonar, a barometer for the hold and the scale
     "flow_only": Variant(hold_source="baro", scale_source="baro"),
     # flow_only with one mechanism removed at a time

@@ -10,8 +10,11 @@ takes one of these."""
 
 # The paper table (scenarios/paper_table.toml: three conditions, two floor textures) at 3 x 7 s,
 # rollout 0 of each condition traced: tests/test_reference.py (MJX against the reference engine)
-# and tests/test_report.py (the report of a paper_table sweep).
-PAPER_TABLE_SETS = ["rollouts=3", "sim.duration_s=7", "flight.hold_start_s=3.5", "output.trace_rollouts=[0]"]
+# and tests/test_report.py (the report of a paper_table sweep).  The camera at 100 Hz, not the
+# 250 Hz default: neither tests the rate, and the reference engine's OpenCV loop and the MJX
+# program both cost about the camera's rate.
+PAPER_TABLE_SETS = ["rollouts=3", "sim.duration_s=7", "flight.hold_start_s=3.5", "output.trace_rollouts=[0]",
+                    "camera.rate_hz=100"]
 
 # The identification flights of tests/test_tune.py's ORACLE scenario (tune.id_scenario: 3 rollouts
 # of 13.5 s, all traced at 50 Hz, oracle velocity, one condition): flown there by `id_flights` and

@@ -35,6 +35,10 @@ set = {{ "floor.texture" = "white", "flight.failsafe.mode" = "none" }}
 [[design.cases]]
 name = "gravel_paper"
 set = {{ "floor.texture" = "gravel", "estimator.variant" = "paper" }}
+[[design.cases]]
+name = "white_from_gate"
+# the failsafe counting a position never had from the flow gate's entry (test_failsafe_counts_from_the_gate)
+set = {{ "floor.texture" = "white", "flight.failsafe.count_from" = "gate" }}
 ''' + "".join(f'''
 [[design.cases]]
 name = "{mode}"
@@ -46,9 +50,9 @@ set = {{ "estimator.variant" = "paper", "floor.texture" = "gravel", "gains.flow.
 FAILSAFE_MODES = ("none", "level", "land")
 
 
-# Both fixtures fly batches of this size (the flights' 12 rollouts; the variants' 33 in three,
+# Both fixtures fly batches of this size (the flights' 14 rollouts; the variants' 33 in three,
 # the last padded): one compiled program for the file instead of one per fixture.
-BATCH = 12
+BATCH = 14
 
 
 def fly(path, body):
@@ -339,3 +343,18 @@ def test_run_reports_the_factor_between_variants(tmp_path, flights, root):
     assert f["reference"] == "paper" and f["n"] == [2, 2] and f["paired"]
     assert f["factor"] == _factor(rows["gravel"], rows["gravel_paper"])
     assert f["ci95"][0] <= f["factor"] <= f["ci95"][1]
+
+
+def test_failsafe_counts_from_the_gate(flights):
+    """A white floor gives no flow frame ever.  By default (count_from = "hold") a position never
+    had counts as lost from the hold's start, so the failsafe triggers at 5.0 + 1.0 s (the ekf_blind
+    case of test_blacked_out_camera_and_silent_sonar_degrade_without_nan); with count_from = "gate" it
+    counts from the climb's entry into the flow's altitude gate (0.5 m, about 0.6 s after the
+    take-off at 0.5 s at 0.8 m/s), so the failsafe triggers 1 s after that, in the climb, and lands.
+    Without a failsafe (the white case) the vehicle flies on and drifts."""
+    per, rows, _ = flights
+    for r in rows["white_from_gate"]:
+        assert r["failure_cause"] == "failsafe_land" and r["failsafe_landed"], r
+        assert 1.6 < r["t_failsafe_s"] < 2.6, r["t_failsafe_s"]
+    for r in rows["white"]:
+        assert math.isnan(r["t_failsafe_s"])

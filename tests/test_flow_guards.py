@@ -200,3 +200,32 @@ def test_ekf_logs_its_flow_gate():
         nu = np.array([off, 0.0])
         assert float(out.flow_nis) == pytest.approx(nu @ np.linalg.solve(S, nu), rel=1e-3)
         assert int(out.n_flow_fused) == int(fused) and int(out.n_flow_gated) == int(not fused)
+
+
+def test_rejected_frames_keep_the_last_velocity_only_with_reject_hold():
+    """After 50 frames of a steady 2 px/frame flow, 20 frames of quality 0 (a guard flagging every
+    region): the seed's chain takes zero velocity and holds the position; reject_hold keeps the
+    last velocity (the flow's v = flow h / (f dt), 2 * 1 / (160 * 0.01) = 1.25 m/s along -x) and
+    goes on dead-reckoning on it, 1.25 m/s x 0.2 s = 0.25 m; outside the altitude gate both take
+    zero (the seed's camera is off there)."""
+    nav = horizontal.FlowNavParams(q_px=jnp.float32(0.3), r_px=jnp.float32(0.3), gate_chi2=jnp.float32(13.8), **NAV)
+
+    def fly(hold, h_m):
+        s, f = horizontal.init(jnp.zeros(2)), horizontal.flow_nav_init(jnp.zeros(3), nav)
+        for k in range(70):
+            q = jnp.float32(1.0 if k < 50 else 0.0)
+            s, f, _ = horizontal.paper_step(s, f, jnp.asarray([2.0, 0.0], jnp.float32), q, jnp.array(True), jnp.zeros(3),
+                                            jnp.zeros(3), jnp.float32(h_m if k >= 50 else 1.0), jnp.float32(0.01), nav,
+                                            "none", jnp.array(True), jnp.float32(0.0), jnp.array(False),
+                                            reject_hold=jnp.array(hold))
+            if k == 49:
+                v49, p49 = np.asarray(s.vel_xy_mps), np.asarray(s.pos_xy_m)
+        return v49, p49, np.asarray(s.vel_xy_mps), np.asarray(s.pos_xy_m)
+
+    v49, p49, v_seed, p_seed = fly(False, 1.0)
+    assert v49 == pytest.approx([-1.25, 0.0], abs=1e-3)
+    assert v_seed == pytest.approx([0.0, 0.0]) and p_seed == pytest.approx(p49)
+    _, _, v_hold, p_hold = fly(True, 1.0)
+    assert v_hold == pytest.approx(v49) and p_hold == pytest.approx(p49 + v49 * 0.2, abs=1e-4)
+    _, _, v_off, _ = fly(True, 5.0)          # above the gate's 2 m
+    assert v_off == pytest.approx([0.0, 0.0])

@@ -86,6 +86,8 @@ climb_rate_mps = 0.8
 hold_start_s = {HOLD_S}
 [wind]
 turbulence = "none"
+[camera]
+rate_hz = 100        # the vertical is what this tests; the 250 Hz default would cost 2.5x the camera
 [output]
 trace_rollouts = {list(range(12))}
 trace_hz = 50

@@ -147,6 +147,7 @@ class FlightParams:
     excitation: control.ExcitationParams
     failsafe_mode: jnp.ndarray     # () int32, metrics.FAILSAFE_MODES index
     failsafe_loss_s: jnp.ndarray   # () unaided time that triggers it
+    failsafe_from_gate: jnp.ndarray  # () bool, a position never had counts from entering the flow gate (count_from)
     land_rate_mps: jnp.ndarray     # () the failsafe landing's descent rate
 
 
@@ -192,7 +193,9 @@ class Status:
     airborne: jnp.ndarray  # () bool, latched once the gear has cleared the ground
     # the loss-of-position failsafe (flight.failsafe): not a failure, the rollout flies on
     ever_aided: jnp.ndarray    # () bool, airborne, a measurement has updated the horizontal estimate
-    unaided_s: jnp.ndarray     # () time since one last did (counted once ever_aided, or in the hold phase)
+    unaided_s: jnp.ndarray     # () time since one last did (counted once ever_aided, or in the hold phase,
+                               #   or with flight.failsafe.count_from = "gate" once ever_in_gate)
+    ever_in_gate: jnp.ndarray  # () bool, airborne inside the flow's altitude gate (its scaling height) at least once
     failsafe: jnp.ndarray      # () bool, latched when unaided_s reached the trigger
     t_failsafe_s: jnp.ndarray  # () when
     h_failsafe_m: jnp.ndarray  # () the height estimate then (where a failsafe landing starts)
@@ -327,7 +330,7 @@ class Engine:
             sp=control.Setpoint(h_m=z, vz_ff_mps=z, pos_xy_m=p.flight.pos_xy_sp_m, yaw_rad=p.flight.yaw0_rad,
                                 excite_mps2=jnp.zeros(3), excite_tilt_rad=z, level=jnp.array(False)),
             status=Status(failed=jnp.array(False), cause=jnp.array(0, jnp.int32), t_fail_s=z, airborne=jnp.array(False),
-                          ever_aided=jnp.array(False), unaided_s=z, failsafe=jnp.array(False), t_failsafe_s=z, h_failsafe_m=z,
+                          ever_aided=jnp.array(False), unaided_s=z, ever_in_gate=jnp.array(False), failsafe=jnp.array(False), t_failsafe_s=z, h_failsafe_m=z,
                           landed=jnp.array(False)),
             metrics=metrics.init(), n_sonar_valid=jnp.array(0, jnp.int32), n_sonar=jnp.array(0, jnp.int32),
             flow_quality_sum=z, n_frames=z, n_camera_on=z, flow_nis_sum=z, n_flow_offered=z,
@@ -455,9 +458,11 @@ class Engine:
         f = p.flight
         fs = s.status
         ever = fs.ever_aided | (e.aided_xy & fs.airborne)
-        unaided = jnp.where(e.aided_xy | ~(ever | (t >= f.hold_start_s)), 0.0, fs.unaided_s + dt)
+        ever_gate = fs.ever_in_gate | (fs.airborne & horizontal.in_gate(e.scale_h_m, p.est.flow))
+        counting = ever | (t >= f.hold_start_s) | (f.failsafe_from_gate & ever_gate)
+        unaided = jnp.where(e.aided_xy | ~counting, 0.0, fs.unaided_s + dt)
         trigger = (f.failsafe_mode > 0) & ~fs.failsafe & fs.airborne & (unaided >= f.failsafe_loss_s)
-        fs = fs.replace(ever_aided=ever, unaided_s=unaided, failsafe=fs.failsafe | trigger,
+        fs = fs.replace(ever_aided=ever, unaided_s=unaided, ever_in_gate=ever_gate, failsafe=fs.failsafe | trigger,
                         t_failsafe_s=jnp.where(trigger, t, fs.t_failsafe_s),
                         h_failsafe_m=jnp.where(trigger, e.h_m, fs.h_failsafe_m))
         landing = fs.failsafe & (f.failsafe_mode == FAILSAFE_LAND)

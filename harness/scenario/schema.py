@@ -39,7 +39,8 @@ class Excitation(Section):
 class Failsafe(Section):
     """What the autopilot does when its horizontal estimate has gone unaided: no flow frame (no
     velocity measurement for the oracle) updated it for ``flow_loss_s``, counted once one has in
-    the air (a position had and lost, in the climb too) or from the hold's start (one never had).
+    the air (a position had and lost, in the climb too) or from the hold's start (one never had;
+    ``count_from = "gate"``: from entering the flow's altitude gate in the climb).
     The flow chain counts a frame inside the altitude gate with quality at or above
     gains.flow.quality_min; the EKF a flow update it fused.  ``none`` flies on (the estimate
     dead-reckons until the vehicle is 10 m away: a flyaway); ``level`` holds the height with zero
@@ -52,6 +53,10 @@ class Failsafe(Section):
     flow_loss_s: float = F(1.0, gt=0, hi=600, unit="s",
                            doc="unaided time that triggers it (PX4's COM_POS_FS_DELAY: 1 s)")
     land_rate_mps: float = F(0.7, gt=0.05, hi=3, unit="m/s", doc="descent rate (PX4's MPC_LAND_SPEED: 0.7 m/s)")
+    count_from: Literal["hold", "gate"] = Field(
+        "hold", description="where a position never had starts counting as lost: at the hold's start (hold), or "
+                            "on entering the flow's altitude gate in the climb (gate: a take-off into wind whose flow "
+                            "is never taken, as past its ceiling with a flow guard, lands instead of flying away)")
 
 
 class Flight(Section):
