@@ -127,7 +127,8 @@ def flow_innovation(fs: FlowNavState, flow_px, p: FlowNavParams):
     P_pred = fs.flow_P + eye * p.q_px ** 2
     S = P_pred + eye * p.r_px ** 2
     nu = flow_px - fs.flow_x
-    return P_pred, P_pred @ jnp.linalg.inv(S), nu, nu @ jnp.linalg.solve(S, nu)
+    S_inv = jnp.linalg.inv(S)          # one factorisation per tick for the gain and the NIS
+    return P_pred, P_pred @ S_inv, nu, nu @ S_inv @ nu
 
 
 def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rpy, rate_rps, h_m, dt_s,
