@@ -28,7 +28,7 @@ f32 = lambda x: jnp.asarray(x, jnp.float32)
 def est(pos=(0.0, 0.0), vel=(0.0, 0.0), h=1.0, h_dot=0.0, rpy=(0.0, 0.0, 0.0), rate=(0.0, 0.0, 0.0)):
     q = frames.euler_to_quat_wxyz(f32(rpy))
     return Estimate(quat_wxyz=q, rpy_rad=f32(rpy), rate_rps=f32(rate), h_m=f32(h), h_dot_mps=f32(h_dot), scale_h_m=f32(h), aided_xy=jnp.array(True),
-                    vel_xy_mps=f32(vel), pos_xy_m=f32(pos))
+                    vel_xy_mps=f32(vel), pos_xy_m=f32(pos), flow_nis=f32(0.0))
 
 
 def sp(h=1.0, pos=(0.0, 0.0), yaw=0.0):

@@ -6,14 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from estimators import ekf, flow, horizontal
-from harness import scenario
+from estimators import ekf, flow, frames, horizontal
+from harness import paths, scenario
 from harness.engine import params, reference
 from harness.experiment import runner
 from harness.world import camera
-from estimators import frames
 
-from conftest import ROOT
+ROOT = paths.ROOT
 
 
 @pytest.fixture(scope="module")
