@@ -33,8 +33,8 @@ BANDS = {"below (0-6 px)": (0.0, 6.0), "past (10-16 px)": (10.0, 16.0)}
 KINDS = ("gravel", "grass", "brick")
 
 
-def pairs_for(kind: str, n: int, seed: int, band: tuple[float, float]):
-    """(scenario, poses A (n, 7), poses B (n, 7), true shift px (n, 2)) for one photograph."""
+def setup(kind: str):
+    """(engine, one rollout's batched Params, texture bank) of the default scenario over one photograph."""
     from harness import scenario
     from harness.engine import params
     from harness.experiment import runner
@@ -43,8 +43,7 @@ def pairs_for(kind: str, n: int, seed: int, band: tuple[float, float]):
     eng = runner.engine(params.static_of(sc))
     p = params.batch_params([(0, sc, 0, 1)], 1, sc.seed, eng.geo)
     bank, _ = params.texture_bank([sc])
-    rng = np.random.default_rng(seed)
-    return sc, eng, p, bank, rng
+    return eng, p, bank
 
 
 def main(argv=None) -> int:
@@ -61,7 +60,8 @@ def main(argv=None) -> int:
     from harness.world import camera
     rows = []
     for kind in KINDS:
-        sc, eng, p, bank, rng = pairs_for(kind, a.pairs, a.seed, (0, 0))
+        eng, p, bank = setup(kind)
+        rng = np.random.default_rng(a.seed)
         p1 = jax.tree_util.tree_map(lambda x: x[0], p)
         fp = p1.flow
         ncc_min = float(fp.guard_ncc_min) if a.ncc_min is None else a.ncc_min

@@ -147,7 +147,8 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     the last velocity, dead-reckoning on it, where the seed takes zero."""
     gyro_int = fs.gyro_int + rate_rps * dt_s
     P_pred, K, nu, nis = flow_innovation(fs, flow_px, p)
-    gated = flow_gate & (nis > p.gate_chi2) & flow_used(h_m, quality, True, p)
+    offered = flow_used(h_m, quality, True, p)
+    gated = flow_gate & offered & (nis > p.gate_chi2)
     use = (quality >= p.quality_min) & ~gated
     x_upd = fs.flow_x + K @ nu
     P_upd = (jnp.eye(2, dtype=K.dtype) - K) @ P_pred
@@ -160,7 +161,7 @@ def paper_step(s: HorizontalState, fs: FlowNavState, flow_px, quality, frame, rp
     div = divergence_flow_px(rpy, vz_for_divergence, jnp.maximum(h_cam, 0.05), p)
     comp = comp + jnp.where(divergence_removed, div, 0.0)
     v_b = flow_to_body_velocity(x - comp, h_cam, rate_rps, p)
-    good = flow_used(h_m, quality, True, p) & ~gated
+    good = offered & ~gated
     c, sn = jnp.cos(rpy[2]), jnp.sin(rpy[2])
     v_w = jnp.stack([c * v_b[0] - sn * v_b[1], sn * v_b[0] + c * v_b[1]])
     held = reject_hold & in_gate(h_m, p)
