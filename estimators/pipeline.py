@@ -9,6 +9,7 @@ which a new, in-range sample arrived).  Nothing here knows about the simulator.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -149,8 +150,26 @@ def initial_estimate(s: EstimatorState, p: EstimatorParams) -> Estimate:
                     flow_nis=jnp.zeros((), q.dtype))
 
 
-def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
-    """One IMU period. Returns (state, Estimate)."""
+def _cond(pred, on, off):
+    """on() where pred, else off(): a Python bool picks at trace time; a traced () bool, not batched
+    (the tick index's, or the batch's), stays a real branch under vmap, so the work of the branch not
+    taken is skipped rather than computed and masked."""
+    if isinstance(pred, (bool, np.bool_)):
+        return on() if pred else off()
+    return jax.lax.cond(pred, on, off)
+
+
+def step(s: EstimatorState, m: Measurements, p: EstimatorParams, frame_tick=True, ekf_on=True):
+    """One IMU period. Returns (state, Estimate).
+
+    frame_tick and ekf_on ((), bool; a Python bool or a traced scalar that is not batched) only skip
+    work, never change a result, where their promise holds:
+    - frame_tick False promises that m.flow_valid is False (on every rollout of a batch): the flow
+      updates of the EKF and the seed's chain are not computed (the closed loop's frames arrive on
+      one tick of each camera period, harness/engine/sim.py);
+    - ekf_on False promises that the variant's horizontal estimator is not the EKF (on every rollout):
+      its predict and updates are not computed (its state is then held, as the variant select holds it).
+    """
     att, rate = attitude.step(s.attitude, m.gyro_rps, m.accel_mps2, m.mag, m.mag_valid, p.dt_s, p.attitude)
     a_world = frames.rotate_body_to_world(att.quat_wxyz, m.accel_mps2)
     a_up = a_world[2] - p.attitude.gravity_mps2
@@ -159,23 +178,31 @@ def step(s: EstimatorState, m: Measurements, p: EstimatorParams):
     baro = altitude.predict(s.baro, a_up, p.dt_s, p.baro)
     baro = altitude.update(baro, m.baro_alt_m, m.baro_valid, p.baro)
     # Every variant's parts are computed and the variant's codes select among
-    # them (cheap next to the camera; one compiled program for all variants).
+    # them (one compiled program for all variants); ekf_on and frame_tick skip what no rollout uses.
     v = p.variant
-    kf = ekf.predict(s.ekf, att.quat_wxyz, m.accel_mps2, rate, p.dt_s, p.ekf, p.attitude.gravity_mps2)
-    kf = ekf.update_range(kf, m.sonar_range_m, m.sonar_valid, p.ekf)
-    kf = ekf.update_flow(kf, m.flow_px, m.flow_quality, m.flow_valid, att.quat_wxyz, rate, p.flow, p.ekf)
     use_ekf = v.horizontal == HORIZONTAL.index("ekf")
-    kf = tree_where(use_ekf, kf, s.ekf)
+
+    def run_ekf():
+        kf = ekf.predict(s.ekf, att.quat_wxyz, m.accel_mps2, rate, p.dt_s, p.ekf, p.attitude.gravity_mps2)
+        kf = ekf.update_range(kf, m.sonar_range_m, m.sonar_valid, p.ekf)
+        kf = _cond(frame_tick,
+                   lambda: ekf.update_flow(kf, m.flow_px, m.flow_quality, m.flow_valid, att.quat_wxyz, rate,
+                                           p.flow, p.ekf),
+                   lambda: kf)
+        return tree_where(use_ekf, kf, s.ekf)
+
+    kf = _cond(ekf_on, run_ekf, lambda: s.ekf)
     h, h_dot = _heights(alt, baro, kf, p.assumed_h_m)
     hold_h, hold_hdot = h[v.hold_source], h_dot[v.hold_source]
     scale_h = h[v.scale_source]
     rpy = frames.quat_wxyz_to_euler(att.quat_wxyz)
     hor_oracle = horizontal.oracle_step(s.horizontal, m.vel_mps[:2], m.vel_valid, p.dt_s)
     hor_ekf = horizontal.HorizontalState(vel_xy_mps=kf.x[3:5], pos_xy_m=kf.x[0:2])
-    hor_flow, fs, flow_taken = horizontal.paper_step(
-        s.horizontal, s.flow, m.flow_px, m.flow_quality, m.flow_valid, rpy, rate, scale_h, p.dt_s, p.flow,
+    chain = lambda frame: horizontal.paper_step(
+        s.horizontal, s.flow, m.flow_px, m.flow_quality, frame, rpy, rate, scale_h, p.dt_s, p.flow,
         compensation=v.compensation, flow_kf=v.flow_kf, vz_for_divergence=m.vel_mps[2],
         divergence_removed=v.divergence_removed, flow_gate=v.flow_gate, reject_hold=v.reject_hold)
+    hor_flow, fs, flow_taken = _cond(frame_tick, lambda: chain(m.flow_valid), lambda: chain(jnp.array(False)))
     use_oracle = v.horizontal == HORIZONTAL.index("oracle")
     hor = tree_where(use_ekf, hor_ekf, tree_where(use_oracle, hor_oracle, hor_flow))
     aided = jnp.where(use_ekf, kf.n_flow_fused > s.ekf.n_flow_fused,

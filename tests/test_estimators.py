@@ -1,4 +1,5 @@
 """Estimators alone, open loop, against exact answers."""
+import functools
 import math
 
 import jax
@@ -263,3 +264,81 @@ def test_joint_ekf_follows_a_step_in_the_ground(reset_count):
     else:   # every range rejected until the height's variance has grown past the gate
         follow = step + int(np.argmax(np.abs(h[step:] - 0.7) < 0.02))
         assert (follow - step) * DT > 0.2
+
+
+# ---- the estimator step's two skips (pipeline.step's frame_tick and ekf_on) change no result
+
+
+def _stream_params(variants):
+    """The paper table's estimator params of each variant, stacked on a leading axis."""
+    from estimators import pipeline  # noqa: F401
+    from harness import paths, scenario
+    from harness.engine import params
+    from harness.world import vehicle
+    geo = vehicle.geometry(vehicle.load_mjmodel(500))
+    ps = [params.condition_params(scenario.load(paths.ROOT / "scenarios" / "paper_table.toml",
+                                                [f"estimator.variant={v}"]).spec, geo).est for v in variants]
+    return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *ps)
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _fly_stream(p, skip):
+    """A batch (leading axis of p) of estimators on one moving measurement stream each: a sway in
+    roll and pitch, a slow climb, a flow that changes every frame (every 10th tick, the 50 Hz camera
+    at 500 Hz) with its quality and sonar dropouts.  skip: the step told what the closed loop tells
+    it (frame_tick on frame ticks only, ekf_on where a rollout flies the EKF) or nothing (every update
+    computed and masked).  Returns every tick's Estimate and the final state."""
+    from estimators import pipeline
+    B = p.dt_s.shape[0]
+    ekf_on = jnp.any(p.variant.horizontal == pipeline.HORIZONTAL.index("ekf"))
+
+    def meas(k, b):
+        t = k.astype(jnp.float32) * 0.002
+        w = 1.0 + 0.3 * b.astype(jnp.float32)
+        rate = jnp.stack([0.3 * jnp.cos(w * t), -0.2 * jnp.sin(1.3 * w * t), 0.05 * jnp.ones_like(t)])
+        acc = jnp.stack([0.4 * jnp.sin(w * t), 0.3 * jnp.cos(w * t), 9.81 + 0.2 * jnp.sin(2.0 * t)])
+        frame = k % 10 == 0
+        flow = jnp.stack([3.0 * jnp.sin(0.7 * t + w), -2.0 * jnp.cos(0.5 * t)])
+        return pipeline.Measurements(
+            gyro_rps=rate, accel_mps2=acc, mag=jnp.asarray([0.2, 0.0, -0.4]), mag_valid=k % 5 == 0,
+            sonar_range_m=(0.5 + 0.25 * t).astype(jnp.float32), sonar_valid=(k % 10 == 0) & (k % 170 > 20),
+            baro_alt_m=(0.45 + 0.25 * t).astype(jnp.float32), baro_valid=k % 10 == 0,
+            vel_mps=jnp.stack([0.1 * jnp.sin(t), 0.0 * t, 0.25 + 0.0 * t]), vel_valid=k % 5 == 0,
+            flow_px=flow, flow_quality=(0.6 + 0.4 * jnp.cos(3.0 * t) ** 2).astype(jnp.float32), flow_valid=frame)
+
+    def one(pb, b, k, s, frame_tick, on):
+        return pipeline.step(s, meas(k, b), pb, frame_tick=frame_tick, ekf_on=on)
+
+    m0 = jax.vmap(lambda b: meas(jnp.int32(1), b))(jnp.arange(B))
+    s = jax.vmap(lambda m, pb: pipeline.init(m, m.sonar_range_m, jnp.zeros(2), pb))(m0, p)
+
+    def body(s, k):
+        ft, on = ((k % 10 == 0), ekf_on) if skip else (True, True)
+        s, e = jax.vmap(one, in_axes=(0, 0, None, 0, None, None))(p, jnp.arange(B), k, s, ft, on)
+        return s, e
+
+    return jax.lax.scan(body, s, jnp.arange(1, 1501))[::-1]
+
+
+@pytest.mark.parametrize("variants", [("paper", "paper_guarded_hold", "flow_only", "oracle"), ("ekf", "paper")])
+def test_the_step_s_skips_change_no_estimate(variants):
+    """The closed loop tells the estimator step which ticks can carry a frame (frame_tick) and whether
+    any rollout of its batch flies the EKF (ekf_on), unbatched, so that the work they rule out is
+    branched around instead of computed and masked (the CPU loop's tick is a third cheaper,
+    BENCHMARKS.md).  On a 3 s stream with a frame every 10th tick, the estimates with the skips
+    agree with those without to float rounding (XLA fuses the two programs differently: 1e-8 rad in
+    attitude grows to 1.5e-5 m/s of 0.4 m/s in velocity over the 3 s, hence 1e-4), for a
+    batch without the EKF (its work skipped, its state held as the variant select holds it) and one
+    with it; and the flow moved them (the stream's frames are used: a skip that dropped them would
+    leave the velocity at zero)."""
+    p = _stream_params(variants)
+    e_mask, s_mask = _fly_stream(p, False)
+    e_skip, s_skip = _fly_stream(p, True)
+    for name in ("vel_xy_mps", "pos_xy_m", "h_m", "rpy_rad", "flow_nis"):
+        a, b = np.asarray(getattr(e_mask, name)), np.asarray(getattr(e_skip, name))
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4, err_msg=name)
+    for a, b in zip(jax.tree_util.tree_leaves(s_mask), jax.tree_util.tree_leaves(s_skip)):
+        np.testing.assert_allclose(np.asarray(b, np.float64), np.asarray(a, np.float64), rtol=1e-4, atol=1e-4)
+    moved = np.abs(np.asarray(e_skip.vel_xy_mps)[-1]).max(axis=1)
+    flown = [v for v in variants if v != "oracle"]
+    assert (moved[[variants.index(v) for v in flown]] > 0.05).all(), moved

@@ -395,29 +395,31 @@ class Engine:
                         flow_track=metrics.flow_track_add(s.flow_track, true_px, flow_px, quality, nav.quality_min, track_on))
         return _freeze(s.status.failed, s, new)
 
-    def step(self, s: SimState, k, p: Params) -> SimState:
-        """One physics tick of one rollout; k is the (unbatched) tick index."""
-        return self.step_measured(s, k, p)[0]
+    def step(self, s: SimState, k, p: Params, ekf_on=True) -> SimState:
+        """One physics tick of one rollout; k is the (unbatched) tick index; ekf_on ((), bool, unbatched):
+        False promises that no rollout of the batch flies the EKF (its work is then skipped,
+        :func:`estimators.pipeline.step`)."""
+        return self.step_measured(s, k, p, ekf_on)[0]
 
-    def step_measured(self, s: SimState, k, p: Params):
+    def step_measured(self, s: SimState, k, p: Params, ekf_on=True):
         """:meth:`step`, also returning the tick's ``Measurements`` (what the
         estimator was given: the flight log's sensor topics)."""
-        mid, motor_cmd_n, xfrc, meas = self._before_physics(s, k, p)
+        mid, motor_cmd_n, xfrc, meas = self._before_physics(s, k, p, ekf_on)
         d = s.data
         model = vehicle.model_with(self.mx, p.vehicle, self.geo.body_id)
         with jax.numpy_dtype_promotion("standard"):  # MJX itself is not strict-promotion clean
             d_new = mjx.step(model, d.replace(ctrl=motor_cmd_n, xfrc_applied=xfrc))
         return self.after_physics(s, mid, d_new, k, p), meas
 
-    def before_physics(self, s: SimState, k, p: Params):
+    def before_physics(self, s: SimState, k, p: Params, ekf_on=True):
         """Sensors, estimation, control, wind and the external wrench of tick k.
         Returns (state with everything but the body updated, motor commands
         (4,) N, xfrc_applied (nbody, 6) world).  The MJX step and the
         reference engine's mujoco.mj_step both run between this and
         :meth:`after_physics`."""
-        return self._before_physics(s, k, p)[:3]
+        return self._before_physics(s, k, p, ekf_on)[:3]
 
-    def _before_physics(self, s: SimState, k, p: Params):
+    def _before_physics(self, s: SimState, k, p: Params, ekf_on=True):
         st, geo = self.static, self.geo
         dt = st.dt_s
         t = k.astype(jnp.float32) * dt
@@ -448,7 +450,10 @@ class Engine:
                                          flow_valid=s.held.flow_new)
 
         # ---- estimation
-        est_state, e = est_pipeline.step(s.est, meas, p.est)
+        # a frame's flow is taken on the first tick of the camera period after it (take_flow, then
+        # flow_new until this tick): on the period's other ticks the flow updates are skipped
+        frame_tick = (k % st.every_cam == 0) if st.camera else False
+        est_state, e = est_pipeline.step(s.est, meas, p.est, frame_tick=frame_tick, ekf_on=ekf_on)
         offered = horizontal.flow_used(e.scale_h_m, meas.flow_quality, meas.flow_valid, p.est.flow)
 
         # ---- loss-of-position failsafe (flight.failsafe): time with no measurement updating the
@@ -581,7 +586,9 @@ class Engine:
         # once per run, not per frame; the CPU's C++ taps read the flat bank (a quarter of the bytes)
         if st.camera and not camera.native_floor(params.camera, params.boxes):
             bank = camera.quad_bank(bank)
-        vstep = jax.vmap(self.step_measured, in_axes=(0, None, 0))
+        # the EKF's work only where a rollout of the batch flies it (an unbatched flag: a branch, not a mask)
+        ekf_on = jnp.any(params.est.variant.horizontal == est_pipeline.HORIZONTAL.index("ekf"))
+        vstep = jax.vmap(self.step_measured, in_axes=(0, None, 0, None))
         vcam = jax.vmap(self.camera_update, in_axes=(0, 0, None, 0, None, 0))
         # On the CPU each frame's pixel noise is drawn one period ahead and
         # carried: drawn inside the render, XLA fuses the generator into the
@@ -604,7 +611,7 @@ class Engine:
         pick = lambda tree: jax.tree_util.tree_map(lambda x: x[ridx], tree)
 
         def tick(s, k):
-            s, meas = vstep(s, k, params)
+            s, meas = vstep(s, k, params, ekf_on)
             return s, (pick({"meas": meas, "failed": s.status.failed}) if rec else None)
 
         def period(carry, frame_idx):  # one camera period of ticks, then the frame
