@@ -5,4 +5,5 @@ import sys
 
 from harness.cli.main import main
 
-sys.exit(main())
+if __name__ == "__main__":     # not when a spawned worker imports it (harness/experiment/sweep.py's log writers)
+    sys.exit(main())

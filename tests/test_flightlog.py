@@ -385,3 +385,15 @@ def test_bad_options(recorded, tmp_path):
     assert r.returncode == 2 and "--flow image" in r.stderr
     r = _harness("replay", str(tmp_path / "none.mcap"))
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_parallel_writers_raise_what_a_worker_raised(tmp_path):
+    """flightlog.write_rollouts spreads logs over child processes; a worker's failure (here a folder
+    that does not exist, as a full or removed disk would) is raised in the caller as the same
+    exception, so the sweep reports it in one line and keeps its finished batches (test_sweep)."""
+    missing = tmp_path / "gone"
+    jobs = [(missing / f"00{i}-0000.mcap", {}, None, {}, 1, ()) for i in range(3)]
+    with pytest.raises(FileNotFoundError) as e:
+        flightlog.write_rollouts(jobs, 2)
+    assert "gone" in str(e.value)
+    assert not missing.exists()

@@ -458,6 +458,59 @@ def write_rollout(path: Path, rec: dict[str, Any], geo: Geometry, metadata: dict
     return counts
 
 
+_WORKER = """
+import pickle, sys
+from harness.experiment import flightlog
+jobs = pickle.load(sys.stdin.buffer)
+try:
+    for job in jobs:
+        flightlog.write_rollout(*job)
+    err = None
+except BaseException as e:   # handed to the caller, which raises it
+    err = e
+sys.stdout.buffer.write(pickle.dumps(err))
+"""
+
+
+def write_rollouts(jobs: list[tuple], workers: int) -> None:
+    """:func:`write_rollout` over jobs (its argument tuples), spread over up to `workers` child
+    processes (a log is some 10^5 JSON messages through the mcap package's Python writer: seconds
+    each on one core).  Fresh interpreters (``python -c``), not multiprocessing's spawn, which would
+    re-run a caller's unguarded script; a worker's exception (an OSError of a full disk, say) is
+    raised here as it was raised there."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+    workers = max(1, min(workers, len(jobs)))
+    if workers == 1:
+        for job in jobs:
+            write_rollout(*job)
+        return
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in [str(Path(__file__).resolve().parents[2]),
+                                                                  os.environ.get("PYTHONPATH", "")] if p),
+               JAX_PLATFORMS="cpu")
+    procs = []
+    for w in range(workers):
+        p = subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, env=env)
+        procs.append(p)
+        p.stdin.write(pickle.dumps(jobs[w::workers]))
+        p.stdin.close()
+    errors = []
+    for p in procs:
+        out, err = p.stdout.read(), p.stderr.read()
+        p.wait()
+        try:
+            e = pickle.loads(out)
+        except Exception:
+            e = RuntimeError(f"a flight-log writer exited with status {p.returncode}: {err.decode(errors='replace')[-500:]}")
+        if e is not None:
+            errors.append(e)
+    if errors:
+        raise errors[0]
+
+
 def scene_msg(geo: Geometry) -> dict:
     grey = {"r": 0.55, "g": 0.55, "b": 0.5, "a": 1.0}
     half = geo.floor_size_m

@@ -16,6 +16,7 @@ import dataclasses
 import datetime as dt
 import hashlib
 import json
+import os
 import sys
 from importlib import metadata
 from pathlib import Path
@@ -173,13 +174,16 @@ def sweep(scn: scenario.Scenario, out: Path | None = None, batch_rollouts: int |
 
 
 def write_logs(out: Path, pl: runner.Plan, records: dict, sc: scenario.Spec, key: str) -> list[Path]:
-    """A batch's recorded rollouts as MCAP flight logs, RUN_DIR/mcap/CCC-RRRR.mcap."""
+    """A batch's recorded rollouts as MCAP flight logs, RUN_DIR/mcap/CCC-RRRR.mcap.  Several logs are
+    written in parallel, one process per CPU core (a log is some 10^5 JSON messages through the mcap
+    package's Python writer, about 2 s each at the 250 Hz camera on one core; flightlog.write_rollouts)."""
     from harness.experiment import flightlog
     from harness.world import metrics
     from harness.engine import params
-    paths = []
     prov = rundir.provenance(sc, dt.datetime.now(dt.timezone.utc), dt.datetime.now(dt.timezone.utc),
                              [str(d) for d in jax.devices()])
+    fail_names = tuple(metrics.FAIL_CAUSES[i] or "none" for i in sorted(metrics.FAIL_CAUSES))
+    jobs = []
     for (ci, r), rec in sorted(records.items()):
         values, csc = pl.conditions[ci]
         st = params.static_of(csc)
@@ -201,10 +205,9 @@ def write_logs(out: Path, pl: runner.Plan, records: dict, sc: scenario.Spec, key
                 "provenance": {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in prov.items()}}
         path = rundir.mcap_path(out, ci, r)
         path.parent.mkdir(parents=True, exist_ok=True)
-        flightlog.write_rollout(path, rec, g, meta, csc.output.record_image_every,
-                                tuple(metrics.FAIL_CAUSES[i] or "none" for i in sorted(metrics.FAIL_CAUSES)))
-        paths.append(path)
-    return paths
+        jobs.append((path, jax.device_get(rec), g, meta, csc.output.record_image_every, fail_names))
+    flightlog.write_rollouts(jobs, len(os.sched_getaffinity(0)))
+    return [job[0] for job in jobs]
 
 
 def gather(out: Path, pl: runner.Plan) -> tuple[list[dict], dict]:
