@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from typing import Any, Callable, Iterable
 
 import numpy as np
@@ -202,7 +203,31 @@ def run_stats(rows: list[dict[str, Any]], conditions: list[dict[str, Any]]) -> R
 # ---- factors between estimator variants --------------------------------------
 
 def _ratio_of_means(a, b, axis=-1):
-    return np.nanmean(a, axis) / np.nanmean(b, axis)
+    """mean(a) / mean(b) over their finite values (a failed rollout's metric is NaN; the failures
+    are counted beside the factor).  NaN for a resample that holds no finite value of a or of b,
+    which a bootstrap of a few rollouts with failures draws now and then (1 in 256 resamples of 4
+    rollouts with one failed): :func:`_interval` takes the interval over the other resamples."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # the all-NaN resample's "Mean of empty slice"
+        return np.nanmean(a, axis) / np.nanmean(b, axis)
+
+
+def _interval(data, statistic, paired: bool, n_resamples: int) -> list[float] | None:
+    """The 95% percentile bootstrap interval of statistic over data (scipy.stats.bootstrap,
+    seeded), over the resamples where the statistic is finite (the same interval as scipy's where
+    all are); None if fewer than 95% are."""
+    with warnings.catch_warnings():       # scipy's warning for a NaN interval: the NaN resamples are handled below
+        warnings.simplefilter("ignore", stats.DegenerateDataWarning)
+        res = stats.bootstrap(data, statistic, paired=paired, n_resamples=n_resamples, method="percentile",
+                              vectorized=True, rng=np.random.default_rng(0))
+    dist = np.asarray(res.bootstrap_distribution, np.float64)
+    ok = np.isfinite(dist)
+    if ok.mean() < 0.95:
+        return None
+    if ok.all():
+        return [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+    lo, hi = np.percentile(dist[ok], [2.5, 97.5])
+    return [float(lo), float(hi)]
 
 
 def variant_factors(rows: list[dict[str, Any]], conditions: list[dict[str, Any]], reference: str = "paper",
@@ -265,9 +290,7 @@ def paired_factors(rows, conditions, label_of, ignored, reference: str, metric: 
                 item["factor"] = float(_ratio_of_means(x, y))
                 if nx > 1 and ny > 1:
                     data = (x, y) if paired else (x[np.isfinite(x)], y[np.isfinite(y)])
-                    res = stats.bootstrap(data, _ratio_of_means, paired=paired, n_resamples=n_resamples,
-                                          method="percentile", vectorized=True, rng=np.random.default_rng(0))
-                    item["ci95"] = [float(res.confidence_interval.low), float(res.confidence_interval.high)]
+                    item["ci95"] = _interval(data, _ratio_of_means, paired, n_resamples)
             out.append(item)
     return out
 

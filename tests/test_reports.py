@@ -106,3 +106,30 @@ def test_flat_views_are_the_aggregator_s_numbers():
     assert obj["max_pos_err_m"] == max(r["max_pos_err_m"] for r in rows if not r["failed"])
     assert summary.summarize(rows) == summary.flat(rs.overall)
     assert summary.by_condition(rows, conds) == obj["conditions"]
+
+
+def test_a_failed_rollout_among_few_leaves_the_factor_an_interval():
+    """Four paired flights, one of the variant's failed (its metric NaN, as a failed row's is): the
+    bootstrap draws resamples holding only the failed flight (1 in 256), whose ratio is NaN; the
+    interval is taken over the others (finite, around the factor, with no warning printed), where
+    scipy's own would be [nan, nan].  Of two flights with one failed, a quarter of the resamples are
+    NaN: no interval is given rather than one conditioned on most of them."""
+    import warnings
+    conds = [{"estimator.variant": "paper"}, {"estimator.variant": "flow_only"}]
+    ref = np.array([0.10, 0.14, 0.08, 0.12])
+    x = np.array([0.21, np.nan, 0.17, 0.25])
+    rows = rows_for("paper", ref, 0, noise_group=0) + rows_for("flow_only", x, 1, failed={1}, noise_group=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        (f,) = stats.variant_factors(rows, conds)
+    assert f["paired"] and f["failed"] == [1, 0]
+    assert f["factor"] == pytest.approx(np.nanmean(x) / ref.mean())
+    lo, hi = f["ci95"]
+    assert np.isfinite([lo, hi]).all() and lo <= f["factor"] <= hi
+    # every resample's ratio lies between the extreme single-flight ratios' means
+    assert 0.17 / 0.14 <= lo and hi <= 0.25 / 0.08
+    two = rows_for("paper", ref[:2], 0, noise_group=0) + rows_for("flow_only", x[:2], 1, failed={1}, noise_group=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        (g,) = stats.variant_factors(two, conds)
+    assert g["factor"] == pytest.approx(0.21 / 0.12) and g["ci95"] is None
