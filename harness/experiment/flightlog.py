@@ -490,17 +490,14 @@ def write_rollouts(jobs: list[tuple], workers: int) -> None:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in [str(Path(__file__).resolve().parents[2]),
                                                                   os.environ.get("PYTHONPATH", "")] if p),
                JAX_PLATFORMS="cpu")
-    procs = []
-    for w in range(workers):
-        p = subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, env=env)
-        procs.append(p)
-        p.stdin.write(pickle.dumps(jobs[w::workers]))
-        p.stdin.close()
+    # every worker started at once and fed from its own thread, so their interpreters start side by side
+    import concurrent.futures
+    procs = [subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, env=env) for _ in range(workers)]
+    with concurrent.futures.ThreadPoolExecutor(workers) as ex:
+        done = list(ex.map(lambda w: procs[w].communicate(pickle.dumps(jobs[w::workers])), range(workers)))
     errors = []
-    for p in procs:
-        out, err = p.stdout.read(), p.stderr.read()
-        p.wait()
+    for p, (out, err) in zip(procs, done):
         try:
             e = pickle.loads(out)
         except Exception:
