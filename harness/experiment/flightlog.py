@@ -490,18 +490,29 @@ def write_rollouts(jobs: list[tuple], workers: int) -> None:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in [str(Path(__file__).resolve().parents[2]),
                                                                   os.environ.get("PYTHONPATH", "")] if p),
                JAX_PLATFORMS="cpu")
-    # every worker started at once and fed from its own thread, so their interpreters start side by side
-    import concurrent.futures
-    procs = [subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, env=env) for _ in range(workers)]
-    with concurrent.futures.ThreadPoolExecutor(workers) as ex:
-        done = list(ex.map(lambda w: procs[w].communicate(pickle.dumps(jobs[w::workers])), range(workers)))
+    import tempfile
+    procs = []
+    for w in range(workers):
+        err = tempfile.TemporaryFile()    # a file, not a pipe: a worker's warnings can never fill it and stall it
+        p = subprocess.Popen([sys.executable, "-c", _WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=err, env=env)
+        procs.append((p, err))
+        try:        # the next worker starts while this one reads its jobs
+            p.stdin.write(pickle.dumps(jobs[w::workers]))
+            p.stdin.close()
+        except BrokenPipeError:       # it died before reading them: its stderr says why (below)
+            pass
     errors = []
-    for p, (out, err) in zip(procs, done):
+    for p, err in procs:
+        out = p.stdout.read()
+        p.wait()
         try:
             e = pickle.loads(out)
         except Exception:
-            e = RuntimeError(f"a flight-log writer exited with status {p.returncode}: {err.decode(errors='replace')[-500:]}")
+            err.seek(0)
+            e = RuntimeError(f"a flight-log writer exited with status {p.returncode}: "
+                             f"{err.read().decode(errors='replace')[-500:]}")
+        err.close()
         if e is not None:
             errors.append(e)
     if errors:
