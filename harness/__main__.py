@@ -5,5 +5,4 @@ import sys
 
 from harness.cli.main import main
 
-if __name__ == "__main__":     # not when a spawned worker imports it (harness/experiment/sweep.py's log writers)
-    sys.exit(main())
+sys.exit(main())

@@ -271,7 +271,6 @@ def test_joint_ekf_follows_a_step_in_the_ground(reset_count):
 
 def _stream_params(variants):
     """The paper table's estimator params of each variant, stacked on a leading axis."""
-    from estimators import pipeline  # noqa: F401
     from harness import paths, scenario
     from harness.engine import params
     from harness.world import vehicle

@@ -482,6 +482,7 @@ def write_rollouts(jobs: list[tuple], workers: int) -> None:
     import pickle
     import subprocess
     import sys
+    import tempfile
     workers = max(1, min(workers, len(jobs)))
     if workers == 1:
         for job in jobs:
@@ -490,7 +491,6 @@ def write_rollouts(jobs: list[tuple], workers: int) -> None:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in [str(Path(__file__).resolve().parents[2]),
                                                                   os.environ.get("PYTHONPATH", "")] if p),
                JAX_PLATFORMS="cpu")
-    import tempfile
     procs = []
     for w in range(workers):
         err = tempfile.TemporaryFile()    # a file, not a pipe: a worker's warnings can never fill it and stall it
