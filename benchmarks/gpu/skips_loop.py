@@ -3,6 +3,8 @@ default) and without them (every update computed and masked, as before they exis
 the bench, each in its own process (the patch must precede the trace), alternated:
 
     python benchmarks/gpu/skips_loop.py 16384        # prints SKIPS lines: mode, then bench.closed_loop's result
+
+SKIPS_MODES (default "skips masked skips masked") sets the order and the number of runs.
 """
 import json
 import os
@@ -24,6 +26,6 @@ if len(sys.argv) > 2 and sys.argv[1] == "--one":
     sys.exit(0)
 
 for b in [int(x) for x in sys.argv[1:]]:
-    for mode in ("skips", "masked", "skips", "masked"):
+    for mode in os.environ.get("SKIPS_MODES", "skips masked skips masked").split():
         out = subprocess.run([sys.executable, __file__, "--one", mode, str(b)], capture_output=True, text=True)
         print("\n".join(ln for ln in out.stdout.splitlines() if ln.startswith("SKIPS")) or out.stderr[-800:], flush=True)
