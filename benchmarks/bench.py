@@ -298,13 +298,7 @@ def machine() -> dict:
             vers[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             vers[pkg] = None
-    commit = os.environ.get("BENCH_COMMIT")   # for a copy of the tree without .git (the GPU machine)
-    if not commit:
-        try:
-            commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True).stdout.strip() or "unknown"
-        except OSError:
-            commit = "unknown"
+    commit = rundir.git_commit(short=True)   # HARNESS_COMMIT in a copy of the tree without .git (the GPU machine)
     return {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind, "n_devices": jax.device_count(),
             "cpu": model, "cpu_cores": len(os.sched_getaffinity(0)), "python": platform.python_version(),
             "packages": vers, "commit": commit, "xla_flags": os.environ.get("XLA_FLAGS", ""),

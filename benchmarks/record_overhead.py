@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=2)
     a = ap.parse_args(argv)
     import jax
+    from harness.experiment import rundir
     runs = []
     for i in range(a.pairs):
         order = (None, a.record) if i % 2 == 0 else (a.record, None)
@@ -62,8 +63,7 @@ def main(argv=None) -> int:
     res = {"command": f"python benchmarks/record_overhead.py --scenario {a.scenario} --rollouts {a.rollouts} "
                       f"--record {a.record} --pairs {a.pairs}",
            "backend": jax.default_backend(), "machine": platform.platform(), "cpu_count": os.cpu_count(),
-           "commit": subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                    text=True).stdout.strip() or os.environ.get("BENCH_COMMIT", "unknown"),
+           "commit": rundir.git_commit(short=True),
            "runs": runs, "ratio_max": ratios[-1], "ratio_median": statistics.median(ratios),
            "date": time.strftime("%Y-%m-%d")}
     path = ROOT / "benchmarks" / "results" / f"record-overhead-{jax.default_backend()}.json"

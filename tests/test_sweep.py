@@ -306,3 +306,32 @@ def test_rundir_refuses_what_run_and_sweep_refuse_for_the_reference_engine(scen,
     rc, ref_dir, _ = _main(capsys, "rundir", scen, "--engine", "reference")
     rc2, mjx_dir, _ = _main(capsys, "rundir", scen)
     assert rc == rc2 == 0 and ref_dir.strip() != mjx_dir.strip()
+
+
+def test_the_run_s_commit_is_head_marked_dirty_or_the_copy_s_name(tmp_path, monkeypatch):
+    """A run directory's git_commit: HEAD with "-dirty" for a changed tracked file (not for an
+    ignored path), and in a copy of the tree without .git the HARNESS_COMMIT its maker set."""
+    from harness import paths
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    git = ["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    (repo / "a.txt").write_text("1\n")
+    (repo / "b.txt").write_text("1\n")
+    subprocess.run([*git, "add", "a.txt", "b.txt"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "x"], check=True)
+    head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    monkeypatch.setattr(paths, "ROOT", repo)
+    monkeypatch.setenv("HARNESS_COMMIT", "abc1234-dirty")
+    (repo / "untracked.txt").write_text("new\n")
+    assert rundir.git_commit() == head                      # git's answer wins over the variable
+    assert rundir.git_commit(short=True) == head[:len(rundir.git_commit(short=True))]
+    (repo / "a.txt").write_text("2\n")
+    assert rundir.git_commit() == head + "-dirty"
+    assert rundir.git_commit(ignore=("a.txt",)) == head
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    monkeypatch.setattr(paths, "ROOT", copy)
+    assert rundir.git_commit() == "abc1234-dirty"
+    monkeypatch.delenv("HARNESS_COMMIT")
+    assert rundir.git_commit() == "unknown"

@@ -5,7 +5,8 @@
 # $OUT/runs.tgz (unpacked: <label>/ per run; a run cut short by the deadline keeps its finished batches;
 # unpack it into runs_gpu/ and carry that back as RESUME=runs_gpu to go on where it stopped).  DEADLINE_S bounds the whole call.
 # The reports are made afterwards on the CPU machine (`harness report`): the device has no plotly.
-#   FLIGHTS="paper_table:1024 wind:256" DEADLINE_S=560 bash benchmarks/gpu/gpu_flights.sh
+# HARNESS_COMMIT (`git describe --always --dirty`, where the call is made) is each run's git_commit.
+#   FLIGHTS="paper_table:1024 wind:256" DEADLINE_S=560 HARNESS_COMMIT=... bash benchmarks/gpu/gpu_flights.sh
 # Issue 17's set, in three calls of about 560 s (carry .whl, then runs_gpu/ to resume):
 #   paper_table:1024 failsafe_modes:256 wind:256 altitude:256 texture:256 attitude_noise:256
 #     variance_law:256 sonar_faults:256 texture_contrast:256

@@ -76,18 +76,25 @@ def resolved_toml(sc: scenario.Spec) -> str:
     return tomli_w.dumps(_drop_none(sc.model_dump(mode="json")))
 
 
-def git_commit(ignore: tuple[str, ...] = ()) -> str:
-    """HEAD, with "-dirty" when tracked files (other than `ignore`, paths
-    from the repository root) have uncommitted changes; "unknown" outside git."""
+def git_commit(ignore: tuple[str, ...] = (), short: bool = False) -> str:
+    """HEAD (abbreviated if `short`), with "-dirty" when tracked files (other than `ignore`, paths
+    from the repository root) have uncommitted changes.  Outside a git
+    repository (a copy of the tree, as on the GPU machine) the environment's
+    HARNESS_COMMIT, which the copy's maker sets (`git describe --always
+    --dirty` there); "unknown" without it."""
+    fallback = os.environ.get("HARNESS_COMMIT") or "unknown"
     try:
         root = paths.ROOT
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", *(["--short"] if short else []), "HEAD"],
+                             capture_output=True, text=True, timeout=5)
+        if out.returncode != 0:
+            return fallback
         changed = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
                                  capture_output=True, text=True, timeout=5).stdout.splitlines()
         dirty = [ln for ln in changed if ln[3:].strip() not in ignore]
-        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
+        return out.stdout.strip() + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return fallback
 
 
 def provenance(sc: scenario.Spec, started: dt.datetime, ended: dt.datetime, devices: list[str]) -> dict[str, Any]:
