@@ -325,7 +325,8 @@ def test_the_run_s_commit_is_head_marked_dirty_or_the_copy_s_name(tmp_path, monk
     monkeypatch.setenv("HARNESS_COMMIT", "abc1234-dirty")
     (repo / "untracked.txt").write_text("new\n")
     assert rundir.git_commit() == head                      # git's answer wins over the variable
-    assert rundir.git_commit(short=True) == head[:len(rundir.git_commit(short=True))]
+    short = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert len(short) < len(head) and rundir.git_commit(short=True) == short
     (repo / "a.txt").write_text("2\n")
     assert rundir.git_commit() == head + "-dirty"
     assert rundir.git_commit(ignore=("a.txt",)) == head
